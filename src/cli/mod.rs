@@ -1,0 +1,15 @@
+//! One module per subcommand: its clap `Args` and a `run` that calls into the library.
+//! main.rs only dispatches.
+
+pub mod demo;
+pub mod eval;
+pub mod export;
+pub mod import;
+pub mod label;
+pub mod merge;
+pub mod plan;
+pub mod predict;
+pub mod stats;
+pub mod synth;
+pub mod train;
+pub mod validate;

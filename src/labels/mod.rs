@@ -1,0 +1,3 @@
+//! Pure label data: the format, pair planning, shards, merging, CSV interop. No terminal, no torch.
+
+pub mod format;

@@ -1,0 +1,71 @@
+//! CLI glue only: parse arguments, dispatch to `wrizz::cli::*`, map errors to exit codes.
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+use wrizz::cli;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "wrizz",
+    version,
+    about = "W-RIZZ relative traversability: plan point pairs, label them in a terminal, merge shards, train and evaluate",
+    long_about = None,
+    propagate_version = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Sample point pairs on a folder of images into a plan (3 pairs per 2 images by default).
+    Plan(cli::plan::Args),
+    /// Label pairs in the terminal (works over SSH and in tmux).
+    Label(cli::label::Args),
+    /// Merge label shards into one deduplicated, sorted label file.
+    Merge(cli::merge::Args),
+    /// Print label counts, conflicts and inter-annotator agreement.
+    Stats(cli::stats::Args),
+    /// Check label files and plans against the images.
+    Validate(cli::validate::Args),
+    /// Export labels to the paper's reference CSV format.
+    Export(cli::export::Args),
+    /// Import labels from the paper's reference CSV format.
+    Import(cli::import::Args),
+    /// Generate synthetic outdoor scenes with ground-truth traversability.
+    Synth(cli::synth::Args),
+    /// Train a traversability network on pairwise labels.
+    Train(cli::train::Args),
+    /// Score checkpoints by human disagreement rate (HDR) on labeled pairs.
+    Eval(cli::eval::Args),
+    /// Write traversability heatmaps for images.
+    Predict(cli::predict::Args),
+    /// Run the built-in demo: synthetic scenes, simulated labels, training, HDR table.
+    Demo(cli::demo::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Plan(a) => cli::plan::run(a),
+        Command::Label(a) => cli::label::run(a),
+        Command::Merge(a) => cli::merge::run(a),
+        Command::Stats(a) => cli::stats::run(a),
+        Command::Validate(a) => cli::validate::run(a),
+        Command::Export(a) => cli::export::run(a),
+        Command::Import(a) => cli::import::run(a),
+        Command::Synth(a) => cli::synth::run(a),
+        Command::Train(a) => cli::train::run(a),
+        Command::Eval(a) => cli::eval::run(a),
+        Command::Predict(a) => cli::predict::run(a),
+        Command::Demo(a) => cli::demo::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

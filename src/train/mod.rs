@@ -1,0 +1,1 @@
+//! Training, evaluation and prediction with tch (feature `train`).

@@ -1,0 +1,1 @@
+//! The terminal labeler (issue 3).
