@@ -1,1 +1,174 @@
-//! (placeholder, filled in by its issue)
+//! Finding, decoding, fingerprinting and resizing images; shared by the planner, the TUI and the
+//! trainer.
+
+use anyhow::{Context, Result};
+use fast_image_resize as fr;
+use image::RgbImage;
+use std::path::{Path, PathBuf};
+
+use crate::labels::format::fingerprint_bytes;
+
+/// File extensions wrizz treats as images (lower case).
+pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "tif", "tiff"];
+
+/// Whether `path` has one of `IMAGE_EXTENSIONS` (case-insensitive).
+pub fn is_image_path(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .map(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+        .unwrap_or(false)
+}
+
+/// All images under `root`, recursively, as paths relative to `root` with `/` separators, sorted
+/// bytewise so every machine lists them in the same order.
+pub fn find_images(root: &Path) -> Result<Vec<String>> {
+    if !root.is_dir() {
+        anyhow::bail!("{} is not a directory of images", root.display());
+    }
+    let mut found = Vec::new();
+    for entry in walkdir::WalkDir::new(root).follow_links(true) {
+        let entry = entry.with_context(|| format!("listing {}", root.display()))?;
+        if entry.file_type().is_file() && is_image_path(entry.path()) {
+            let rel = entry
+                .path()
+                .strip_prefix(root)
+                .expect("walkdir yields paths under root");
+            found.push(relative_slash_path(rel));
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
+/// `rel` with `/` separators, as label files store it.
+pub fn relative_slash_path(rel: &Path) -> String {
+    rel.components()
+        .map(|c| c.as_os_str().to_string_lossy())
+        .collect::<Vec<_>>()
+        .join("/")
+}
+
+/// Joins a label file's `/`-separated relative image path onto a dataset root.
+pub fn resolve(root: &Path, rel: &str) -> PathBuf {
+    rel.split('/')
+        .fold(root.to_path_buf(), |p, part| p.join(part))
+}
+
+/// Content fingerprint of an image file (see `labels::format::fingerprint_bytes`).
+pub fn fingerprint_file(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(fingerprint_bytes(&bytes))
+}
+
+/// An image's width and height from its header, without decoding the pixels.
+pub fn image_size(path: &Path) -> Result<(u32, u32)> {
+    image::image_dimensions(path)
+        .with_context(|| format!("{}: not a readable image", path.display()))
+}
+
+/// What the planner needs to know of one image: size and fingerprint, from one read of the file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ImageInfo {
+    pub width: u32,
+    pub height: u32,
+    pub fingerprint: String,
+}
+
+/// Reads the file once: fingerprint over its bytes, size from its header.
+pub fn image_info(path: &Path) -> Result<ImageInfo> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let reader = image::ImageReader::new(std::io::Cursor::new(&bytes))
+        .with_guessed_format()
+        .with_context(|| format!("{}: cannot tell the image format", path.display()))?;
+    let (width, height) = reader
+        .into_dimensions()
+        .with_context(|| format!("{}: not a readable image", path.display()))?;
+    Ok(ImageInfo {
+        width,
+        height,
+        fingerprint: fingerprint_bytes(&bytes),
+    })
+}
+
+/// Decodes an image to 8-bit RGB. The error names the file and says why.
+pub fn load_rgb(path: &Path) -> Result<RgbImage> {
+    let img = image::ImageReader::open(path)
+        .with_context(|| format!("cannot open image {}", path.display()))?
+        .with_guessed_format()
+        .with_context(|| format!("cannot read image {}", path.display()))?
+        .decode()
+        .with_context(|| format!("{}: corrupt or unsupported image", path.display()))?;
+    Ok(img.into_rgb8())
+}
+
+/// Resizes RGB to exactly `width` x `height` (aspect ratio not kept) with a bilinear filter,
+/// through fast_image_resize's SIMD kernels.
+pub fn resize_rgb(src: &RgbImage, width: u32, height: u32) -> RgbImage {
+    resize_rgb_with(src, width, height, fr::FilterType::Bilinear)
+}
+
+/// As `resize_rgb`, with a chosen filter (Box is the fast choice for big downscales).
+pub fn resize_rgb_with(
+    src: &RgbImage,
+    width: u32,
+    height: u32,
+    filter: fr::FilterType,
+) -> RgbImage {
+    let width = width.max(1);
+    let height = height.max(1);
+    if src.width() == width && src.height() == height {
+        return src.clone();
+    }
+    let mut dst = RgbImage::new(width, height);
+    let options = fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(filter));
+    fr::Resizer::new()
+        .resize(src, &mut dst, &options)
+        .expect("RGB8 to RGB8 resize of non-empty images cannot fail");
+    dst
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn find_images_is_recursive_sorted_and_filters_extensions() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join("sub")).unwrap();
+        for name in ["b.png", "a.JPG", "sub/c.tif", "notes.txt"] {
+            std::fs::write(dir.path().join(name), b"x").unwrap();
+        }
+        assert_eq!(
+            find_images(dir.path()).unwrap(),
+            vec!["a.JPG", "b.png", "sub/c.tif"]
+        );
+    }
+
+    #[test]
+    fn resize_and_load_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("img.png");
+        let img = RgbImage::from_fn(40, 20, |x, _| image::Rgb([(x * 6) as u8, 0, 0]));
+        img.save(&path).unwrap();
+        let loaded = load_rgb(&path).unwrap();
+        assert_eq!(loaded.dimensions(), (40, 20));
+        let small = resize_rgb(&loaded, 10, 5);
+        assert_eq!(small.dimensions(), (10, 5));
+        // A left-to-right ramp stays a ramp.
+        assert!(small.get_pixel(0, 2)[0] < small.get_pixel(9, 2)[0]);
+        let info = image_info(&path).unwrap();
+        assert_eq!((info.width, info.height), (40, 20));
+        assert_eq!(info.fingerprint, fingerprint_file(&path).unwrap());
+    }
+
+    #[test]
+    fn corrupt_image_error_names_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.png");
+        std::fs::write(&path, b"not a png at all").unwrap();
+        let err = format!("{:#}", load_rgb(&path).unwrap_err());
+        assert!(err.contains("bad.png"), "{err}");
+        let missing = format!("{:#}", load_rgb(&dir.path().join("gone.png")).unwrap_err());
+        assert!(missing.contains("gone.png"), "{missing}");
+    }
+}
