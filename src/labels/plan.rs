@@ -1,0 +1,680 @@
+//! Pair planning: which point pairs annotators will be shown, sampled the paper's way.
+//!
+//! Per image, `intra_per_image` intra-image pairs whose two points are at least
+//! `min_separation * min(W, H)` pixels apart; images are then paired at random and each image
+//! pair gets `cross_per_image_pair` cross-image pairs. With the defaults that is the paper's
+//! 3 pairs per 2 images. Points are uniform over the image, except that a `bottom_bias` fraction
+//! of them is forced into the bottom half (where the ground is; the paper uses 0.9 on RUGD).
+//!
+//! Every random choice comes from a ChaCha8 stream seeded by the plan seed and the names it
+//! concerns (one image, one image pair, the pairing pool), so the same seed and images give a
+//! byte-identical plan, and adding images does not move any existing image's intra pairs.
+//! `extend` keeps an old plan's pairs exactly and plans only the new images.
+
+use anyhow::{bail, Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::path::Path;
+
+use super::format::{Endpoint, PairKind, PlannedPair, SCHEMA_VERSION};
+use super::io;
+
+/// The `kind` field of a plan file.
+pub const PLAN_KIND: &str = "wrizz-plan";
+
+/// How pairs are sampled. Stored in the plan so an extension samples the same way.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct PlanSettings {
+    pub seed: u64,
+    /// Intra-image pairs per image (paper: 1).
+    pub intra_per_image: u32,
+    /// Cross-image pairs per randomly paired couple of images (paper: 1).
+    pub cross_per_image_pair: u32,
+    /// Minimum distance between an intra pair's points, as a fraction of min(W, H) (paper: 0.05).
+    pub min_separation: f64,
+    /// Fraction of points forced into the bottom half of the image; the rest are uniform over
+    /// the whole image (paper: 0.9 on RUGD; default 0, fully uniform).
+    pub bottom_bias: f64,
+    /// Fraction of pairs marked `overlap` for a second annotator.
+    pub overlap: f64,
+}
+
+impl Default for PlanSettings {
+    fn default() -> Self {
+        PlanSettings {
+            seed: 0,
+            intra_per_image: 1,
+            cross_per_image_pair: 1,
+            min_separation: 0.05,
+            bottom_bias: 0.0,
+            overlap: 0.0,
+        }
+    }
+}
+
+impl PlanSettings {
+    /// Rejects settings no plan can be made with; the message names the flag.
+    pub fn check(&self) -> Result<()> {
+        let frac = |name: &str, v: f64| -> Result<()> {
+            if !(0.0..=1.0).contains(&v) || v.is_nan() {
+                bail!("{name} must be between 0 and 1, got {v}");
+            }
+            Ok(())
+        };
+        frac("--min-separation", self.min_separation)?;
+        frac("--bottom-bias", self.bottom_bias)?;
+        frac("--overlap", self.overlap)?;
+        if self.min_separation > 0.9 {
+            bail!(
+                "--min-separation {} leaves no room for two points; use at most 0.9",
+                self.min_separation
+            );
+        }
+        Ok(())
+    }
+}
+
+/// One image of a plan: its path relative to the images root, size and fingerprint.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq)]
+pub struct PlanImage {
+    pub path: String,
+    pub w: u32,
+    pub h: u32,
+    pub fp: String,
+}
+
+/// A plan file (`kind: "wrizz-plan"`, schema 1). See docs/label-format.md.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct Plan {
+    pub schema: u32,
+    pub kind: String,
+    pub settings: PlanSettings,
+    /// Every image the plan knows, sorted by path.
+    pub images: Vec<PlanImage>,
+    /// In labeling order: per image couple, intra A, intra B, then their cross pairs.
+    pub pairs: Vec<PlannedPair>,
+}
+
+/// What `Plan::extend` did besides adding pairs.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct ExtendReport {
+    /// Images that were not in the old plan and got pairs now.
+    pub new_images: Vec<String>,
+    /// Pairs added.
+    pub new_pairs: usize,
+    /// Images of the old plan no longer found (their pairs are kept).
+    pub missing_images: Vec<String>,
+    /// Images whose size or fingerprint changed since they were planned (pairs kept; run
+    /// `wrizz validate` to see which labels are affected).
+    pub changed_images: Vec<String>,
+}
+
+/// Lists the images under `root` and reads their sizes and fingerprints, in parallel.
+pub fn scan_images(root: &Path) -> Result<Vec<PlanImage>> {
+    let paths = crate::images::find_images(root)?;
+    if paths.is_empty() {
+        bail!(
+            "{}: no images found (looked for {})",
+            root.display(),
+            crate::images::IMAGE_EXTENSIONS.join(", ")
+        );
+    }
+    paths
+        .into_par_iter()
+        .map(|rel| {
+            let info = crate::images::image_info(&crate::images::resolve(root, &rel))?;
+            Ok(PlanImage {
+                path: rel,
+                w: info.width,
+                h: info.height,
+                fp: info.fingerprint,
+            })
+        })
+        .collect()
+}
+
+impl Plan {
+    /// Plans pairs on `images` (any order; sorted by path here).
+    pub fn new(images: Vec<PlanImage>, settings: PlanSettings) -> Result<Plan> {
+        settings.check()?;
+        let mut images = images;
+        images.sort_by(|a, b| a.path.cmp(&b.path));
+        if let Some(w) = images.windows(2).find(|w| w[0].path == w[1].path) {
+            bail!("image {} is listed twice", w[0].path);
+        }
+        for im in &images {
+            check_image_size(im)?;
+        }
+        let pairs = sample_pairs(&images, &images.iter().collect::<Vec<_>>(), &settings)?;
+        Ok(Plan {
+            schema: SCHEMA_VERSION,
+            kind: PLAN_KIND.to_string(),
+            settings,
+            images,
+            pairs,
+        })
+    }
+
+    /// Scans `root` and plans it: what `wrizz label IMAGES_DIR` does without a plan file.
+    pub fn for_directory(root: &Path, settings: PlanSettings) -> Result<Plan> {
+        Plan::new(scan_images(root)?, settings)
+    }
+
+    /// Keeps every pair of `self` exactly and plans the images of `images` that `self` does not
+    /// know, with `self`'s settings. New images are paired among themselves and with any old
+    /// image that has no cross pair yet (an odd one out).
+    pub fn extend(&self, images: Vec<PlanImage>) -> Result<(Plan, ExtendReport)> {
+        let mut report = ExtendReport::default();
+        let old: BTreeMap<&str, &PlanImage> =
+            self.images.iter().map(|i| (i.path.as_str(), i)).collect();
+        let scanned: BTreeMap<String, PlanImage> =
+            images.into_iter().map(|i| (i.path.clone(), i)).collect();
+        for (path, im) in &old {
+            match scanned.get(*path) {
+                None => report.missing_images.push(path.to_string()),
+                Some(now) if now != *im => report.changed_images.push(path.to_string()),
+                _ => {}
+            }
+        }
+        let fresh: Vec<PlanImage> = scanned
+            .values()
+            .filter(|i| !old.contains_key(i.path.as_str()))
+            .cloned()
+            .collect();
+        for im in &fresh {
+            check_image_size(im)?;
+        }
+        report.new_images = fresh.iter().map(|i| i.path.clone()).collect();
+
+        let mut all_images: Vec<PlanImage> = self.images.clone();
+        all_images.extend(fresh.iter().cloned());
+        all_images.sort_by(|a, b| a.path.cmp(&b.path));
+
+        // Old images still present without a cross pair join the new ones in the pairing pool.
+        let crossed: HashSet<&str> = self
+            .pairs
+            .iter()
+            .filter(|p| p.kind == PairKind::Cross)
+            .flat_map(|p| [p.a.image.as_str(), p.b.image.as_str()])
+            .collect();
+        let mut pool: Vec<&PlanImage> = self
+            .images
+            .iter()
+            .filter(|i| !crossed.contains(i.path.as_str()) && scanned.contains_key(&i.path))
+            .collect();
+        pool.extend(fresh.iter());
+        pool.sort_by(|a, b| a.path.cmp(&b.path));
+
+        let mut pairs = self.pairs.clone();
+        let added = sample_pairs(&fresh, &pool, &self.settings)?;
+        let known: HashSet<&str> = pairs.iter().map(|p| p.id.0.as_str()).collect();
+        let added: Vec<PlannedPair> = added
+            .into_iter()
+            .filter(|p| !known.contains(p.id.0.as_str()))
+            .collect();
+        report.new_pairs = added.len();
+        pairs.extend(added);
+        Ok((
+            Plan {
+                schema: SCHEMA_VERSION,
+                kind: PLAN_KIND.to_string(),
+                settings: self.settings.clone(),
+                images: all_images,
+                pairs,
+            },
+            report,
+        ))
+    }
+
+    /// Reads and checks a plan file: schema, kind, every pair valid and on a listed image of the
+    /// listed size and fingerprint, no pair twice. Errors name the file and what is wrong.
+    pub fn load(path: &Path) -> Result<Plan> {
+        let bytes = io::read_named(path)?;
+        let plan: Plan = match serde_json::from_slice(&bytes) {
+            Ok(p) => p,
+            Err(e) => {
+                check_header(path, &bytes, PLAN_KIND)?;
+                bail!("{} (not a valid wrizz plan)", io::json_error(path, &e));
+            }
+        };
+        if plan.schema != SCHEMA_VERSION || plan.kind != PLAN_KIND {
+            check_header(path, &bytes, PLAN_KIND)?;
+        }
+        plan.check()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(plan)
+    }
+
+    /// Checks the plan's internal consistency (what `load` checks after parsing).
+    pub fn check(&self) -> Result<()> {
+        self.settings.check()?;
+        let images: BTreeMap<&str, &PlanImage> =
+            self.images.iter().map(|i| (i.path.as_str(), i)).collect();
+        if images.len() != self.images.len() {
+            bail!("an image is listed twice in \"images\"");
+        }
+        let mut seen = HashSet::new();
+        for (n, p) in self.pairs.iter().enumerate() {
+            let at = || format!("pair {} (id {})", n + 1, p.id);
+            p.validate().map_err(|e| anyhow::anyhow!("{}: {e}", at()))?;
+            for e in [&p.a, &p.b] {
+                let Some(im) = images.get(e.image.as_str()) else {
+                    bail!(
+                        "{}: image {} is not in the plan's image list",
+                        at(),
+                        e.image
+                    );
+                };
+                if (im.w, im.h) != (e.w, e.h) || im.fp != e.fp {
+                    bail!(
+                        "{}: image {} is {}x{} {} in the pair but {}x{} {} in the image list",
+                        at(),
+                        e.image,
+                        e.w,
+                        e.h,
+                        e.fp,
+                        im.w,
+                        im.h,
+                        im.fp
+                    );
+                }
+            }
+            if !seen.insert(&p.id) {
+                bail!("{}: the same pair is planned twice", at());
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the plan atomically (temp file, fsync, rename).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut bytes = serde_json::to_vec_pretty(self).context("serializing the plan")?;
+        bytes.push(b'\n');
+        io::write_atomic(path, &bytes)
+    }
+
+    /// Pairs by kind: (intra, cross).
+    pub fn counts(&self) -> (usize, usize) {
+        let intra = self
+            .pairs
+            .iter()
+            .filter(|p| p.kind == PairKind::Intra)
+            .count();
+        (intra, self.pairs.len() - intra)
+    }
+
+    /// How many pairs are marked for a second annotator.
+    pub fn overlap_count(&self) -> usize {
+        self.pairs.iter().filter(|p| p.overlap).count()
+    }
+}
+
+/// If the file's top-level `schema`/`kind` are wrong, says so (a better message than a parse
+/// error deep inside a file of another version or kind).
+pub(crate) fn check_header(path: &Path, bytes: &[u8], want_kind: &str) -> Result<()> {
+    #[derive(Deserialize)]
+    struct Header {
+        schema: Option<serde_json::Value>,
+        kind: Option<serde_json::Value>,
+    }
+    let Ok(h) = serde_json::from_slice::<Header>(bytes) else {
+        return Ok(());
+    };
+    match &h.kind {
+        Some(serde_json::Value::String(k)) if k == want_kind => {}
+        Some(k) => bail!(
+            "{}: this is not a {want_kind} file (kind is {k})",
+            path.display()
+        ),
+        None => bail!(
+            "{}: this is not a {want_kind} file (no \"kind\" field)",
+            path.display()
+        ),
+    }
+    match &h.schema {
+        Some(serde_json::Value::Number(n)) if n.as_u64() == Some(SCHEMA_VERSION as u64) => Ok(()),
+        Some(s) => bail!(
+            "{}: schema {s} is not supported (this wrizz reads schema {SCHEMA_VERSION})",
+            path.display()
+        ),
+        None => bail!("{}: no \"schema\" field", path.display()),
+    }
+}
+
+fn check_image_size(im: &PlanImage) -> Result<()> {
+    // Two distinct points need at least two pixels.
+    if (im.w as u64) * (im.h as u64) < 2 {
+        bail!(
+            "image {} is {}x{}: too small to place two points",
+            im.path,
+            im.w,
+            im.h
+        );
+    }
+    Ok(())
+}
+
+/// A ChaCha8 stream for one purpose: seeded by SHA-256 over the plan seed and the names involved,
+/// so streams are independent of each other and of the order images are visited.
+fn stream(seed: u64, parts: &[&str]) -> ChaCha8Rng {
+    let mut h = Sha256::new();
+    h.update(b"wrizz-plan\n");
+    h.update(seed.to_le_bytes());
+    for p in parts {
+        h.update(b"\n");
+        h.update(p.as_bytes());
+    }
+    ChaCha8Rng::from_seed(h.finalize().into())
+}
+
+/// A point uniform over the image, or over its bottom half with probability `bottom_bias`.
+fn sample_point(rng: &mut ChaCha8Rng, w: u32, h: u32, bottom_bias: f64) -> (u32, u32) {
+    let forced = rng.random::<f64>() < bottom_bias;
+    let x = rng.random_range(0..w);
+    let y = if forced {
+        rng.random_range(h / 2..h)
+    } else {
+        rng.random_range(0..h)
+    };
+    (x, y)
+}
+
+fn endpoint(im: &PlanImage, (x, y): (u32, u32)) -> Endpoint {
+    Endpoint {
+        image: im.path.clone(),
+        x,
+        y,
+        w: im.w,
+        h: im.h,
+        fp: im.fp.clone(),
+    }
+}
+
+/// The intra pairs of one image, from that image's own stream.
+fn intra_pairs(im: &PlanImage, s: &PlanSettings) -> Result<Vec<PlannedPair>> {
+    let mut rng = stream(s.seed, &["intra", &im.path]);
+    // At least one pixel apart: a pair of identical points asks nothing.
+    let min_sep = (s.min_separation * im.w.min(im.h) as f64).max(1.0);
+    let mut out = Vec::with_capacity(s.intra_per_image as usize);
+    let mut tries = 0u32;
+    while out.len() < s.intra_per_image as usize {
+        let p = sample_point(&mut rng, im.w, im.h, s.bottom_bias);
+        let q = sample_point(&mut rng, im.w, im.h, s.bottom_bias);
+        let (dx, dy) = (p.0 as f64 - q.0 as f64, p.1 as f64 - q.1 as f64);
+        tries += 1;
+        if (dx * dx + dy * dy).sqrt() < min_sep {
+            if tries > 10_000 {
+                bail!(
+                    "image {} ({}x{}): cannot place two points {:.1} px apart; lower --min-separation",
+                    im.path,
+                    im.w,
+                    im.h,
+                    min_sep
+                );
+            }
+            continue;
+        }
+        let mut pair = PlannedPair::new(PairKind::Intra, endpoint(im, p), endpoint(im, q));
+        pair.overlap = rng.random::<f64>() < s.overlap;
+        if out.iter().all(|o: &PlannedPair| o.id != pair.id) {
+            out.push(pair);
+        }
+    }
+    Ok(out)
+}
+
+fn cross_pairs(a: &PlanImage, b: &PlanImage, s: &PlanSettings) -> Vec<PlannedPair> {
+    let mut rng = stream(s.seed, &["cross", &a.path, &b.path]);
+    (0..s.cross_per_image_pair)
+        .map(|_| {
+            let p = sample_point(&mut rng, a.w, a.h, s.bottom_bias);
+            let q = sample_point(&mut rng, b.w, b.h, s.bottom_bias);
+            let mut pair = PlannedPair::new(PairKind::Cross, endpoint(a, p), endpoint(b, q));
+            pair.overlap = rng.random::<f64>() < s.overlap;
+            pair
+        })
+        .collect()
+}
+
+/// Intra pairs for every image of `intra_for`, cross pairs for a random pairing of `pool`
+/// (both sorted by path). Order: per couple (A, B) of the pairing, A's intra pairs, B's, their
+/// cross pairs; then the intra pairs of images left out of the pairing, by path.
+fn sample_pairs(
+    intra_for: &[PlanImage],
+    pool: &[&PlanImage],
+    s: &PlanSettings,
+) -> Result<Vec<PlannedPair>> {
+    let intra: BTreeMap<&str, Vec<PlannedPair>> = intra_for
+        .par_iter()
+        .map(|im| Ok((im.path.as_str(), intra_pairs(im, s)?)))
+        .collect::<Result<_>>()?;
+
+    let mut order: Vec<&PlanImage> = pool.to_vec();
+    if s.cross_per_image_pair == 0 {
+        order.clear();
+    }
+    let names: Vec<&str> = order.iter().map(|i| i.path.as_str()).collect();
+    let mut pool_rng = stream(s.seed, &["pairing", &names.join("\n")]);
+    rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut pool_rng);
+
+    let mut pairs = Vec::new();
+    let mut placed: BTreeSet<&str> = BTreeSet::new();
+    for couple in order.chunks_exact(2) {
+        let (a, b) = (couple[0], couple[1]);
+        for im in [a, b] {
+            if let Some(ps) = intra.get(im.path.as_str()) {
+                pairs.extend(ps.iter().cloned());
+                placed.insert(im.path.as_str());
+            }
+        }
+        pairs.extend(cross_pairs(a, b, s));
+    }
+    for (path, ps) in &intra {
+        if !placed.contains(path) {
+            pairs.extend(ps.iter().cloned());
+        }
+    }
+    Ok(pairs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn images(n: usize, w: u32, h: u32) -> Vec<PlanImage> {
+        (0..n)
+            .map(|i| PlanImage {
+                path: format!("img{i:03}.png"),
+                w,
+                h,
+                fp: format!("sha256:{i:032x}"),
+            })
+            .collect()
+    }
+
+    fn settings() -> PlanSettings {
+        PlanSettings {
+            seed: 7,
+            ..PlanSettings::default()
+        }
+    }
+
+    #[test]
+    fn default_is_three_pairs_per_two_images() {
+        let plan = Plan::new(images(26, 688, 550), settings()).unwrap();
+        assert_eq!(plan.counts(), (26, 13));
+        plan.check().unwrap();
+        // Every image is in exactly one cross pair.
+        let mut crossed: Vec<&str> = plan
+            .pairs
+            .iter()
+            .filter(|p| p.kind == PairKind::Cross)
+            .flat_map(|p| [p.a.image.as_str(), p.b.image.as_str()])
+            .collect();
+        crossed.sort();
+        crossed.dedup();
+        assert_eq!(crossed.len(), 26);
+        let odd = Plan::new(images(5, 50, 40), settings()).unwrap();
+        assert_eq!(odd.counts(), (5, 2));
+    }
+
+    #[test]
+    fn intra_points_respect_min_separation() {
+        let s = PlanSettings {
+            min_separation: 0.4,
+            intra_per_image: 20,
+            ..settings()
+        };
+        let plan = Plan::new(images(10, 100, 60), s).unwrap();
+        for p in plan.pairs.iter().filter(|p| p.kind == PairKind::Intra) {
+            let d = ((p.a.x as f64 - p.b.x as f64).powi(2) + (p.a.y as f64 - p.b.y as f64).powi(2))
+                .sqrt();
+            assert!(d >= 24.0, "pair {} points only {d} apart", p.id);
+        }
+        assert_eq!(plan.counts().0, 200);
+    }
+
+    #[test]
+    fn bottom_bias_moves_points_down() {
+        let frac_bottom = |bias: f64| {
+            let s = PlanSettings {
+                bottom_bias: bias,
+                intra_per_image: 50,
+                ..settings()
+            };
+            let plan = Plan::new(images(40, 200, 100), s).unwrap();
+            let ys: Vec<u32> = plan.pairs.iter().flat_map(|p| [p.a.y, p.b.y]).collect();
+            ys.iter().filter(|&&y| y >= 50).count() as f64 / ys.len() as f64
+        };
+        let uniform = frac_bottom(0.0);
+        let biased = frac_bottom(0.9);
+        // Forced 90% plus half of the free 10%: 95% expected.
+        assert!((uniform - 0.5).abs() < 0.03, "uniform: {uniform}");
+        assert!((biased - 0.95).abs() < 0.02, "biased: {biased}");
+        assert!((frac_bottom(1.0) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn same_seed_same_bytes_other_seed_other_points() {
+        let a = serde_json::to_vec(&Plan::new(images(9, 64, 48), settings()).unwrap()).unwrap();
+        let b = serde_json::to_vec(&Plan::new(images(9, 64, 48), settings()).unwrap()).unwrap();
+        assert_eq!(a, b);
+        let other = PlanSettings {
+            seed: 8,
+            ..settings()
+        };
+        let c = serde_json::to_vec(&Plan::new(images(9, 64, 48), other).unwrap()).unwrap();
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn adding_images_keeps_intra_pairs_of_existing_ones() {
+        let small = Plan::new(images(6, 64, 48), settings()).unwrap();
+        let big = Plan::new(images(9, 64, 48), settings()).unwrap();
+        for p in small.pairs.iter().filter(|p| p.kind == PairKind::Intra) {
+            assert!(big.pairs.contains(p), "intra pair {} moved", p.id);
+        }
+    }
+
+    #[test]
+    fn extend_keeps_old_pairs_exactly_and_plans_only_new_images() {
+        let all = images(10, 64, 48);
+        let old = Plan::new(all[..5].to_vec(), settings()).unwrap();
+        let (new, report) = old.extend(all.clone()).unwrap();
+        assert_eq!(&new.pairs[..old.pairs.len()], &old.pairs[..]);
+        assert_eq!(report.new_images.len(), 5);
+        assert_eq!(report.new_pairs, new.pairs.len() - old.pairs.len());
+        // 10 images: every image now has its intra pair and a cross partner (the odd one out of
+        // the old plan is paired with a new image).
+        assert_eq!(new.counts(), (10, 5));
+        for p in &new.pairs[old.pairs.len()..] {
+            let old_images: Vec<&str> = [p.a.image.as_str(), p.b.image.as_str()]
+                .into_iter()
+                .filter(|i| old.images.iter().any(|o| o.path == *i))
+                .collect();
+            if p.kind == PairKind::Intra {
+                assert!(old_images.is_empty(), "new intra pair on an old image");
+            }
+        }
+        new.check().unwrap();
+        // Extending with nothing new changes nothing.
+        let (same, r) = new.extend(all).unwrap();
+        assert_eq!(same, new);
+        assert_eq!(r.new_pairs, 0);
+    }
+
+    #[test]
+    fn extend_reports_missing_and_changed_images() {
+        let all = images(4, 64, 48);
+        let old = Plan::new(all.clone(), settings()).unwrap();
+        let mut now = all[1..].to_vec();
+        now[0].fp = "sha256:changed".into();
+        let (new, r) = old.extend(now).unwrap();
+        assert_eq!(r.missing_images, vec!["img000.png"]);
+        assert_eq!(r.changed_images, vec!["img001.png"]);
+        assert_eq!(new.pairs, old.pairs);
+    }
+
+    #[test]
+    fn overlap_marks_about_that_fraction() {
+        let s = PlanSettings {
+            overlap: 0.25,
+            intra_per_image: 10,
+            ..settings()
+        };
+        let plan = Plan::new(images(40, 64, 48), s).unwrap();
+        let frac = plan.overlap_count() as f64 / plan.pairs.len() as f64;
+        assert!((frac - 0.25).abs() < 0.06, "{frac}");
+        assert_eq!(
+            Plan::new(images(4, 64, 48), settings())
+                .unwrap()
+                .overlap_count(),
+            0
+        );
+    }
+
+    #[test]
+    fn load_checks_schema_kind_and_pairs() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("plan.json");
+        let plan = Plan::new(images(4, 64, 48), settings()).unwrap();
+        plan.save(&path).unwrap();
+        assert_eq!(Plan::load(&path).unwrap(), plan);
+
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, text.replacen("\"schema\": 1", "\"schema\": 2", 1)).unwrap();
+        let e = format!("{:#}", Plan::load(&path).unwrap_err());
+        assert!(e.contains("plan.json") && e.contains("schema 2"), "{e}");
+
+        let mut bad = plan.clone();
+        bad.pairs[1].a.x = 64;
+        std::fs::write(&path, serde_json::to_vec(&bad).unwrap()).unwrap();
+        let e = format!("{:#}", Plan::load(&path).unwrap_err());
+        assert!(
+            e.contains("plan.json") && e.contains("pair 2") && e.contains("outside"),
+            "{e}"
+        );
+
+        std::fs::write(
+            &path,
+            b"{\"schema\":1,\"kind\":\"wrizz-plan\",\n\"pairs\":[}",
+        )
+        .unwrap();
+        let e = format!("{:#}", Plan::load(&path).unwrap_err());
+        assert!(e.contains("plan.json: line 2"), "{e}");
+    }
+
+    #[test]
+    fn bad_settings_are_rejected_with_the_flag_name() {
+        let s = PlanSettings {
+            bottom_bias: 1.5,
+            ..settings()
+        };
+        let e = Plan::new(images(2, 10, 10), s).unwrap_err().to_string();
+        assert!(e.contains("--bottom-bias"), "{e}");
+    }
+}

@@ -1,0 +1,638 @@
+//! Label shards: one append-only JSON Lines file per labeling session, written by one process.
+//!
+//! Line encoding (schema 1, one JSON object per line, `\n`-terminated):
+//!
+//! ```text
+//! {"schema":1,"op":"label","pair":"…","kind":"intra","a":{…},"b":{…},"answer":1,"annotator":"ann","time":"…","shown_ms":830}
+//! {"schema":1,"op":"retract","pair":"…","annotator":"ann","time":"…"}
+//! ```
+//!
+//! A label line carries every field of `PairLabel`; a retract line those of `Retraction`.
+//! Within one shard the effective label of a (pair, annotator) is the latest label line not
+//! retracted; a retraction withdraws the latest effective one (so undo, undo walks back).
+//!
+//! Durability: `ShardWriter::append` returns only after the line is written and fsynced, so an
+//! acknowledged label survives a crash. A crash mid-write leaves at most a torn last line with
+//! no newline; readers skip it with a warning. Each writer creates its own new file
+//! (`create_new`), so no two processes ever write one shard.
+
+use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use super::format::{
+    Answer, Endpoint, Invalid, PairId, PairKind, PairLabel, Record, Retraction, SCHEMA_VERSION,
+};
+use super::io;
+
+/// File extension of shards.
+pub const SHARD_EXTENSION: &str = "jsonl";
+
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+enum Op {
+    Label,
+    Retract,
+}
+
+/// How a label line is written: the fields in a fixed order, `schema` and `op` first.
+#[derive(Serialize)]
+struct LabelLineOut<'a> {
+    schema: u32,
+    op: Op,
+    pair: &'a PairId,
+    kind: PairKind,
+    a: &'a Endpoint,
+    b: &'a Endpoint,
+    answer: Answer,
+    annotator: &'a str,
+    time: &'a str,
+    shown_ms: u64,
+}
+
+#[derive(Serialize)]
+struct RetractLineOut<'a> {
+    schema: u32,
+    op: Op,
+    pair: &'a PairId,
+    annotator: &'a str,
+    time: &'a str,
+}
+
+/// Any line, as read: one flat struct (no serde tagging or flattening, which buffer every line
+/// and would triple the parse time of a big merge).
+#[derive(Deserialize)]
+struct LineIn {
+    schema: u32,
+    op: Op,
+    pair: PairId,
+    #[serde(default)]
+    kind: Option<PairKind>,
+    #[serde(default)]
+    a: Option<Endpoint>,
+    #[serde(default)]
+    b: Option<Endpoint>,
+    #[serde(default)]
+    answer: Option<Answer>,
+    annotator: String,
+    time: String,
+    #[serde(default)]
+    shown_ms: Option<u64>,
+}
+
+/// The JSON line (with its `\n`) for a record.
+pub fn encode_record(record: &Record) -> Vec<u8> {
+    let mut line = match record {
+        Record::Label(l) => serde_json::to_vec(&LabelLineOut {
+            schema: SCHEMA_VERSION,
+            op: Op::Label,
+            pair: &l.pair,
+            kind: l.kind,
+            a: &l.a,
+            b: &l.b,
+            answer: l.answer,
+            annotator: &l.annotator,
+            time: &l.time,
+            shown_ms: l.shown_ms,
+        }),
+        Record::Retract(r) => serde_json::to_vec(&RetractLineOut {
+            schema: SCHEMA_VERSION,
+            op: Op::Retract,
+            pair: &r.pair,
+            annotator: &r.annotator,
+            time: &r.time,
+        }),
+    }
+    .expect("label records always serialize");
+    line.push(b'\n');
+    line
+}
+
+/// Parses and validates one line (without its `\n`). The error says what is wrong, without the
+/// position (the caller adds file:line).
+pub fn decode_record(line: &[u8]) -> std::result::Result<Record, String> {
+    let raw: LineIn = match serde_json::from_slice(line) {
+        Ok(r) => r,
+        Err(e) => return Err(explain_bad_line(line, &e)),
+    };
+    if raw.schema != SCHEMA_VERSION {
+        return Err(format!(
+            "schema {} is not supported (this wrizz reads schema {SCHEMA_VERSION})",
+            raw.schema
+        ));
+    }
+    let record = match raw.op {
+        Op::Label => {
+            let missing = |f: &str| format!("label line without \"{f}\"");
+            Record::Label(PairLabel {
+                pair: raw.pair,
+                kind: raw.kind.ok_or_else(|| missing("kind"))?,
+                a: raw.a.ok_or_else(|| missing("a"))?,
+                b: raw.b.ok_or_else(|| missing("b"))?,
+                answer: raw.answer.ok_or_else(|| missing("answer"))?,
+                annotator: raw.annotator,
+                time: raw.time,
+                shown_ms: raw.shown_ms.ok_or_else(|| missing("shown_ms"))?,
+            })
+        }
+        Op::Retract => Record::Retract(Retraction {
+            pair: raw.pair,
+            annotator: raw.annotator,
+            time: raw.time,
+        }),
+    };
+    validate_record(&record).map_err(|e| e.to_string())?;
+    Ok(record)
+}
+
+/// The rules every record obeys (see `format::validate_pair`).
+pub fn validate_record(record: &Record) -> std::result::Result<(), Invalid> {
+    match record {
+        Record::Label(l) => l.validate(),
+        Record::Retract(r) if r.annotator.is_empty() => Err(Invalid::Empty("annotator")),
+        Record::Retract(_) => Ok(()),
+    }
+}
+
+// A wrong schema makes every other error beside the point: say that first.
+fn explain_bad_line(line: &[u8], e: &serde_json::Error) -> String {
+    #[derive(Deserialize)]
+    struct Schema {
+        schema: Option<serde_json::Value>,
+    }
+    if let Ok(Schema { schema }) = serde_json::from_slice::<Schema>(line) {
+        match schema {
+            Some(serde_json::Value::Number(n)) if n.as_u64() == Some(SCHEMA_VERSION as u64) => {}
+            Some(s) => {
+                return format!(
+                    "schema {s} is not supported (this wrizz reads schema {SCHEMA_VERSION})"
+                )
+            }
+            None => return "no \"schema\" field: not a wrizz shard line".to_string(),
+        }
+    }
+    let msg = e.to_string();
+    match msg.rfind(" at line ") {
+        Some(i) => format!("{} (column {})", &msg[..i], e.column()),
+        None => msg,
+    }
+}
+
+/// Appends records to a shard file this process created and no one else writes.
+#[derive(Debug)]
+pub struct ShardWriter {
+    path: PathBuf,
+    file: File,
+    annotator: String,
+    /// Bytes acknowledged so far; a failed write is cut back to this.
+    len: u64,
+}
+
+impl ShardWriter {
+    /// Creates a new shard in `dir` (made if missing) named
+    /// `<annotator>-<UTC yyyymmddThhmmss>Z-<pid>-<random>.jsonl`, opened with `create_new` so it
+    /// can never be a file another process has.
+    pub fn create(dir: &Path, annotator: &str) -> Result<ShardWriter> {
+        if annotator.trim().is_empty() {
+            bail!("the annotator name is empty; pass one (e.g. --annotator alice)");
+        }
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create shard directory {}", dir.display()))?;
+        let stamp = {
+            let fmt =
+                time::macros::format_description!("[year][month][day]T[hour][minute][second]Z");
+            time::OffsetDateTime::now_utc()
+                .format(&fmt)
+                .expect("formatting a UTC time cannot fail")
+        };
+        let safe: String = annotator
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        let pid = std::process::id();
+        for _ in 0..16 {
+            let tag: u32 = rand::random();
+            let path = dir.join(format!("{safe}-{stamp}-{pid}-{tag:08x}.{SHARD_EXTENSION}"));
+            match std::fs::OpenOptions::new()
+                .append(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(file) => {
+                    io::sync_dir(dir);
+                    return Ok(ShardWriter {
+                        path,
+                        file,
+                        annotator: annotator.to_string(),
+                        len: 0,
+                    });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => {
+                    return Err(e)
+                        .with_context(|| format!("cannot create shard {}", path.display()))
+                }
+            }
+        }
+        bail!("cannot find a free shard name in {}", dir.display())
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn annotator(&self) -> &str {
+        &self.annotator
+    }
+
+    /// Validates the record, writes its line and fsyncs. When this returns Ok the record is
+    /// durable ("acknowledged"). The record's annotator must be the writer's.
+    pub fn append(&mut self, record: &Record) -> Result<()> {
+        let who = match record {
+            Record::Label(l) => &l.annotator,
+            Record::Retract(r) => &r.annotator,
+        };
+        if *who != self.annotator {
+            bail!(
+                "record by annotator {who:?} cannot go into {}'s shard {}",
+                self.annotator,
+                self.path.display()
+            );
+        }
+        validate_record(record)
+            .with_context(|| format!("not appending to {}", self.path.display()))?;
+        let line = encode_record(record);
+        let written = self
+            .file
+            .write_all(&line)
+            .and_then(|_| self.file.sync_data());
+        if let Err(e) = written {
+            // Cut a partial line away so the shard stays well-formed for later appends.
+            let _ = self.file.set_len(self.len);
+            return Err(e).with_context(|| format!("cannot append to {}", self.path.display()));
+        }
+        self.len += line.len() as u64;
+        Ok(())
+    }
+}
+
+/// A shard as read: its valid records in order, with their 1-based line numbers, and warnings
+/// (a torn last line, retractions with nothing to retract).
+#[derive(Debug, Clone, Default)]
+pub struct ShardContents {
+    pub path: PathBuf,
+    pub records: Vec<Record>,
+    pub line_numbers: Vec<usize>,
+    pub warnings: Vec<String>,
+}
+
+impl ShardContents {
+    /// The labels in effect after retractions (see `apply_retractions`).
+    pub fn effective_labels(&self) -> Vec<PairLabel> {
+        apply_retractions(self.records.iter().cloned()).0
+    }
+
+    /// As `effective_labels`, consuming the records (no copies).
+    pub fn into_effective_labels(self) -> Vec<PairLabel> {
+        apply_retractions(self.records).0
+    }
+}
+
+/// Reads one shard. Blank lines are ignored. A torn last line (no trailing newline and not
+/// parseable, what a crash mid-append leaves) is skipped with a warning "file:line"; any other
+/// bad line is an error naming file:line and the reason.
+pub fn read_shard(path: &Path) -> Result<ShardContents> {
+    let bytes = io::read_named(path)?;
+    parse_shard(path, &bytes)
+}
+
+/// `read_shard` on bytes already in memory (`path` is for messages).
+pub fn parse_shard(path: &Path, bytes: &[u8]) -> Result<ShardContents> {
+    let mut out = ShardContents {
+        path: path.to_path_buf(),
+        // Label lines are ~350 bytes; a close guess avoids regrowing big vectors.
+        records: Vec::with_capacity(bytes.len() / 300 + 1),
+        line_numbers: Vec::with_capacity(bytes.len() / 300 + 1),
+        warnings: Vec::new(),
+    };
+    let mut start = 0usize;
+    let mut line_no = 0usize;
+    while start < bytes.len() {
+        line_no += 1;
+        let (line, terminated, next) = match memchr::memchr(b'\n', &bytes[start..]) {
+            Some(i) => (&bytes[start..start + i], true, start + i + 1),
+            None => (&bytes[start..], false, bytes.len()),
+        };
+        start = next;
+        if line.iter().all(u8::is_ascii_whitespace) {
+            continue;
+        }
+        match decode_record(line) {
+            Ok(r) => {
+                out.records.push(r);
+                out.line_numbers.push(line_no);
+            }
+            Err(_) if !terminated => out.warnings.push(format!(
+                "{}:{line_no}: torn last line (a write interrupted by a crash); skipped",
+                path.display()
+            )),
+            Err(why) => bail!("{}:{line_no}: {why}", path.display()),
+        }
+    }
+    let unmatched = apply_retractions_report(&out.records, &out.line_numbers);
+    for line in unmatched {
+        out.warnings.push(format!(
+            "{}:{line}: retraction of a pair with no label to retract; ignored",
+            path.display()
+        ));
+    }
+    Ok(out)
+}
+
+/// Effective labels of one shard's records, in the order they were written: per
+/// (pair, annotator) the latest label not retracted. Also returns how many retractions had no
+/// label to retract (they are ignored).
+pub fn apply_retractions(records: impl IntoIterator<Item = Record>) -> (Vec<PairLabel>, usize) {
+    let mut slots: Vec<Option<PairLabel>> = Vec::new();
+    let mut stacks: HashMap<(PairId, String), Vec<usize>> = HashMap::new();
+    let mut unmatched = 0;
+    for record in records {
+        match record {
+            Record::Label(l) => {
+                let key = (l.pair.clone(), l.annotator.clone());
+                stacks.entry(key).or_default().push(slots.len());
+                slots.push(Some(l));
+            }
+            Record::Retract(r) => match stacks.get_mut(&(r.pair, r.annotator)) {
+                Some(stack) if !stack.is_empty() => {
+                    let i = stack.pop().expect("not empty");
+                    slots[i] = None;
+                }
+                _ => unmatched += 1,
+            },
+        }
+    }
+    // Only the top of each stack is in effect; the labels under it were superseded.
+    let mut keep = vec![false; slots.len()];
+    for stack in stacks.values() {
+        if let Some(&top) = stack.last() {
+            keep[top] = true;
+        }
+    }
+    let labels = slots
+        .into_iter()
+        .zip(keep)
+        .filter_map(|(l, k)| if k { l } else { None })
+        .collect();
+    (labels, unmatched)
+}
+
+// Line numbers of retractions that have nothing to retract.
+fn apply_retractions_report(records: &[Record], lines: &[usize]) -> Vec<usize> {
+    let mut depth: HashMap<(&PairId, &str), usize> = HashMap::new();
+    let mut unmatched = Vec::new();
+    for (r, &line) in records.iter().zip(lines) {
+        match r {
+            Record::Label(l) => *depth.entry((&l.pair, l.annotator.as_str())).or_default() += 1,
+            Record::Retract(r) => match depth.get_mut(&(&r.pair, r.annotator.as_str())) {
+                Some(d) if *d > 0 => *d -= 1,
+                _ => unmatched.push(line),
+            },
+        }
+    }
+    unmatched
+}
+
+/// The shard files in `dir` and its subdirectories (`*.jsonl`), sorted.
+pub fn list_shards(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut found = Vec::new();
+    for entry in walkdir::WalkDir::new(dir).follow_links(true) {
+        let entry = entry.with_context(|| format!("listing {}", dir.display()))?;
+        let p = entry.path();
+        if entry.file_type().is_file()
+            && p.extension().and_then(|e| e.to_str()) == Some(SHARD_EXTENSION)
+        {
+            found.push(p.to_path_buf());
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
+/// Reads every shard under `dir` (in parallel). A missing directory holds no shards.
+pub fn read_shard_dir(dir: &Path) -> Result<Vec<ShardContents>> {
+    if !dir.exists() {
+        return Ok(Vec::new());
+    }
+    list_shards(dir)?
+        .par_iter()
+        .map(|p| read_shard(p))
+        .collect()
+}
+
+/// The pairs that already have an effective label (any answer, skip included) in the shards
+/// under `dir`, by `annotator` or by anyone when `None`. What a labeler resumes from.
+pub fn done_pairs(
+    dir: &Path,
+    annotator: Option<&str>,
+) -> Result<std::collections::HashSet<PairId>> {
+    let mut done = std::collections::HashSet::new();
+    for shard in read_shard_dir(dir)? {
+        for l in shard.into_effective_labels() {
+            if annotator.is_none_or(|a| a == l.annotator) {
+                done.insert(l.pair);
+            }
+        }
+    }
+    Ok(done)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::labels::format::{Ordinal, Point};
+
+    pub(crate) fn label(pair_x: u32, t: i8, annotator: &str) -> PairLabel {
+        let ep = |x: u32| Endpoint {
+            image: "a.png".into(),
+            x,
+            y: 3,
+            w: 100,
+            h: 50,
+            fp: "sha256:00".into(),
+        };
+        PairLabel {
+            pair: PairId::of("a.png", Point::new(pair_x, 3), "a.png", Point::new(99, 3)),
+            kind: PairKind::Intra,
+            a: ep(pair_x),
+            b: ep(99),
+            answer: Answer::Ordinal(Ordinal::from_t(t).unwrap()),
+            annotator: annotator.into(),
+            time: "2026-12-13T06:00:00.000Z".into(),
+            shown_ms: 500,
+        }
+    }
+
+    fn retract(l: &PairLabel) -> Record {
+        Record::Retract(Retraction {
+            pair: l.pair.clone(),
+            annotator: l.annotator.clone(),
+            time: "2026-12-13T06:00:01.000Z".into(),
+        })
+    }
+
+    #[test]
+    fn write_then_read_round_trips() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = ShardWriter::create(dir.path(), "ann").unwrap();
+        let recs = vec![
+            Record::Label(label(1, 1, "ann")),
+            Record::Label(label(2, -1, "ann")),
+            retract(&label(2, -1, "ann")),
+        ];
+        for r in &recs {
+            w.append(r).unwrap();
+        }
+        let name = w.path().file_name().unwrap().to_str().unwrap().to_string();
+        assert!(
+            name.starts_with("ann-") && name.ends_with(".jsonl"),
+            "{name}"
+        );
+        let read = read_shard(w.path()).unwrap();
+        assert_eq!(read.records, recs);
+        assert_eq!(read.line_numbers, vec![1, 2, 3]);
+        assert!(read.warnings.is_empty());
+        assert_eq!(read.effective_labels(), vec![label(1, 1, "ann")]);
+        let text = std::fs::read_to_string(w.path()).unwrap();
+        assert!(
+            text.lines().all(|l| l.starts_with("{\"schema\":1,\"op\":")),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn two_writers_never_share_a_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = ShardWriter::create(dir.path(), "ann").unwrap();
+        let b = ShardWriter::create(dir.path(), "ann").unwrap();
+        assert_ne!(a.path(), b.path());
+    }
+
+    #[test]
+    fn writer_refuses_other_annotators_and_invalid_records() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = ShardWriter::create(dir.path(), "ann").unwrap();
+        assert!(w.append(&Record::Label(label(1, 1, "bob"))).is_err());
+        let mut bad = label(1, 1, "ann");
+        bad.a.x = 500;
+        assert!(w.append(&Record::Label(bad)).is_err());
+        assert_eq!(std::fs::read(w.path()).unwrap().len(), 0);
+        assert!(ShardWriter::create(dir.path(), " ").is_err());
+    }
+
+    #[test]
+    fn torn_last_line_is_a_warning_other_bad_lines_are_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.jsonl");
+        let good = encode_record(&Record::Label(label(1, 0, "ann")));
+        let mut bytes = good.clone();
+        bytes.extend_from_slice(&good[..good.len() / 2]);
+        std::fs::write(&p, &bytes).unwrap();
+        let read = read_shard(&p).unwrap();
+        assert_eq!(read.records.len(), 1);
+        assert_eq!(read.warnings.len(), 1);
+        assert!(
+            read.warnings[0].contains("s.jsonl:2"),
+            "{:?}",
+            read.warnings
+        );
+
+        // The same torn bytes followed by a newline are a corrupt line, not a crash artefact.
+        bytes.push(b'\n');
+        bytes.extend_from_slice(&good);
+        std::fs::write(&p, &bytes).unwrap();
+        let e = read_shard(&p).unwrap_err().to_string();
+        assert!(e.contains("s.jsonl:2"), "{e}");
+    }
+
+    #[test]
+    fn invalid_records_name_file_line_and_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.jsonl");
+        let good = String::from_utf8(encode_record(&Record::Label(label(1, 1, "ann")))).unwrap();
+        let cases = [
+            (
+                good.replace("\"answer\":1", "\"answer\":2"),
+                "t must be -1, 0 or 1",
+            ),
+            (good.replace("\"x\":1,", "\"x\":100,"), "outside"),
+            (good.replace("\"schema\":1", "\"schema\":9"), "schema 9"),
+            (good.replace("\"schema\":1,", ""), "schema"),
+            ("not json\n".to_string(), "expected"),
+        ];
+        for (line, why) in cases {
+            std::fs::write(&p, format!("{good}{line}")).unwrap();
+            let e = read_shard(&p).unwrap_err().to_string();
+            assert!(
+                e.contains("s.jsonl:2:") && e.contains(why),
+                "{e} (wanted {why})"
+            );
+        }
+    }
+
+    #[test]
+    fn retractions_walk_back_and_relabels_supersede() {
+        let l1 = label(1, 1, "ann");
+        let l1b = label(1, -1, "ann");
+        let l2 = label(2, 0, "ann");
+        let recs = vec![
+            Record::Label(l1.clone()),
+            Record::Label(l2.clone()),
+            Record::Label(l1b.clone()),
+            retract(&l1b),
+        ];
+        // Undoing the relabel brings the first answer back.
+        let (eff, unmatched) = apply_retractions(recs.clone());
+        assert_eq!(eff, vec![l1.clone(), l2.clone()]);
+        assert_eq!(unmatched, 0);
+        // Without the undo, the later answer wins.
+        let (eff, _) = apply_retractions(recs[..3].to_vec());
+        assert_eq!(eff, vec![l2.clone(), l1b]);
+        // Retracting more than was labeled is counted, not an error.
+        let mut more = recs.clone();
+        more.push(retract(&l1));
+        more.push(retract(&l1));
+        let (eff, unmatched) = apply_retractions(more);
+        assert_eq!(eff, vec![l2]);
+        assert_eq!(unmatched, 1);
+    }
+
+    #[test]
+    fn dir_reading_and_done_pairs() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut a = ShardWriter::create(dir.path(), "ann").unwrap();
+        let mut b = ShardWriter::create(&dir.path().join("sub"), "bob").unwrap();
+        a.append(&Record::Label(label(1, 1, "ann"))).unwrap();
+        a.append(&Record::Label(label(2, 1, "ann"))).unwrap();
+        a.append(&retract(&label(2, 1, "ann"))).unwrap();
+        b.append(&Record::Label(label(3, 1, "bob"))).unwrap();
+        assert_eq!(read_shard_dir(dir.path()).unwrap().len(), 2);
+        let ann = done_pairs(dir.path(), Some("ann")).unwrap();
+        assert_eq!(ann.len(), 1);
+        assert!(ann.contains(&label(1, 1, "ann").pair));
+        assert_eq!(done_pairs(dir.path(), None).unwrap().len(), 2);
+        assert!(done_pairs(&dir.path().join("none"), None)
+            .unwrap()
+            .is_empty());
+    }
+}
