@@ -4,10 +4,12 @@
 //! - `plan`: sampling pairs on a set of images; plan files.
 //! - `shard`: append-only JSON Lines shards (write + fsync, read, retractions).
 //! - `files`: reading any label file (shards, directories, labels files); the labels file format.
+//! - `merge`: union of sources, duplicates, conflicts, agreement.
 //! - `io`: atomic writes.
 
 pub mod files;
 pub mod format;
 pub mod io;
+pub mod merge;
 pub mod plan;
 pub mod shard;

@@ -1,0 +1,580 @@
+//! Merging labels from many shards: union, duplicate collapse, conflicts, agreement.
+//!
+//! Labels are sorted by (pair, annotator, answer, time, shown_ms, endpoints), a total order, so
+//! the output does not depend on the order of the inputs; merging a merged file again with the
+//! shards it came from gives the same bytes.
+//!
+//! - An exact duplicate is the same pair, annotator and answer (from two shards, or a shard and
+//!   a merged file); only the earliest is kept.
+//! - A conflict is a pair with two or more different ordinal answers, from different annotators
+//!   or from one annotator in different shards. "skip" answers never conflict.
+//! - Agreement is computed on the labels before conflicts are resolved: for every pair labeled
+//!   by two or more annotators, each two of them is one rating pair (an annotator who answered
+//!   the pair twice counts with their latest answer). Percent agreement and Cohen's kappa over
+//!   the three classes, the first rater being the name that sorts first.
+
+use anyhow::Result;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::cmp::Ordering;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use super::files::{load_label_files, LabelSource};
+use super::format::{Answer, Ordinal, PairId, PairKind, PairLabel};
+
+/// What to do with a pair whose annotators disagree.
+#[derive(clap::ValueEnum, Serialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ConflictPolicy {
+    /// Drop every ordinal label of the pair.
+    Drop,
+    /// Keep the labels with the answer most labels gave; on a tie drop the pair.
+    #[default]
+    Majority,
+    /// Keep every label (the trainer sees both answers).
+    KeepAll,
+}
+
+/// One conflicting pair and who answered what (sorted by annotator, then answer).
+#[derive(Serialize, Clone, Debug, PartialEq, Eq)]
+pub struct Conflict {
+    pub pair: PairId,
+    pub kind: PairKind,
+    pub answers: Vec<(String, i8)>,
+}
+
+/// Inter-annotator agreement over rating pairs (see the module doc).
+#[derive(Serialize, Clone, Debug, PartialEq, Default)]
+pub struct Agreement {
+    /// Rating pairs compared.
+    pub pairs: usize,
+    /// Of which the two answers were equal.
+    pub agree: usize,
+    /// 100 * agree / pairs; None without rating pairs.
+    pub percent: Option<f64>,
+    /// Cohen's kappa over {-1, 0, 1}; None without rating pairs or when chance agreement is 1.
+    pub kappa: Option<f64>,
+    /// Rows: first rater's t (-1, 0, 1); columns: second rater's.
+    pub confusion: [[usize; 3]; 3],
+}
+
+/// Per-annotator counts in the merged output.
+#[derive(Serialize, Clone, Debug, PartialEq, Eq, Default)]
+pub struct AnnotatorCounts {
+    pub labels: usize,
+    pub skipped: usize,
+}
+
+/// What a merge found and kept. Counts of `labels`, `skipped`, `annotators`, `by_kind` and
+/// `by_value` are of the output; `duplicates`, `conflicts` and `agreement` of the input.
+#[derive(Serialize, Clone, Debug, PartialEq, Default)]
+pub struct Summary {
+    /// Ordinal labels kept (skips excluded).
+    pub labels: usize,
+    /// "can't tell" labels kept.
+    pub skipped: usize,
+    /// Exact duplicates collapsed.
+    pub duplicates: usize,
+    /// Pairs with conflicting answers.
+    pub conflicts: usize,
+    /// Ordinal labels removed by the conflict policy.
+    pub dropped: usize,
+    pub policy: ConflictPolicy,
+    pub annotators: BTreeMap<String, AnnotatorCounts>,
+    /// Ordinal labels by pair kind ("intra", "cross").
+    pub by_kind: BTreeMap<String, usize>,
+    /// Ordinal labels by t ("-1": A more, "0": equal, "1": B more).
+    pub by_value: BTreeMap<String, usize>,
+    /// Conflicting pairs by who disagreed: "alice vs bob" (or "alice vs alice" for one
+    /// annotator in two shards).
+    pub conflicts_by_annotators: BTreeMap<String, usize>,
+    pub agreement: Agreement,
+    pub conflict_list: Vec<Conflict>,
+}
+
+/// Merge output: the labels to write (sorted) and the summary.
+#[derive(Debug, Clone)]
+pub struct Merged {
+    pub labels: Vec<PairLabel>,
+    pub summary: Summary,
+    /// Warnings from reading the sources ("file:line: what").
+    pub warnings: Vec<String>,
+}
+
+/// The total order merged files are sorted in.
+pub fn label_order(x: &PairLabel, y: &PairLabel) -> Ordering {
+    x.pair
+        .cmp(&y.pair)
+        .then_with(|| x.annotator.cmp(&y.annotator))
+        .then_with(|| x.answer.cmp(&y.answer))
+        .then_with(|| x.time.cmp(&y.time))
+        .then_with(|| x.shown_ms.cmp(&y.shown_ms))
+        .then_with(|| x.kind.cmp(&y.kind))
+        .then_with(|| x.a.cmp(&y.a))
+        .then_with(|| x.b.cmp(&y.b))
+}
+
+/// Reads the given shards, directories and labels files and merges them.
+pub fn merge_paths<P: AsRef<Path> + Sync>(paths: &[P], policy: ConflictPolicy) -> Result<Merged> {
+    Ok(merge_sources(load_label_files(paths)?, policy))
+}
+
+/// Merges already-loaded sources.
+pub fn merge_sources(sources: Vec<LabelSource>, policy: ConflictPolicy) -> Merged {
+    let mut warnings = Vec::new();
+    let mut all = Vec::with_capacity(sources.iter().map(|s| s.labels.len()).sum());
+    for s in sources {
+        warnings.extend(s.warnings);
+        all.extend(s.labels);
+    }
+    let mut merged = merge(all, policy);
+    merged.warnings = warnings;
+    merged
+}
+
+/// Merges effective labels (retractions already applied per shard).
+pub fn merge(mut labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
+    labels.par_sort_unstable_by(label_order);
+    let before = labels.len();
+    labels.dedup_by(|later, earlier| {
+        later.pair == earlier.pair
+            && later.annotator == earlier.annotator
+            && later.answer == earlier.answer
+    });
+    let mut summary = Summary {
+        duplicates: before - labels.len(),
+        policy,
+        ..Summary::default()
+    };
+
+    // Decide per label first, then move the kept ones out: no clones on the hot path.
+    let mut keep = vec![true; labels.len()];
+    let mut ratings: Vec<(usize, usize)> = Vec::new();
+    let mut start = 0;
+    while start < labels.len() {
+        let end = start
+            + labels[start..]
+                .iter()
+                .position(|l| l.pair != labels[start].pair)
+                .unwrap_or(labels.len() - start);
+        let group = &labels[start..end];
+        let range = start..end;
+        start = end;
+        if group.len() == 1 {
+            continue;
+        }
+        collect_ratings(group, &mut ratings);
+        let mut answers: Vec<Ordinal> = group.iter().filter_map(|l| l.answer.ordinal()).collect();
+        answers.sort();
+        answers.dedup();
+        if answers.len() < 2 {
+            continue;
+        }
+        record_conflict(group, &mut summary);
+        let keep_answer = match policy {
+            ConflictPolicy::KeepAll => continue,
+            ConflictPolicy::Drop => None,
+            ConflictPolicy::Majority => majority(group),
+        };
+        for (l, k) in group.iter().zip(&mut keep[range]) {
+            if let Answer::Ordinal(o) = l.answer {
+                if Some(o) != keep_answer {
+                    *k = false;
+                    summary.dropped += 1;
+                }
+            }
+        }
+    }
+    let kept: Vec<PairLabel> = labels
+        .into_iter()
+        .zip(keep)
+        .filter_map(|(l, k)| k.then_some(l))
+        .collect();
+    summary.agreement = agreement(&ratings);
+    for l in &kept {
+        let who = summary.annotators.entry(l.annotator.clone()).or_default();
+        match l.answer {
+            Answer::Skip => {
+                who.skipped += 1;
+                summary.skipped += 1;
+            }
+            Answer::Ordinal(o) => {
+                who.labels += 1;
+                summary.labels += 1;
+                *summary.by_kind.entry(l.kind.to_string()).or_default() += 1;
+                *summary.by_value.entry(o.t().to_string()).or_default() += 1;
+            }
+        }
+    }
+    for t in ["-1", "0", "1"] {
+        summary.by_value.entry(t.to_string()).or_default();
+    }
+    for k in ["intra", "cross"] {
+        summary.by_kind.entry(k.to_string()).or_default();
+    }
+    Merged {
+        labels: kept,
+        summary,
+        warnings: Vec::new(),
+    }
+}
+
+fn class(o: Ordinal) -> usize {
+    (o.t() + 1) as usize
+}
+
+// The answer more labels gave than any other, if there is one.
+fn majority(group: &[PairLabel]) -> Option<Ordinal> {
+    let mut counts = [0usize; 3];
+    for o in group.iter().filter_map(|l| l.answer.ordinal()) {
+        counts[class(o)] += 1;
+    }
+    let best = *counts.iter().max().expect("three classes");
+    let mut winners = counts.iter().enumerate().filter(|(_, &c)| c == best);
+    let (i, _) = winners.next().expect("a max exists");
+    if winners.next().is_some() {
+        return None;
+    }
+    Ordinal::from_t(i as i8 - 1)
+}
+
+fn record_conflict(group: &[PairLabel], summary: &mut Summary) {
+    summary.conflicts += 1;
+    let answers: Vec<(String, i8)> = group
+        .iter()
+        .filter_map(|l| l.answer.ordinal().map(|o| (l.annotator.clone(), o.t())))
+        .collect();
+    // Every two labels with different answers name a disagreeing couple; count each couple once
+    // per pair.
+    let mut couples: Vec<String> = Vec::new();
+    for (i, (ai, ti)) in answers.iter().enumerate() {
+        for (aj, tj) in &answers[i + 1..] {
+            if ti != tj {
+                let (x, y) = if ai <= aj { (ai, aj) } else { (aj, ai) };
+                couples.push(format!("{x} vs {y}"));
+            }
+        }
+    }
+    couples.sort();
+    couples.dedup();
+    for c in couples {
+        *summary.conflicts_by_annotators.entry(c).or_default() += 1;
+    }
+    summary.conflict_list.push(Conflict {
+        pair: group[0].pair.clone(),
+        kind: group[0].kind,
+        answers,
+    });
+}
+
+// One (first rater's class, second rater's class) per two annotators of the pair.
+fn collect_ratings(group: &[PairLabel], out: &mut Vec<(usize, usize)>) {
+    // Per annotator (the group is sorted by annotator) the answer given latest.
+    let mut per: Vec<(&str, &str, Ordinal)> = Vec::new();
+    for l in group {
+        let Some(o) = l.answer.ordinal() else {
+            continue;
+        };
+        match per.last_mut() {
+            Some(last) if last.0 == l.annotator => {
+                if l.time.as_str() >= last.1 {
+                    *last = (&l.annotator, &l.time, o);
+                }
+            }
+            _ => per.push((&l.annotator, &l.time, o)),
+        }
+    }
+    for i in 0..per.len() {
+        for j in i + 1..per.len() {
+            out.push((class(per[i].2), class(per[j].2)));
+        }
+    }
+}
+
+/// Percent agreement and Cohen's kappa of rating pairs (classes 0..3).
+pub fn agreement(ratings: &[(usize, usize)]) -> Agreement {
+    let mut confusion = [[0usize; 3]; 3];
+    for &(a, b) in ratings {
+        confusion[a][b] += 1;
+    }
+    let n = ratings.len();
+    if n == 0 {
+        return Agreement::default();
+    }
+    let agree: usize = (0..3).map(|k| confusion[k][k]).sum();
+    let nf = n as f64;
+    let po = agree as f64 / nf;
+    let pe: f64 = (0..3)
+        .map(|k| {
+            let row: usize = confusion[k].iter().sum();
+            let col: usize = (0..3).map(|r| confusion[r][k]).sum();
+            (row as f64 / nf) * (col as f64 / nf)
+        })
+        .sum();
+    let kappa = if (1.0 - pe).abs() < 1e-12 {
+        None
+    } else {
+        Some((po - pe) / (1.0 - pe))
+    };
+    Agreement {
+        pairs: n,
+        agree,
+        percent: Some(100.0 * po),
+        kappa,
+        confusion,
+    }
+}
+
+/// The summary as the table `wrizz merge` and `wrizz stats` print.
+pub fn render_summary(s: &Summary) -> String {
+    let mut out = String::new();
+    let v = |k: &str| s.by_value.get(k).copied().unwrap_or(0);
+    let k = |k: &str| s.by_kind.get(k).copied().unwrap_or(0);
+    let _ = writeln!(
+        out,
+        "labels            {:>8}   (skipped excluded)",
+        s.labels
+    );
+    let _ = writeln!(out, "  A more (t=-1)   {:>8}", v("-1"));
+    let _ = writeln!(out, "  equal  (t=0)    {:>8}", v("0"));
+    let _ = writeln!(out, "  B more (t=1)    {:>8}", v("1"));
+    let _ = writeln!(out, "  intra-image     {:>8}", k("intra"));
+    let _ = writeln!(out, "  cross-image     {:>8}", k("cross"));
+    let _ = writeln!(out, "skipped           {:>8}", s.skipped);
+    let _ = writeln!(out, "duplicates        {:>8}   (collapsed)", s.duplicates);
+    let _ = writeln!(
+        out,
+        "conflicts         {:>8}   pairs, policy {}{}",
+        s.conflicts,
+        policy_name(s.policy),
+        if s.dropped > 0 {
+            format!(", {} labels dropped", s.dropped)
+        } else {
+            String::new()
+        }
+    );
+    for (who, n) in &s.conflicts_by_annotators {
+        let _ = writeln!(out, "  {who:<24} {n:>6}");
+    }
+    let a = &s.agreement;
+    match (a.percent, a.kappa) {
+        (Some(p), kappa) => {
+            let _ = writeln!(
+                out,
+                "agreement         {p:>7.1}%   over {} rating pairs, Cohen's kappa {}",
+                a.pairs,
+                kappa.map_or("n/a".to_string(), |k| format!("{k:.3}"))
+            );
+        }
+        (None, _) => {
+            let _ = writeln!(
+                out,
+                "agreement              n/a   (no pair labeled by two annotators)"
+            );
+        }
+    }
+    let _ = writeln!(out, "annotator              labels  skipped");
+    for (who, c) in &s.annotators {
+        let _ = writeln!(out, "  {who:<20} {:>6}  {:>7}", c.labels, c.skipped);
+    }
+    out
+}
+
+pub fn policy_name(p: ConflictPolicy) -> &'static str {
+    match p {
+        ConflictPolicy::Drop => "drop",
+        ConflictPolicy::Majority => "majority",
+        ConflictPolicy::KeepAll => "keep-all",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::labels::files::{encode_labels_file, parse_labels_file};
+    use crate::labels::format::{Endpoint, Point};
+
+    fn lab(x: u32, answer: Option<i8>, who: &str, time: &str) -> PairLabel {
+        let ep = |x: u32| Endpoint {
+            image: "a.png".into(),
+            x,
+            y: 1,
+            w: 100,
+            h: 10,
+            fp: "sha256:00".into(),
+        };
+        PairLabel {
+            pair: PairId::of("a.png", Point::new(x, 1), "a.png", Point::new(99, 1)),
+            kind: PairKind::Intra,
+            a: ep(x),
+            b: ep(99),
+            answer: answer.map_or(Answer::Skip, |t| {
+                Answer::Ordinal(Ordinal::from_t(t).unwrap())
+            }),
+            annotator: who.into(),
+            time: time.into(),
+            shown_ms: 100,
+        }
+    }
+
+    const T0: &str = "2026-01-01T00:00:00.000Z";
+    const T1: &str = "2026-01-01T00:00:01.000Z";
+
+    #[test]
+    fn exact_duplicates_collapse_to_the_earliest() {
+        let m = merge(
+            vec![
+                lab(1, Some(1), "ann", T1),
+                lab(1, Some(1), "ann", T0),
+                lab(2, None, "ann", T0),
+            ],
+            ConflictPolicy::Drop,
+        );
+        assert_eq!(m.labels.len(), 2);
+        assert_eq!(m.summary.duplicates, 1);
+        assert_eq!(m.summary.conflicts, 0);
+        assert_eq!((m.summary.labels, m.summary.skipped), (1, 1));
+        assert!(m
+            .labels
+            .iter()
+            .any(|l| l.time == T0 && l.answer != Answer::Skip));
+    }
+
+    #[test]
+    fn conflicts_follow_the_policy() {
+        let input = || {
+            vec![
+                lab(1, Some(1), "ann", T0),
+                lab(1, Some(-1), "bob", T0),
+                lab(1, None, "cat", T0),
+                lab(2, Some(0), "ann", T0),
+                lab(2, Some(0), "bob", T0),
+                lab(2, Some(1), "cat", T0),
+                lab(3, Some(1), "ann", T0),
+                lab(3, Some(0), "ann", T1),
+            ]
+        };
+        let answers = |m: &Merged, x: u32| -> Vec<(String, Answer)> {
+            let id = lab(x, None, "", T0).pair;
+            m.labels
+                .iter()
+                .filter(|l| l.pair == id)
+                .map(|l| (l.annotator.clone(), l.answer))
+                .collect()
+        };
+        let o = |t: i8| Answer::Ordinal(Ordinal::from_t(t).unwrap());
+
+        let keep = merge(input(), ConflictPolicy::KeepAll);
+        assert_eq!(keep.summary.conflicts, 3);
+        assert_eq!(keep.labels.len(), 8);
+        assert_eq!(keep.summary.conflicts_by_annotators["ann vs bob"], 1);
+        assert_eq!(keep.summary.conflicts_by_annotators["ann vs cat"], 1);
+        assert_eq!(keep.summary.conflicts_by_annotators["bob vs cat"], 1);
+        assert_eq!(keep.summary.conflicts_by_annotators["ann vs ann"], 1);
+
+        let drop = merge(input(), ConflictPolicy::Drop);
+        assert_eq!(drop.summary.conflicts, 3);
+        assert_eq!(drop.summary.dropped, 7);
+        // Only cat's skip survives: skips never conflict and are not dropped.
+        assert_eq!(drop.labels.len(), 1);
+        assert_eq!(answers(&drop, 1), vec![("cat".to_string(), Answer::Skip)]);
+
+        let maj = merge(input(), ConflictPolicy::Majority);
+        assert_eq!(answers(&maj, 1), vec![("cat".to_string(), Answer::Skip)]); // 1-1 tie
+        assert_eq!(
+            answers(&maj, 2),
+            vec![("ann".to_string(), o(0)), ("bob".to_string(), o(0))]
+        );
+        assert!(answers(&maj, 3).is_empty()); // ann against ann, 1-1
+        assert_eq!(maj.summary.dropped, 5);
+    }
+
+    #[test]
+    fn kappa_matches_a_hand_computed_example() {
+        // alice rows, bob columns, classes -1, 0, 1:
+        //   [3 1 0]
+        //   [0 2 1]   po = 8/10, pe = (4*3 + 3*3 + 3*4)/100 = 0.33
+        //   [0 0 3]   kappa = (0.8 - 0.33) / 0.67 = 0.70149
+        let cells = [(-1, -1, 3), (-1, 0, 1), (0, 0, 2), (0, 1, 1), (1, 1, 3)];
+        let mut labels = Vec::new();
+        let mut x = 0;
+        for (a, b, n) in cells {
+            for _ in 0..n {
+                labels.push(lab(x, Some(a), "alice", T0));
+                labels.push(lab(x, Some(b), "bob", T0));
+                x += 1;
+            }
+        }
+        // A pair only alice labeled does not count.
+        labels.push(lab(50, Some(1), "alice", T0));
+        let m = merge(labels, ConflictPolicy::KeepAll);
+        let a = &m.summary.agreement;
+        assert_eq!((a.pairs, a.agree), (10, 8));
+        assert!((a.percent.unwrap() - 80.0).abs() < 1e-9);
+        assert!(
+            (a.kappa.unwrap() - 0.47 / 0.67).abs() < 1e-9,
+            "{:?}",
+            a.kappa
+        );
+        assert_eq!(a.confusion, [[3, 1, 0], [0, 2, 1], [0, 0, 3]]);
+        assert_eq!(m.summary.conflicts, 2);
+        assert!(agreement(&[]).kappa.is_none());
+        // All ratings in one class: chance agreement is 1, kappa undefined.
+        assert!(agreement(&[(2, 2), (2, 2)]).kappa.is_none());
+    }
+
+    #[test]
+    fn output_is_sorted_and_independent_of_input_order_and_remerge_is_a_no_op() {
+        let labels: Vec<PairLabel> = (0..40)
+            .map(|i| {
+                let t = [Some(-1), Some(0), Some(1), None][i % 4];
+                lab((i % 13) as u32, t, ["ann", "bob", "cat"][i % 3], T0)
+            })
+            .collect();
+        let mut reversed = labels.clone();
+        reversed.reverse();
+        let a = merge(labels.clone(), ConflictPolicy::Majority);
+        let b = merge(reversed, ConflictPolicy::Majority);
+        let bytes = encode_labels_file(&a.labels);
+        assert_eq!(bytes, encode_labels_file(&b.labels));
+        assert!(a
+            .labels
+            .windows(2)
+            .all(|w| label_order(&w[0], &w[1]).is_lt()));
+        // Merging the merged file with its inputs again gives the same bytes.
+        let back = parse_labels_file(Path::new("m.json"), &bytes).unwrap();
+        let mut again_in = back;
+        again_in.extend(labels);
+        let again = merge(again_in, ConflictPolicy::Majority);
+        assert_eq!(encode_labels_file(&again.labels), bytes);
+    }
+
+    #[test]
+    fn summary_counts_by_value_kind_and_annotator() {
+        let m = merge(
+            vec![
+                lab(1, Some(-1), "ann", T0),
+                lab(2, Some(-1), "ann", T0),
+                lab(3, Some(1), "bob", T0),
+                lab(4, None, "bob", T0),
+            ],
+            ConflictPolicy::Majority,
+        );
+        let s = &m.summary;
+        assert_eq!(s.by_value["-1"], 2);
+        assert_eq!(s.by_value["0"], 0);
+        assert_eq!(s.by_value["1"], 1);
+        assert_eq!(s.by_kind["intra"], 3);
+        assert_eq!(
+            s.annotators["bob"],
+            AnnotatorCounts {
+                labels: 1,
+                skipped: 1
+            }
+        );
+        let table = render_summary(s);
+        assert!(table.contains("labels") && table.contains("bob"), "{table}");
+    }
+}
