@@ -1,1 +1,8 @@
-//! The terminal labeler (issue 3).
+//! The terminal labeler (issue 3): key -> `Action` -> `State::update` -> effects (records to
+//! append) -> `render::draw`, a pure function of the state.
+
+pub mod app;
+pub mod halfblock;
+pub mod keys;
+pub mod render;
+pub mod resume;

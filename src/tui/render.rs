@@ -1,0 +1,441 @@
+//! The screen as a pure function of the state: `draw(&State, &mut Frame)`.
+
+use image::Rgb;
+use ratatui::layout::{Alignment, Rect};
+use ratatui::style::{Color, Modifier, Style};
+use ratatui::text::{Line, Span};
+use ratatui::widgets::{Block, Borders, Clear, Paragraph, Wrap};
+use ratatui::Frame;
+
+use crate::labels::format::{Answer, Endpoint, Ordinal, PairKind};
+use crate::tui::app::{ImageSlot, Shown, State};
+use crate::tui::halfblock::{self, Fit, Half};
+use crate::tui::keys::KEYS;
+
+/// Smallest usable terminal, in cells.
+pub const MIN_WIDTH: u16 = 60;
+pub const MIN_HEIGHT: u16 = 16;
+
+/// Crosshair colours while a pair is open: two distinct ones, neither of the paper's three.
+pub const OPEN_A: Rgb<u8> = Rgb([0, 230, 255]);
+pub const OPEN_B: Rgb<u8> = Rgb([255, 70, 255]);
+/// The paper's colours for a labeled pair.
+pub const EQUAL_YELLOW: Rgb<u8> = Rgb([255, 225, 0]);
+pub const MORE_BLUE: Rgb<u8> = Rgb([40, 110, 255]);
+pub const LESS_RED: Rgb<u8> = Rgb([255, 40, 40]);
+
+/// Crosshair colours for A and B: open colours, or the paper's for an answered pair.
+pub fn marker_colors(answer: Option<Answer>) -> (Rgb<u8>, Rgb<u8>) {
+    match answer {
+        Some(Answer::Ordinal(Ordinal::Equal)) => (EQUAL_YELLOW, EQUAL_YELLOW),
+        Some(Answer::Ordinal(Ordinal::AMore)) => (MORE_BLUE, LESS_RED),
+        Some(Answer::Ordinal(Ordinal::BMore)) => (LESS_RED, MORE_BLUE),
+        Some(Answer::Skip) | None => (OPEN_A, OPEN_B),
+    }
+}
+
+fn answer_text(a: Answer) -> &'static str {
+    match a {
+        Answer::Ordinal(Ordinal::AMore) => "A more traversable",
+        Answer::Ordinal(Ordinal::BMore) => "B more traversable",
+        Answer::Ordinal(Ordinal::Equal) => "equal",
+        Answer::Skip => "skipped",
+    }
+}
+
+/// An image panel: a caption row and the picture below it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Panel {
+    pub caption: Rect,
+    pub picture: Rect,
+}
+
+fn panel(r: Rect) -> Panel {
+    Panel {
+        caption: Rect::new(r.x, r.y, r.width, 1.min(r.height)),
+        picture: Rect::new(r.x, r.y + 1, r.width, r.height.saturating_sub(1)),
+    }
+}
+
+/// Where everything goes for a terminal of `area`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Layout {
+    pub title: Rect,
+    pub status: Rect,
+    pub hints: Rect,
+    pub body: Rect,
+    /// One panel for an intra pair, two (A then B) for a cross pair.
+    pub images: Vec<Panel>,
+    /// The loupes for A and B when the loupe is on.
+    pub loupes: Option<[Panel; 2]>,
+}
+
+pub fn layout(area: Rect, kind: PairKind, loupe: bool) -> Layout {
+    let title = Rect::new(area.x, area.y, area.width, 1);
+    let status = Rect::new(area.x, area.bottom() - 2, area.width, 1);
+    let hints = Rect::new(area.x, area.bottom() - 1, area.width, 1);
+    let body = Rect::new(
+        area.x,
+        area.y + 1,
+        area.width,
+        area.height.saturating_sub(3),
+    );
+    let (images_area, loupes) = if loupe {
+        let w = (body.width / 4).clamp(16, 48).min(body.width / 2);
+        let images = Rect::new(body.x, body.y, body.width - w - 1, body.height);
+        let col = Rect::new(body.right() - w, body.y, w, body.height);
+        let top = col.height / 2;
+        let a = Rect::new(col.x, col.y, w, top);
+        let b = Rect::new(col.x, col.y + top, w, col.height - top);
+        (images, Some([panel(a), panel(b)]))
+    } else {
+        (body, None)
+    };
+    let images = match kind {
+        PairKind::Intra => vec![panel(images_area)],
+        PairKind::Cross => {
+            let half = images_area.width.saturating_sub(1) / 2;
+            let a = Rect::new(images_area.x, images_area.y, half, images_area.height);
+            let b = Rect::new(
+                images_area.right() - half,
+                images_area.y,
+                half,
+                images_area.height,
+            );
+            vec![panel(a), panel(b)]
+        }
+    };
+    Layout {
+        title,
+        status,
+        hints,
+        body,
+        images,
+        loupes,
+    }
+}
+
+/// The picture rectangles an image may be drawn into at this terminal size, for the prefetcher
+/// to resize ahead: the intra panel and a cross panel.
+pub fn picture_rects(area: Rect, loupe: bool) -> Vec<Rect> {
+    [PairKind::Intra, PairKind::Cross]
+        .iter()
+        .map(|k| layout(area, *k, loupe).images[0].picture)
+        .collect()
+}
+
+pub fn draw(state: &State, frame: &mut Frame) {
+    let area = frame.area();
+    if area.width < MIN_WIDTH || area.height < MIN_HEIGHT {
+        draw_too_small(frame, area);
+        return;
+    }
+    let shown = state.shown();
+    let kind = shown.map_or(PairKind::Intra, |s| s.pair.kind);
+    let lay = layout(area, kind, state.loupe);
+    draw_title(state, shown, frame, lay.title);
+    draw_status(state, shown, frame, lay.status, lay.hints);
+    match shown {
+        Some(s) => draw_pair(state, s, frame, &lay),
+        None => {
+            let text = format!(
+                "All {} pairs are done. [ reviews this session's labels, u undoes the last, q quits.",
+                state.total
+            );
+            let mid = Rect::new(
+                lay.body.x,
+                lay.body.y + lay.body.height / 2,
+                lay.body.width,
+                1,
+            );
+            frame.render_widget(Paragraph::new(text).alignment(Alignment::Center), mid);
+        }
+    }
+    if state.help {
+        draw_help(frame, lay.body);
+    }
+}
+
+fn draw_too_small(frame: &mut Frame, area: Rect) {
+    let text = vec![
+        Line::from(format!(
+            "Terminal too small: {} x {}.",
+            area.width, area.height
+        )),
+        Line::from(format!("Enlarge to at least {MIN_WIDTH} x {MIN_HEIGHT}.")),
+        Line::from("(q quits; labels so far are saved)"),
+    ];
+    let y = area.y + area.height.saturating_sub(3) / 2;
+    let r = Rect::new(area.x, y, area.width, area.height.min(3));
+    frame.render_widget(
+        Paragraph::new(text)
+            .alignment(Alignment::Center)
+            .wrap(Wrap { trim: true }),
+        r,
+    );
+}
+
+fn draw_title(state: &State, shown: Option<Shown>, frame: &mut Frame, r: Rect) {
+    let bold = Style::default().add_modifier(Modifier::BOLD);
+    let mut spans = vec![
+        Span::styled(" wrizz label ", bold.fg(Color::Black).bg(Color::Cyan)),
+        Span::raw(format!(" {} ", state.annotator)),
+    ];
+    if let Some(s) = shown {
+        spans.push(Span::raw(format!("· {} pair {} ", s.pair.kind, s.pair.id)));
+        if s.pair.overlap {
+            spans.push(Span::raw("· overlap "));
+        }
+        if let Some(i) = s.reviewing {
+            spans.push(Span::styled(
+                format!(
+                    " REVIEW {}/{}: {} (answer again to re-label) ",
+                    i + 1,
+                    state.history().len(),
+                    answer_text(s.answer.unwrap_or(Answer::Skip))
+                ),
+                bold.fg(Color::Black).bg(Color::Yellow),
+            ));
+        } else if let Some(prev) = s.answer {
+            spans.push(Span::styled(
+                format!(" UNDONE: was {} ", answer_text(prev)),
+                bold.fg(Color::Black).bg(Color::Yellow),
+            ));
+        }
+    }
+    frame.render_widget(Paragraph::new(Line::from(spans)), r);
+}
+
+fn fmt_minutes(m: f64) -> String {
+    let m = m.round() as u64;
+    if m >= 60 {
+        format!("{}h{:02}m", m / 60, m % 60)
+    } else {
+        format!("{m}m")
+    }
+}
+
+fn draw_status(state: &State, shown: Option<Shown>, frame: &mut Frame, r: Rect, hints: Rect) {
+    let rate = state
+        .rate_per_min(state.now_ms)
+        .map_or("-".to_string(), |r| format!("{r:.1}"));
+    let eta = state
+        .eta_min(state.now_ms)
+        .map_or("-".to_string(), fmt_minutes);
+    let mut text = format!(
+        " {}/{} done · {} labels/min · ETA {} ",
+        state.done(),
+        state.total,
+        rate,
+        eta
+    );
+    if let Some(s) = shown {
+        text.push_str(&format!("· {} ", s.pair.kind));
+    }
+    let mut spans = vec![Span::styled(
+        text,
+        Style::default().fg(Color::Black).bg(Color::Gray),
+    )];
+    if let Some(m) = &state.message {
+        spans.push(Span::styled(
+            format!(" {m} "),
+            Style::default()
+                .fg(Color::Yellow)
+                .add_modifier(Modifier::BOLD),
+        ));
+    }
+    frame.render_widget(Paragraph::new(Line::from(spans)), r);
+    let hint_text: Vec<&str> = KEYS.iter().filter_map(|b| b.hint).collect();
+    frame.render_widget(
+        Paragraph::new(format!(" {}", hint_text.join("  ")))
+            .style(Style::default().fg(Color::DarkGray)),
+        hints,
+    );
+}
+
+fn draw_pair(state: &State, s: Shown, frame: &mut Frame, lay: &Layout) {
+    let (color_a, color_b) = marker_colors(s.answer);
+    let a = (&s.pair.a, color_a, "A");
+    let b = (&s.pair.b, color_b, "B");
+    let groups: Vec<(&Panel, Vec<(&Endpoint, Rgb<u8>, &str)>)> = match s.pair.kind {
+        PairKind::Intra => vec![(&lay.images[0], vec![a, b])],
+        PairKind::Cross => vec![(&lay.images[0], vec![a]), (&lay.images[1], vec![b])],
+    };
+    for (panel, marks) in groups {
+        let name = &marks[0].0.image;
+        let caption = match s.pair.kind {
+            PairKind::Intra => name.clone(),
+            PairKind::Cross => format!("{} · {}", marks[0].2, name),
+        };
+        frame.render_widget(
+            Paragraph::new(caption).style(Style::default().fg(Color::Gray)),
+            panel.caption,
+        );
+        draw_image(state, frame, panel.picture, name, &marks);
+    }
+    if let Some(loupes) = &lay.loupes {
+        for (panel, (ep, color, letter)) in loupes.iter().zip([a, b]) {
+            frame.render_widget(
+                Paragraph::new(format!("{letter} zoom")).style(Style::default().fg(Color::Gray)),
+                panel.caption,
+            );
+            draw_loupe(state, frame, panel.picture, ep, color);
+        }
+    }
+}
+
+fn placeholder(frame: &mut Frame, r: Rect, lines: Vec<Line>) {
+    let y = r.y + r.height.saturating_sub(lines.len() as u16) / 2;
+    let rr = Rect::new(r.x, y, r.width, (lines.len() as u16).min(r.height));
+    frame.render_widget(
+        Paragraph::new(lines)
+            .alignment(Alignment::Center)
+            .wrap(Wrap { trim: true }),
+        rr,
+    );
+}
+
+fn draw_image(
+    state: &State,
+    frame: &mut Frame,
+    r: Rect,
+    name: &str,
+    marks: &[(&Endpoint, Rgb<u8>, &str)],
+) {
+    let pic = match state.images.get(name) {
+        Some(ImageSlot::Ready(p)) => p,
+        Some(ImageSlot::Failed(why)) => {
+            placeholder(
+                frame,
+                r,
+                vec![
+                    Line::styled(
+                        format!("cannot show {name}"),
+                        Style::default().fg(Color::Red).add_modifier(Modifier::BOLD),
+                    ),
+                    Line::from(why.clone()),
+                    Line::from("press x to skip this pair"),
+                ],
+            );
+            return;
+        }
+        Some(ImageSlot::Loading) | None => {
+            placeholder(frame, r, vec![Line::from(format!("loading {name} ..."))]);
+            return;
+        }
+    };
+    let Some(fit) = Fit::new(pic.src.width(), pic.src.height(), r) else {
+        return;
+    };
+    let mut img = pic.fitted(&fit).into_owned();
+    let arm = halfblock::arm_for(fit.px_w, fit.px_h);
+    let points: Vec<_> = marks
+        .iter()
+        .map(|(ep, color, _)| {
+            let (px, py) = fit.point_to_pixel(ep.point());
+            halfblock::draw_crosshair(&mut img, px, py, *color, arm);
+            (px, py)
+        })
+        .collect();
+    halfblock::paint(frame.buffer_mut(), &fit, &img, state.color_mode);
+    // Letters beside the crosshairs, up and to the right (or down-left near the edge).
+    for ((px, py), (_, color, letter)) in points.into_iter().zip(marks) {
+        let (col, row, _) = fit.pixel_to_cell(px, py);
+        let step = (arm as u16 / 2).max(1) + 1;
+        let (lx, ly) = if col + step < r.right() && row >= r.y + step {
+            (col + step, row - step)
+        } else {
+            (
+                col.saturating_sub(step).max(r.x),
+                (row + step).min(r.bottom() - 1),
+            )
+        };
+        if let Some(cell) = frame.buffer_mut().cell_mut((lx, ly)) {
+            cell.set_symbol(letter)
+                .set_fg(Color::Black)
+                .set_bg(state.color_mode.color(*color))
+                .modifier = Modifier::BOLD;
+        }
+    }
+}
+
+fn draw_loupe(state: &State, frame: &mut Frame, r: Rect, ep: &Endpoint, color: Rgb<u8>) {
+    let Some(ImageSlot::Ready(pic)) = state.images.get(&ep.image) else {
+        return;
+    };
+    if r.width == 0 || r.height == 0 {
+        return;
+    }
+    let (w, h) = (r.width as u32, 2 * r.height as u32);
+    let (mut img, (px, py)) = halfblock::loupe(&pic.src, ep.point(), w, h);
+    halfblock::draw_crosshair(&mut img, px, py, color, halfblock::arm_for(w, h));
+    let fit = Fit {
+        area: r,
+        src_w: w,
+        src_h: h,
+        px_w: w,
+        px_h: h,
+        off_x: 0,
+        off_y: 0,
+    };
+    halfblock::paint(frame.buffer_mut(), &fit, &img, state.color_mode);
+}
+
+/// The help text, generated from the key table.
+pub fn help_lines() -> Vec<Line<'static>> {
+    let mut lines = vec![Line::styled(
+        "Which point is more traversable (easier and safer to drive over)?",
+        Style::default().add_modifier(Modifier::BOLD),
+    )];
+    lines.push(Line::from(""));
+    for b in KEYS {
+        lines.push(Line::from(vec![
+            Span::styled(
+                format!("  {:<14}", b.label),
+                Style::default().fg(Color::Cyan),
+            ),
+            Span::raw(b.help),
+        ]));
+    }
+    lines.push(Line::from(""));
+    lines.push(Line::from(
+        "Open pair: A and B crosshairs in cyan and magenta. A labeled pair (review, undo):",
+    ));
+    lines.push(Line::from(
+        "blue = more traversable, red = less, both yellow = equal.",
+    ));
+    lines.push(Line::from(
+        "Every label is on disk (fsync'd) before the next pair shows.",
+    ));
+    lines
+}
+
+/// Whether a half-block pixel for a point is where the mapping says; used by tests and kept
+/// here so the rule lives next to the drawing.
+pub fn half_color(cell: &ratatui::buffer::Cell, half: Half) -> Color {
+    match half {
+        Half::Upper => cell.fg,
+        Half::Lower => cell.bg,
+    }
+}
+
+fn draw_help(frame: &mut Frame, body: Rect) {
+    let lines = help_lines();
+    let h = (lines.len() as u16 + 2).min(body.height);
+    let w = 90.min(body.width);
+    let r = Rect::new(
+        body.x + (body.width - w) / 2,
+        body.y + (body.height - h) / 2,
+        w,
+        h,
+    );
+    frame.render_widget(Clear, r);
+    frame.render_widget(
+        Paragraph::new(lines).wrap(Wrap { trim: false }).block(
+            Block::default()
+                .borders(Borders::ALL)
+                .title(" help (? closes) "),
+        ),
+        r,
+    );
+}

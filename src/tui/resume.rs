@@ -1,0 +1,165 @@
+//! Which planned pairs a session still has to show, given every shard already in the shard dir.
+//! Pure: the caller reads the shards.
+
+use std::collections::{HashMap, HashSet};
+
+use crate::labels::format::{Answer, PairId, PlannedPair, Record};
+
+/// Effective labels after replaying one shard's retractions: (annotator, pair) -> answer.
+/// A retraction cancels that annotator's latest still-effective label of the pair in the same
+/// shard, so a label, its retraction and a new label leave the new one.
+pub fn effective_in_shard(records: &[Record]) -> HashMap<(String, PairId), Answer> {
+    let mut stacks: HashMap<(String, PairId), Vec<Answer>> = HashMap::new();
+    for record in records {
+        match record {
+            Record::Label(l) => stacks
+                .entry((l.annotator.clone(), l.pair.clone()))
+                .or_default()
+                .push(l.answer),
+            Record::Retract(r) => {
+                if let Some(stack) = stacks.get_mut(&(r.annotator.clone(), r.pair.clone())) {
+                    stack.pop();
+                }
+            }
+        }
+    }
+    stacks
+        .into_iter()
+        .filter_map(|(k, mut v)| v.pop().map(|a| (k, a)))
+        .collect()
+}
+
+/// Who has effectively labeled each pair, over all shards.
+pub fn labeled_by(shards: &[Vec<Record>]) -> HashMap<PairId, HashSet<String>> {
+    let mut by: HashMap<PairId, HashSet<String>> = HashMap::new();
+    for shard in shards {
+        for (annotator, pair) in effective_in_shard(shard).into_keys() {
+            by.entry(pair).or_default().insert(annotator);
+        }
+    }
+    by
+}
+
+/// What a session starts from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Resume {
+    /// Pairs still to show, in plan order.
+    pub pending: Vec<PlannedPair>,
+    /// Plan pairs this annotator need not see again.
+    pub done: usize,
+}
+
+/// The resume rule: a pair labeled by this annotator is never shown again; a pair labeled by
+/// someone else is not shown either, unless it is an overlap pair (those go to every annotator
+/// who has not labeled them yet, for agreement statistics).
+pub fn resume(plan: &[PlannedPair], shards: &[Vec<Record>], annotator: &str) -> Resume {
+    let by = labeled_by(shards);
+    let mut pending = Vec::new();
+    let mut done = 0;
+    let mut seen = HashSet::new();
+    for pair in plan {
+        // A plan lists a pair once; guard anyway so a duplicate cannot be labeled twice.
+        if !seen.insert(pair.id.clone()) {
+            continue;
+        }
+        let hidden = match by.get(&pair.id) {
+            None => false,
+            Some(who) if who.contains(annotator) => true,
+            Some(_) => !pair.overlap,
+        };
+        if hidden {
+            done += 1;
+        } else {
+            pending.push(pair.clone());
+        }
+    }
+    Resume { pending, done }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::labels::format::{Endpoint, Ordinal, PairKind, PairLabel, Retraction};
+
+    pub fn pair(n: u32, overlap: bool) -> PlannedPair {
+        let ep = |x: u32| Endpoint {
+            image: format!("img{}.png", n),
+            x,
+            y: 1,
+            w: 10,
+            h: 10,
+            fp: "sha256:00".into(),
+        };
+        let mut p = PlannedPair::new(PairKind::Intra, ep(1), ep(5));
+        p.overlap = overlap;
+        p
+    }
+
+    pub fn label(p: &PlannedPair, who: &str, t: i8) -> Record {
+        Record::Label(PairLabel {
+            pair: p.id.clone(),
+            kind: p.kind,
+            a: p.a.clone(),
+            b: p.b.clone(),
+            answer: Answer::Ordinal(Ordinal::from_t(t).unwrap()),
+            annotator: who.into(),
+            time: "2026-12-13T06:00:00.000Z".into(),
+            shown_ms: 100,
+        })
+    }
+
+    pub fn retract(p: &PlannedPair, who: &str) -> Record {
+        Record::Retract(Retraction {
+            pair: p.id.clone(),
+            annotator: who.into(),
+            time: "2026-12-13T06:00:01.000Z".into(),
+        })
+    }
+
+    #[test]
+    fn retraction_cancels_the_latest_label_in_its_shard_only() {
+        let p = pair(0, false);
+        let shard = vec![
+            label(&p, "ann", -1),
+            label(&p, "ann", 1),
+            retract(&p, "ann"),
+        ];
+        let eff = effective_in_shard(&shard);
+        assert_eq!(
+            eff.get(&("ann".into(), p.id.clone())),
+            Some(&Answer::Ordinal(Ordinal::AMore))
+        );
+        // A retraction in another shard does not reach this one.
+        let by = labeled_by(&[vec![label(&p, "ann", 1)], vec![retract(&p, "ann")]]);
+        assert!(by[&p.id].contains("ann"));
+        let gone = labeled_by(&[vec![label(&p, "ann", 1), retract(&p, "ann")]]);
+        assert!(!gone.contains_key(&p.id));
+    }
+
+    #[test]
+    fn resume_hides_own_and_others_labels_but_not_overlap_pairs() {
+        let plan = vec![
+            pair(0, false),
+            pair(1, false),
+            pair(2, true),
+            pair(3, true),
+            pair(4, false),
+        ];
+        let shards = vec![
+            vec![label(&plan[0], "me", 1), label(&plan[2], "other", 0)],
+            vec![label(&plan[1], "other", -1), label(&plan[3], "me", 1)],
+            // Retracted: comes back.
+            vec![label(&plan[4], "me", 1), retract(&plan[4], "me")],
+        ];
+        let r = resume(&plan, &shards, "me");
+        let ids: Vec<_> = r.pending.iter().map(|p| p.id.clone()).collect();
+        // 0: mine; 1: other's, not overlap; 2: other's but overlap -> shown; 3: mine (overlap);
+        // 4: retracted -> shown.
+        assert_eq!(ids, vec![plan[2].id.clone(), plan[4].id.clone()]);
+        assert_eq!(r.done, 3);
+        // The other annotator sees the overlap pair 3 but not 2, which they labeled.
+        let r2 = resume(&plan, &shards, "other");
+        let ids2: Vec<_> = r2.pending.iter().map(|p| p.id.clone()).collect();
+        assert_eq!(ids2, vec![plan[3].id.clone(), plan[4].id.clone()]);
+    }
+}
