@@ -5,4 +5,6 @@ pub mod app;
 pub mod halfblock;
 pub mod keys;
 pub mod render;
+pub mod prefetch;
 pub mod resume;
+pub mod run;

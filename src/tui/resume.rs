@@ -3,38 +3,17 @@
 
 use std::collections::{HashMap, HashSet};
 
-use crate::labels::format::{Answer, PairId, PlannedPair, Record};
-
-/// Effective labels after replaying one shard's retractions: (annotator, pair) -> answer.
-/// A retraction cancels that annotator's latest still-effective label of the pair in the same
-/// shard, so a label, its retraction and a new label leave the new one.
-pub fn effective_in_shard(records: &[Record]) -> HashMap<(String, PairId), Answer> {
-    let mut stacks: HashMap<(String, PairId), Vec<Answer>> = HashMap::new();
-    for record in records {
-        match record {
-            Record::Label(l) => stacks
-                .entry((l.annotator.clone(), l.pair.clone()))
-                .or_default()
-                .push(l.answer),
-            Record::Retract(r) => {
-                if let Some(stack) = stacks.get_mut(&(r.annotator.clone(), r.pair.clone())) {
-                    stack.pop();
-                }
-            }
-        }
-    }
-    stacks
-        .into_iter()
-        .filter_map(|(k, mut v)| v.pop().map(|a| (k, a)))
-        .collect()
-}
+use crate::labels::format::{PairId, PlannedPair, Record};
+use crate::labels::shard::apply_retractions;
 
 /// Who has effectively labeled each pair, over all shards.
 pub fn labeled_by(shards: &[Vec<Record>]) -> HashMap<PairId, HashSet<String>> {
     let mut by: HashMap<PairId, HashSet<String>> = HashMap::new();
     for shard in shards {
-        for (annotator, pair) in effective_in_shard(shard).into_keys() {
-            by.entry(pair).or_default().insert(annotator);
+        // Retractions apply within their shard only (labels::shard's rule).
+        let (labels, _unmatched) = apply_retractions(shard.iter().cloned());
+        for l in labels {
+            by.entry(l.pair).or_default().insert(l.annotator);
         }
     }
     by

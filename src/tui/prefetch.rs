@@ -1,0 +1,237 @@
+//! Background decode and resize of the images of upcoming pairs, so the next pair is on screen
+//! as soon as its key is pressed. Worker threads take jobs in the order they were asked for (the
+//! pair on screen first) and send back an `ImageSlot` per image.
+
+use std::collections::{HashMap, HashSet};
+use std::path::PathBuf;
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use ratatui::layout::Rect;
+
+use crate::labels::format::fingerprint_bytes;
+use crate::tui::app::ImageSlot;
+use crate::tui::halfblock::{Fit, Picture};
+
+/// What the plan says an image is; a file that differs is not shown (its points would be wrong).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Expected {
+    pub path: PathBuf,
+    pub w: u32,
+    pub h: u32,
+    pub fp: String,
+}
+
+struct Job {
+    name: String,
+    expected: Expected,
+    /// Picture rectangles to resize for ahead of time.
+    rects: Vec<Rect>,
+}
+
+/// Decodes and checks one image, and resizes it for `rects`. Errors are the placeholder text.
+pub fn load_picture(expected: &Expected, rects: &[Rect]) -> Result<Picture, String> {
+    let bytes = std::fs::read(&expected.path)
+        .map_err(|e| format!("cannot read {}: {e}", expected.path.display()))?;
+    let fp = fingerprint_bytes(&bytes);
+    if fp != expected.fp {
+        return Err(format!(
+            "{} changed since it was planned (fingerprint {fp}, plan has {})",
+            expected.path.display(),
+            expected.fp
+        ));
+    }
+    let img = image::load_from_memory(&bytes)
+        .map_err(|e| format!("{}: corrupt or unsupported image: {e}", expected.path.display()))?
+        .into_rgb8();
+    if img.dimensions() != (expected.w, expected.h) {
+        return Err(format!(
+            "{} is {}x{}, the plan says {}x{}",
+            expected.path.display(),
+            img.width(),
+            img.height(),
+            expected.w,
+            expected.h
+        ));
+    }
+    let mut pic = Picture::new(img);
+    for r in rects {
+        if let Some(fit) = Fit::new(expected.w, expected.h, *r) {
+            pic.prepare(&fit);
+        }
+    }
+    Ok(pic)
+}
+
+pub struct Prefetcher {
+    jobs: Option<Sender<Job>>,
+    done: Receiver<(String, ImageSlot)>,
+    expected: HashMap<String, Expected>,
+    requested: HashSet<String>,
+    workers: Vec<JoinHandle<()>>,
+}
+
+impl Prefetcher {
+    pub fn new(expected: HashMap<String, Expected>, threads: usize) -> Self {
+        let (job_tx, job_rx) = mpsc::channel::<Job>();
+        let (done_tx, done_rx) = mpsc::channel();
+        let job_rx = Arc::new(Mutex::new(job_rx));
+        let workers = (0..threads.max(1))
+            .map(|i| {
+                let rx = Arc::clone(&job_rx);
+                let tx = done_tx.clone();
+                std::thread::Builder::new()
+                    .name(format!("wrizz-prefetch-{i}"))
+                    .spawn(move || loop {
+                        let job = match rx.lock() {
+                            Ok(guard) => guard.recv(),
+                            Err(_) => return,
+                        };
+                        let Ok(job) = job else { return };
+                        // A panic in a decoder must not take the labeler down: it becomes a
+                        // placeholder like any other bad image.
+                        let result = std::panic::catch_unwind(|| {
+                            load_picture(&job.expected, &job.rects)
+                        })
+                        .unwrap_or_else(|_| Err("the image decoder crashed on this file".into()));
+                        let slot = match result {
+                            Ok(p) => ImageSlot::Ready(Arc::new(p)),
+                            Err(why) => ImageSlot::Failed(why),
+                        };
+                        if tx.send((job.name, slot)).is_err() {
+                            return;
+                        }
+                    })
+                    .expect("spawning a prefetch thread")
+            })
+            .collect();
+        Prefetcher {
+            jobs: Some(job_tx),
+            done: done_rx,
+            expected,
+            requested: HashSet::new(),
+            workers,
+        }
+    }
+
+    /// Asks for `names` (in priority order) not asked for yet. Returns the names newly asked.
+    pub fn request(&mut self, names: &[String], rects: &[Rect]) -> Vec<String> {
+        let mut asked = Vec::new();
+        for name in names {
+            if self.requested.contains(name) {
+                continue;
+            }
+            self.requested.insert(name.clone());
+            asked.push(name.clone());
+            let job = match self.expected.get(name) {
+                Some(e) => Job {
+                    name: name.clone(),
+                    expected: e.clone(),
+                    rects: rects.to_vec(),
+                },
+                None => Job {
+                    name: name.clone(),
+                    expected: Expected {
+                        path: PathBuf::from(name),
+                        w: 0,
+                        h: 0,
+                        fp: "the plan does not list this image".into(),
+                    },
+                    rects: vec![],
+                },
+            };
+            if let Some(tx) = &self.jobs {
+                let _ = tx.send(job);
+            }
+        }
+        asked
+    }
+
+    /// Forgets images not in `keep`, so they are decoded again if they come back.
+    pub fn forget_except(&mut self, keep: &[String]) {
+        self.requested.retain(|n| keep.contains(n));
+    }
+
+    /// Results ready now.
+    pub fn ready(&self) -> Vec<(String, ImageSlot)> {
+        self.done.try_iter().collect()
+    }
+
+    /// Waits up to `timeout` for one result.
+    pub fn wait(&self, timeout: Duration) -> Option<(String, ImageSlot)> {
+        match self.done.recv_timeout(timeout) {
+            Ok(r) => Some(r),
+            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
+        }
+    }
+}
+
+impl Drop for Prefetcher {
+    fn drop(&mut self) {
+        // Closing the job channel ends the workers once their current decode is done; they are
+        // not joined so quitting never waits on a slow file.
+        self.jobs.take();
+        self.workers.clear();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::{Rgb, RgbImage};
+
+    #[test]
+    fn loads_checks_and_reports_bad_images() {
+        let dir = tempfile::tempdir().unwrap();
+        let good = dir.path().join("good.png");
+        RgbImage::from_pixel(40, 30, Rgb([9, 9, 9]))
+            .save(&good)
+            .unwrap();
+        let fp = crate::images::fingerprint_file(&good).unwrap();
+        let bad = dir.path().join("bad.png");
+        std::fs::write(&bad, b"not an image").unwrap();
+        let exp = |p: &std::path::Path, fp: &str, w, h| Expected {
+            path: p.to_path_buf(),
+            w,
+            h,
+            fp: fp.into(),
+        };
+        let bad_fp = fingerprint_bytes(b"not an image");
+        let mut expected = HashMap::new();
+        expected.insert("good.png".to_string(), exp(&good, &fp, 40, 30));
+        expected.insert("bad.png".to_string(), exp(&bad, &bad_fp, 40, 30));
+        expected.insert("changed.png".to_string(), exp(&good, "sha256:ff", 40, 30));
+        expected.insert("resized.png".to_string(), exp(&good, &fp, 80, 30));
+        let mut pf = Prefetcher::new(expected, 2);
+        let names: Vec<String> = ["good.png", "bad.png", "changed.png", "resized.png", "gone.png"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let rect = Rect::new(0, 0, 20, 10);
+        assert_eq!(pf.request(&names, &[rect]).len(), 5);
+        assert!(pf.request(&names, &[rect]).is_empty(), "asked once only");
+        let mut got = HashMap::new();
+        while got.len() < 5 {
+            let (n, slot) = pf.wait(Duration::from_secs(10)).expect("a result");
+            got.insert(n, slot);
+        }
+        match &got["good.png"] {
+            ImageSlot::Ready(p) => {
+                assert_eq!(p.src.dimensions(), (40, 30));
+                // Prepared for the rect: 20x15 pixels.
+                assert_eq!(p.fitted[0].dimensions(), (20, 15));
+            }
+            other => panic!("good.png: {other:?}"),
+        }
+        let why = |n: &str| match &got[n] {
+            ImageSlot::Failed(w) => w.clone(),
+            other => panic!("{n}: {other:?}"),
+        };
+        assert!(why("bad.png").contains("corrupt"), "{}", why("bad.png"));
+        assert!(why("changed.png").contains("changed since"));
+        assert!(why("resized.png").contains("plan says 80x30"));
+        assert!(why("gone.png").contains("cannot read"));
+    }
+}

@@ -1,0 +1,267 @@
+//! The run loop: terminal set-up and restore, events, effects (shard appends) and drawing.
+//! Everything that decides anything lives in `app`; this file only moves bytes.
+
+use std::collections::HashMap;
+use std::io::{self, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Once};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use crossterm::event::{self, Event};
+use crossterm::terminal::{self, EnterAlternateScreen, LeaveAlternateScreen};
+use crossterm::{cursor, execute};
+use ratatui::backend::CrosstermBackend;
+use ratatui::layout::Rect;
+use ratatui::Terminal;
+
+use crate::labels::format::{now_utc, PlannedPair};
+use crate::labels::shard::{read_shard_dir, ShardWriter};
+use crate::tui::app::{Clock, Effect, State};
+use crate::tui::halfblock::ColorMode;
+use crate::tui::keys::action_for;
+use crate::tui::prefetch::{Expected, Prefetcher};
+use crate::tui::render;
+use crate::tui::resume::resume;
+
+/// Pairs decoded ahead of the one on screen.
+pub const LOOKAHEAD: usize = 4;
+
+/// What a labeling session needs.
+pub struct Session {
+    pub pairs: Vec<PlannedPair>,
+    /// Where the plan's relative image paths are resolved.
+    pub images_root: PathBuf,
+    pub shard_dir: PathBuf,
+    pub annotator: String,
+}
+
+/// What happened, printed after the terminal is restored.
+#[derive(Debug)]
+pub struct Summary {
+    /// Effective labels this session.
+    pub labels: usize,
+    /// Records appended (labels, re-labels, retractions).
+    pub records: usize,
+    pub shard: Option<PathBuf>,
+    pub done: usize,
+    pub total: usize,
+    pub bad_images: Vec<(String, String)>,
+    pub warnings: Vec<String>,
+    /// Set when a signal ended the session.
+    pub signal: Option<&'static str>,
+}
+
+impl Summary {
+    pub fn print(&self, out: &mut impl Write) {
+        // Errors are ignored: after SIGHUP there may be no terminal to print to.
+        for w in &self.warnings {
+            let _ = writeln!(out, "warning: {w}");
+        }
+        if let Some(sig) = self.signal {
+            let _ = writeln!(out, "stopped by {sig}; every acknowledged label is saved");
+        }
+        let _ = match &self.shard {
+            Some(p) => writeln!(
+                out,
+                "{} labels this session ({} records) in {}; {}/{} pairs done",
+                self.labels,
+                self.records,
+                p.display(),
+                self.done,
+                self.total
+            ),
+            None => writeln!(out, "nothing to label: {}/{} pairs done", self.done, self.total),
+        };
+        if !self.bad_images.is_empty() {
+            let _ = writeln!(out, "images that could not be shown:");
+            for (name, why) in &self.bad_images {
+                let _ = writeln!(out, "  {name}: {why}");
+            }
+        }
+    }
+}
+
+/// Puts the terminal back: raw mode off, alternate screen left, cursor shown. Safe to call
+/// more than once and when there is no terminal any more.
+pub fn restore_terminal() {
+    let _ = terminal::disable_raw_mode();
+    let _ = execute!(io::stdout(), LeaveAlternateScreen, cursor::Show);
+}
+
+/// Restores the terminal when dropped, on every way out of the loop (return, `?`, panic).
+struct TerminalGuard;
+
+impl Drop for TerminalGuard {
+    fn drop(&mut self) {
+        restore_terminal();
+    }
+}
+
+fn install_panic_hook() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            // Only the labeler's own thread owns the terminal; a prefetch thread's panic is
+            // caught and becomes a placeholder.
+            if std::thread::current().name().is_none_or(|n| !n.starts_with("wrizz-prefetch")) {
+                restore_terminal();
+            }
+            previous(info);
+        }));
+    });
+}
+
+fn signal_flags() -> Result<Vec<(&'static str, Arc<AtomicBool>)>> {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGQUIT, SIGTERM};
+    let mut flags = Vec::new();
+    for (name, sig) in [
+        ("SIGTERM", SIGTERM),
+        ("SIGHUP", SIGHUP),
+        ("SIGINT", SIGINT),
+        ("SIGQUIT", SIGQUIT),
+    ] {
+        let flag = Arc::new(AtomicBool::new(false));
+        signal_hook::flag::register(sig, Arc::clone(&flag))
+            .with_context(|| format!("cannot install a {name} handler"))?;
+        flags.push((name, flag));
+    }
+    Ok(flags)
+}
+
+fn expected_images(pairs: &[PlannedPair], root: &Path) -> HashMap<String, Expected> {
+    let mut out = HashMap::new();
+    for p in pairs {
+        for e in [&p.a, &p.b] {
+            out.entry(e.image.clone()).or_insert_with(|| Expected {
+                path: crate::images::resolve(root, &e.image),
+                w: e.w,
+                h: e.h,
+                fp: e.fp.clone(),
+            });
+        }
+    }
+    out
+}
+
+/// Runs a labeling session in the terminal until the annotator quits, every pair is done and
+/// they quit, or a signal arrives.
+pub fn run(session: Session) -> Result<Summary> {
+    let shards = read_shard_dir(&session.shard_dir)?;
+    let warnings: Vec<String> = shards.iter().flat_map(|s| s.warnings.clone()).collect();
+    let records: Vec<_> = shards.into_iter().map(|s| s.records).collect();
+    let start = resume(&session.pairs, &records, &session.annotator);
+    let total = start.done + start.pending.len();
+    if start.pending.is_empty() {
+        return Ok(Summary {
+            labels: 0,
+            records: 0,
+            shard: None,
+            done: start.done,
+            total,
+            bad_images: vec![],
+            warnings,
+            signal: None,
+        });
+    }
+    let mut writer = ShardWriter::create(&session.shard_dir, &session.annotator)?;
+    let expected = expected_images(&start.pending, &session.images_root);
+    let t0 = Instant::now();
+    let clock = || Clock {
+        ms: t0.elapsed().as_millis() as u64,
+        utc: now_utc(),
+    };
+    let mut state = State::new(&session.annotator, start.pending, start.done, &clock());
+    state.color_mode = ColorMode::from_env();
+    let threads = std::thread::available_parallelism().map_or(2, |n| n.get().clamp(1, 3));
+    let mut prefetch = Prefetcher::new(expected, threads);
+    let flags = signal_flags()?;
+
+    install_panic_hook();
+    terminal::enable_raw_mode().context("cannot put the terminal in raw mode (is this a terminal?)")?;
+    let guard = TerminalGuard;
+    execute!(io::stdout(), EnterAlternateScreen, cursor::Hide)?;
+    let backend = CrosstermBackend::new(BufWriter::with_capacity(1 << 18, io::stdout()));
+    let mut term = Terminal::new(backend)?;
+
+    let mut signal = None;
+    let mut failure: Option<anyhow::Error> = None;
+    let mut dirty = true;
+    let mut last_draw = Instant::now();
+    'session: loop {
+        if let Some((name, _)) = flags.iter().find(|(_, f)| f.load(Ordering::Relaxed)) {
+            signal = Some(*name);
+            break;
+        }
+        let size = term.size()?;
+        let area = Rect::new(0, 0, size.width, size.height);
+        let wanted = state.wanted_images(LOOKAHEAD);
+        prefetch.request(&wanted, &render::picture_rects(area, state.loupe));
+        prefetch.forget_except(&wanted);
+        state.retain_images(&wanted);
+        for (name, slot) in prefetch.ready() {
+            if wanted.contains(&name) {
+                state.set_image(&name, slot);
+                dirty = true;
+            }
+        }
+        // Redraw on change, and once a second for the rate and ETA.
+        if dirty || last_draw.elapsed() >= Duration::from_secs(1) {
+            state.now_ms = clock().ms;
+            term.draw(|f| render::draw(&state, f))?;
+            dirty = false;
+            last_draw = Instant::now();
+        }
+        let loading = state
+            .wanted_images(0)
+            .iter()
+            .any(|n| !state.images.contains_key(n));
+        let timeout = Duration::from_millis(if loading { 10 } else { 200 });
+        if !event::poll(timeout)? {
+            continue;
+        }
+        match event::read()? {
+            Event::Key(key) => {
+                let Some(action) = action_for(key) else {
+                    continue;
+                };
+                for effect in state.update(action, &clock()) {
+                    match effect {
+                        Effect::Append(record) => {
+                            if let Err(e) = writer.append(&record) {
+                                failure = Some(e);
+                                break 'session;
+                            }
+                        }
+                        Effect::Quit => break 'session,
+                    }
+                }
+                dirty = true;
+            }
+            Event::Resize(..) => {
+                term.autoresize()?;
+                dirty = true;
+            }
+            _ => {}
+        }
+    }
+    drop(term);
+    drop(guard);
+    if let Some(e) = failure {
+        return Err(e.context(
+            "the last label could not be saved; every label before it is in the shard",
+        ));
+    }
+    Ok(Summary {
+        labels: state.history().len(),
+        records: state.records_written,
+        shard: Some(writer.path().to_path_buf()),
+        done: state.done(),
+        total: state.total,
+        bad_images: state.bad_images.clone().into_iter().collect(),
+        warnings,
+        signal,
+    })
+}
