@@ -9,8 +9,10 @@ use crate::tui::run::{run as run_session, Session};
 
 /// Arguments of `wrizz label`.
 #[derive(clap::Args, Debug)]
-#[command(after_help = "Keys: Left/a = A more traversable, Right/d = B more, Down/s/= = equal, \
-x = skip, u = undo, [ ] = review, z = zoom, ? = help, q = quit. See docs/labeling.md.")]
+#[command(
+    after_help = "Keys: Left/a = A more traversable, Right/d = B more, Down/s/= = equal, \
+x = skip, u = undo, [ ] = review, z = zoom, ? = help, q = quit. See docs/labeling.md."
+)]
 pub struct Args {
     /// A plan file (from `wrizz plan`), or a directory of images to plan on the fly with the
     /// default settings (the same images always give the same pairs, so sessions resume).
@@ -44,7 +46,13 @@ pub fn run(args: Args) -> Result<()> {
         let parent = args
             .input
             .parent()
-            .map(|p| if p.as_os_str().is_empty() { PathBuf::from(".") } else { p.to_path_buf() })
+            .map(|p| {
+                if p.as_os_str().is_empty() {
+                    PathBuf::from(".")
+                } else {
+                    p.to_path_buf()
+                }
+            })
             .unwrap_or_else(|| PathBuf::from("."));
         (Plan::load(&args.input)?, parent)
     } else {

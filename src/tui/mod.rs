@@ -4,7 +4,7 @@
 pub mod app;
 pub mod halfblock;
 pub mod keys;
-pub mod render;
 pub mod prefetch;
+pub mod render;
 pub mod resume;
 pub mod run;

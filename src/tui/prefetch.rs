@@ -44,7 +44,12 @@ pub fn load_picture(expected: &Expected, rects: &[Rect]) -> Result<Picture, Stri
         ));
     }
     let img = image::load_from_memory(&bytes)
-        .map_err(|e| format!("{}: corrupt or unsupported image: {e}", expected.path.display()))?
+        .map_err(|e| {
+            format!(
+                "{}: corrupt or unsupported image: {e}",
+                expected.path.display()
+            )
+        })?
         .into_rgb8();
     if img.dimensions() != (expected.w, expected.h) {
         return Err(format!(
@@ -92,10 +97,11 @@ impl Prefetcher {
                         let Ok(job) = job else { return };
                         // A panic in a decoder must not take the labeler down: it becomes a
                         // placeholder like any other bad image.
-                        let result = std::panic::catch_unwind(|| {
-                            load_picture(&job.expected, &job.rects)
-                        })
-                        .unwrap_or_else(|_| Err("the image decoder crashed on this file".into()));
+                        let result =
+                            std::panic::catch_unwind(|| load_picture(&job.expected, &job.rects))
+                                .unwrap_or_else(|_| {
+                                    Err("the image decoder crashed on this file".into())
+                                });
                         let slot = match result {
                             Ok(p) => ImageSlot::Ready(Arc::new(p)),
                             Err(why) => ImageSlot::Failed(why),
@@ -205,10 +211,16 @@ mod tests {
         expected.insert("changed.png".to_string(), exp(&good, "sha256:ff", 40, 30));
         expected.insert("resized.png".to_string(), exp(&good, &fp, 80, 30));
         let mut pf = Prefetcher::new(expected, 2);
-        let names: Vec<String> = ["good.png", "bad.png", "changed.png", "resized.png", "gone.png"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let names: Vec<String> = [
+            "good.png",
+            "bad.png",
+            "changed.png",
+            "resized.png",
+            "gone.png",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
         let rect = Rect::new(0, 0, 20, 10);
         assert_eq!(pf.request(&names, &[rect]).len(), 5);
         assert!(pf.request(&names, &[rect]).is_empty(), "asked once only");

@@ -439,3 +439,222 @@ fn draw_help(frame: &mut Frame, body: Rect) {
         r,
     );
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::labels::format::{Endpoint, PlannedPair};
+    use crate::tui::app::Clock;
+    use crate::tui::halfblock::{rgb_to_ansi256, ColorMode, Picture};
+    use crate::tui::keys::Action;
+    use image::RgbImage;
+    use ratatui::backend::TestBackend;
+    use ratatui::Terminal;
+    use std::sync::Arc;
+
+    fn ep(image: &str, x: u32, y: u32) -> Endpoint {
+        Endpoint {
+            image: image.into(),
+            x,
+            y,
+            w: 64,
+            h: 48,
+            fp: "sha256:00".into(),
+        }
+    }
+
+    fn clock(ms: u64) -> Clock {
+        Clock {
+            ms,
+            utc: "2026-12-13T06:00:00.000Z".into(),
+        }
+    }
+
+    /// A state with an intra pair on `one.png` and a cross pair `one.png` / `two.png`, both
+    /// images decoded: a dark green ground so the crosshair colours stand out.
+    fn state(kind_first: PairKind) -> State {
+        let intra = PlannedPair::new(PairKind::Intra, ep("one.png", 10, 40), ep("one.png", 50, 7));
+        let cross = PlannedPair::new(PairKind::Cross, ep("one.png", 33, 21), ep("two.png", 5, 44));
+        let pairs = match kind_first {
+            PairKind::Intra => vec![intra, cross],
+            PairKind::Cross => vec![cross, intra],
+        };
+        let mut s = State::new("alice", pairs, 3, &clock(0));
+        for name in ["one.png", "two.png"] {
+            let img = RgbImage::from_fn(64, 48, |x, y| {
+                Rgb([0, 60 + (x % 2) as u8, 20 + (y % 2) as u8])
+            });
+            s.set_image(name, ImageSlot::Ready(Arc::new(Picture::new(img))));
+        }
+        s
+    }
+
+    fn render(s: &State, w: u16, h: u16) -> Terminal<TestBackend> {
+        let mut t = Terminal::new(TestBackend::new(w, h)).unwrap();
+        t.draw(|f| draw(s, f)).unwrap();
+        t
+    }
+
+    fn color(c: Rgb<u8>) -> Color {
+        Color::Rgb(c[0], c[1], c[2])
+    }
+
+    /// Asserts the cell and half the mapping gives for `e` carries `want`.
+    fn assert_marked(t: &Terminal<TestBackend>, panel: Rect, e: &Endpoint, want: Color) {
+        let fit = Fit::new(e.w, e.h, panel).unwrap();
+        let (col, row, half) = fit.point_to_cell(e.point());
+        let cell = &t.backend().buffer()[(col, row)];
+        assert_eq!(cell.symbol(), "▀", "({col}, {row}) is not an image cell");
+        assert_eq!(
+            half_color(cell, half),
+            want,
+            "{e:?} at ({col}, {row}) {half:?}"
+        );
+        // The other half of that cell is not the point (the crosshair's gap is around it, or
+        // the arm runs through it horizontally only).
+    }
+
+    #[test]
+    fn intra_layout_snapshot_and_crosshairs_land_on_the_mapped_half() {
+        let s = state(PairKind::Intra);
+        let t = render(&s, 100, 30);
+        insta::assert_snapshot!("intra_100x30", t.backend());
+        let lay = layout(Rect::new(0, 0, 100, 30), PairKind::Intra, false);
+        let pair = s.shown().unwrap().pair.clone();
+        assert_marked(&t, lay.images[0].picture, &pair.a, color(OPEN_A));
+        assert_marked(&t, lay.images[0].picture, &pair.b, color(OPEN_B));
+        // A pixel away from both points keeps the image's colour.
+        let cell =
+            &t.backend().buffer()[(lay.images[0].picture.x + 40, lay.images[0].picture.y + 12)];
+        assert!(
+            matches!(cell.fg, Color::Rgb(0, 60..=61, _)),
+            "{:?}",
+            cell.fg
+        );
+    }
+
+    #[test]
+    fn cross_layout_with_loupes_snapshot_and_markers() {
+        let mut s = state(PairKind::Cross);
+        s.update(Action::ToggleLoupe, &clock(0));
+        let t = render(&s, 120, 36);
+        insta::assert_snapshot!("cross_loupe_120x36", t.backend());
+        let lay = layout(Rect::new(0, 0, 120, 36), PairKind::Cross, true);
+        let pair = s.shown().unwrap().pair.clone();
+        assert_marked(&t, lay.images[0].picture, &pair.a, color(OPEN_A));
+        assert_marked(&t, lay.images[1].picture, &pair.b, color(OPEN_B));
+        // Each loupe has its point's colour somewhere in it.
+        for (panel, want) in lay.loupes.unwrap().iter().zip([OPEN_A, OPEN_B]) {
+            let r = panel.picture;
+            let found = (r.x..r.right())
+                .flat_map(|x| (r.y..r.bottom()).map(move |y| (x, y)))
+                .any(|p| {
+                    let c = &t.backend().buffer()[p];
+                    c.fg == color(want) || c.bg == color(want)
+                });
+            assert!(found, "loupe {r:?} has no {want:?}");
+        }
+    }
+
+    #[test]
+    fn reviewed_pairs_use_the_papers_colours() {
+        let lay = layout(Rect::new(0, 0, 100, 30), PairKind::Intra, false);
+        let panel = lay.images[0].picture;
+        for (action, ca, cb) in [
+            (
+                Action::Answer(Answer::Ordinal(Ordinal::Equal)),
+                EQUAL_YELLOW,
+                EQUAL_YELLOW,
+            ),
+            (
+                Action::Answer(Answer::Ordinal(Ordinal::AMore)),
+                MORE_BLUE,
+                LESS_RED,
+            ),
+            (
+                Action::Answer(Answer::Ordinal(Ordinal::BMore)),
+                LESS_RED,
+                MORE_BLUE,
+            ),
+        ] {
+            let mut s = state(PairKind::Intra);
+            let pair = s.shown().unwrap().pair.clone();
+            s.update(action, &clock(1000));
+            s.update(Action::Back, &clock(2000));
+            let t = render(&s, 100, 30);
+            assert_marked(&t, panel, &pair.a, color(ca));
+            assert_marked(&t, panel, &pair.b, color(cb));
+        }
+        // After undo the pair is back with its old answer's colours.
+        let mut s = state(PairKind::Intra);
+        let pair = s.shown().unwrap().pair.clone();
+        s.update(
+            Action::Answer(Answer::Ordinal(Ordinal::AMore)),
+            &clock(1000),
+        );
+        s.update(Action::Undo, &clock(2000));
+        let t = render(&s, 100, 30);
+        assert_marked(&t, panel, &pair.a, color(MORE_BLUE));
+        assert!(format!("{}", t.backend()).contains("UNDONE: was A more traversable"));
+    }
+
+    #[test]
+    fn indexed_mode_uses_the_256_palette() {
+        let mut s = state(PairKind::Intra);
+        s.color_mode = ColorMode::Indexed;
+        let t = render(&s, 100, 30);
+        let lay = layout(Rect::new(0, 0, 100, 30), PairKind::Intra, false);
+        let pair = s.shown().unwrap().pair.clone();
+        let [r, g, b] = OPEN_A.0;
+        assert_marked(
+            &t,
+            lay.images[0].picture,
+            &pair.a,
+            Color::Indexed(rgb_to_ansi256(r, g, b)),
+        );
+    }
+
+    #[test]
+    fn too_small_terminal_says_how_big_and_recovers_on_resize() {
+        let s = state(PairKind::Intra);
+        let mut t = render(&s, 40, 10);
+        insta::assert_snapshot!("too_small_40x10", t.backend());
+        let text = format!("{}", t.backend());
+        assert!(text.contains("Enlarge to at least 60 x 16"), "{text}");
+        t.backend_mut().resize(100, 30);
+        t.draw(|f| draw(&s, f)).unwrap();
+        let text = format!("{}", t.backend());
+        assert!(!text.contains("Enlarge"));
+        assert!(text.contains("one.png"));
+    }
+
+    #[test]
+    fn help_placeholder_and_done_screens() {
+        let mut s = state(PairKind::Intra);
+        s.update(Action::ToggleHelp, &clock(0));
+        let t = render(&s, 100, 30);
+        insta::assert_snapshot!("help_100x30", t.backend());
+        let text = format!("{}", t.backend());
+        for b in KEYS {
+            assert!(text.contains(b.help), "help lacks {}", b.help);
+        }
+        let mut s = state(PairKind::Intra);
+        s.set_image(
+            "one.png",
+            ImageSlot::Failed("one.png: corrupt or unsupported image".into()),
+        );
+        let t = render(&s, 100, 30);
+        insta::assert_snapshot!("bad_image_100x30", t.backend());
+        assert!(format!("{}", t.backend()).contains("press x to skip this pair"));
+        let mut s = state(PairKind::Intra);
+        s.update(Action::Answer(Answer::Skip), &clock(60_000));
+        s.update(
+            Action::Answer(Answer::Ordinal(Ordinal::Equal)),
+            &clock(120_000),
+        );
+        let t = render(&s, 100, 30);
+        let text = format!("{}", t.backend());
+        assert!(text.contains("All 5 pairs are done"), "{text}");
+        assert!(text.contains("5/5 done · 1.0 labels/min"), "{text}");
+    }
+}

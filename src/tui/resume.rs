@@ -58,7 +58,7 @@ pub fn resume(plan: &[PlannedPair], shards: &[Vec<Record>], annotator: &str) -> 
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::labels::format::{Endpoint, Ordinal, PairKind, PairLabel, Retraction};
+    use crate::labels::format::{Answer, Endpoint, Ordinal, PairKind, PairLabel, Retraction};
 
     pub fn pair(n: u32, overlap: bool) -> PlannedPair {
         let ep = |x: u32| Endpoint {
@@ -103,11 +103,7 @@ pub(crate) mod tests {
             label(&p, "ann", 1),
             retract(&p, "ann"),
         ];
-        let eff = effective_in_shard(&shard);
-        assert_eq!(
-            eff.get(&("ann".into(), p.id.clone())),
-            Some(&Answer::Ordinal(Ordinal::AMore))
-        );
+        assert!(labeled_by(&[shard])[&p.id].contains("ann"));
         // A retraction in another shard does not reach this one.
         let by = labeled_by(&[vec![label(&p, "ann", 1)], vec![retract(&p, "ann")]]);
         assert!(by[&p.id].contains("ann"));

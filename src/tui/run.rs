@@ -72,7 +72,11 @@ impl Summary {
                 self.done,
                 self.total
             ),
-            None => writeln!(out, "nothing to label: {}/{} pairs done", self.done, self.total),
+            None => writeln!(
+                out,
+                "nothing to label: {}/{} pairs done",
+                self.done, self.total
+            ),
         };
         if !self.bad_images.is_empty() {
             let _ = writeln!(out, "images that could not be shown:");
@@ -106,7 +110,10 @@ fn install_panic_hook() {
         std::panic::set_hook(Box::new(move |info| {
             // Only the labeler's own thread owns the terminal; a prefetch thread's panic is
             // caught and becomes a placeholder.
-            if std::thread::current().name().is_none_or(|n| !n.starts_with("wrizz-prefetch")) {
+            if std::thread::current()
+                .name()
+                .is_none_or(|n| !n.starts_with("wrizz-prefetch"))
+            {
                 restore_terminal();
             }
             previous(info);
@@ -180,7 +187,8 @@ pub fn run(session: Session) -> Result<Summary> {
     let flags = signal_flags()?;
 
     install_panic_hook();
-    terminal::enable_raw_mode().context("cannot put the terminal in raw mode (is this a terminal?)")?;
+    terminal::enable_raw_mode()
+        .context("cannot put the terminal in raw mode (is this a terminal?)")?;
     let guard = TerminalGuard;
     execute!(io::stdout(), EnterAlternateScreen, cursor::Hide)?;
     let backend = CrosstermBackend::new(BufWriter::with_capacity(1 << 18, io::stdout()));
@@ -250,9 +258,9 @@ pub fn run(session: Session) -> Result<Summary> {
     drop(term);
     drop(guard);
     if let Some(e) = failure {
-        return Err(e.context(
-            "the last label could not be saved; every label before it is in the shard",
-        ));
+        return Err(
+            e.context("the last label could not be saved; every label before it is in the shard")
+        );
     }
     Ok(Summary {
         labels: state.history().len(),
