@@ -1,1 +1,376 @@
-//! (placeholder, filled in by its issue)
+//! Procedural outdoor-like scenes with per-pixel ground-truth traversability, for the demo and
+//! tests: sky, grass, dirt and concrete paths, water, bushes, trees, poles and rocks under varying
+//! light. Pure Rust; each scene depends only on (seed, index, size).
+//!
+//! On disk (`write_dataset`): `DIR/images/scene_NNNN.png` (RGB) and
+//! `DIR/traversability/scene_NNNN.png`, an 8-bit grayscale PNG of the same size whose value v
+//! means traversability v / 255 (0 = impassable, 255 = best).
+
+use anyhow::{Context, Result};
+use image::{GrayImage, Luma, Rgb, RgbImage};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
+
+/// A surface: its colour and its ground-truth traversability.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Material {
+    pub name: &'static str,
+    pub rgb: [f32; 3],
+    pub traversability: f32,
+    /// Amplitude of the per-pixel texture noise.
+    pub texture: f32,
+}
+
+pub const SKY: Material = Material {
+    name: "sky",
+    rgb: [120.0, 170.0, 230.0],
+    traversability: 0.0,
+    texture: 4.0,
+};
+pub const GRASS: Material = Material {
+    name: "grass",
+    rgb: [70.0, 140.0, 50.0],
+    traversability: 0.55,
+    texture: 30.0,
+};
+pub const BUSH: Material = Material {
+    name: "bush",
+    rgb: [35.0, 80.0, 30.0],
+    traversability: 0.3,
+    texture: 25.0,
+};
+pub const DIRT: Material = Material {
+    name: "dirt",
+    rgb: [150.0, 110.0, 70.0],
+    traversability: 0.8,
+    texture: 22.0,
+};
+pub const CONCRETE: Material = Material {
+    name: "concrete",
+    rgb: [185.0, 185.0, 180.0],
+    traversability: 1.0,
+    texture: 10.0,
+};
+pub const WATER: Material = Material {
+    name: "water",
+    rgb: [40.0, 80.0, 150.0],
+    traversability: 0.05,
+    texture: 8.0,
+};
+pub const ROCK: Material = Material {
+    name: "rock",
+    rgb: [105.0, 100.0, 95.0],
+    traversability: 0.15,
+    texture: 18.0,
+};
+pub const TRUNK: Material = Material {
+    name: "trunk",
+    rgb: [80.0, 55.0, 35.0],
+    traversability: 0.0,
+    texture: 12.0,
+};
+pub const CANOPY: Material = Material {
+    name: "canopy",
+    rgb: [30.0, 100.0, 40.0],
+    traversability: 0.0,
+    texture: 35.0,
+};
+pub const POLE: Material = Material {
+    name: "pole",
+    rgb: [60.0, 60.0, 65.0],
+    traversability: 0.0,
+    texture: 5.0,
+};
+
+/// One scene: the picture and its traversability map (v / 255).
+pub struct Scene {
+    pub image: RgbImage,
+    pub traversability: GrayImage,
+}
+
+/// Material index per pixel while painting; colours are resolved at the end.
+struct Canvas {
+    w: u32,
+    h: u32,
+    cells: Vec<(Material, f32)>, // material and a shading factor
+}
+
+impl Canvas {
+    fn set(&mut self, x: i64, y: i64, m: Material, shade: f32) {
+        if x >= 0 && y >= 0 && (x as u32) < self.w && (y as u32) < self.h {
+            self.cells[(y as u32 * self.w + x as u32) as usize] = (m, shade);
+        }
+    }
+    fn ellipse(&mut self, cx: f32, cy: f32, rx: f32, ry: f32, m: Material) {
+        let (x0, x1) = ((cx - rx).floor() as i64, (cx + rx).ceil() as i64);
+        let (y0, y1) = ((cy - ry).floor() as i64, (cy + ry).ceil() as i64);
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let dx = (x as f32 + 0.5 - cx) / rx.max(0.5);
+                let dy = (y as f32 + 0.5 - cy) / ry.max(0.5);
+                let r2 = dx * dx + dy * dy;
+                if r2 <= 1.0 {
+                    // Lit from the upper left.
+                    let shade = 1.0 - 0.25 * (dx + dy).clamp(-1.0, 1.0);
+                    self.set(x, y, m, shade);
+                }
+            }
+        }
+    }
+    fn rect(&mut self, x0: f32, y0: f32, x1: f32, y1: f32, m: Material) {
+        for y in y0.floor() as i64..y1.ceil() as i64 {
+            for x in x0.floor() as i64..x1.ceil() as i64 {
+                self.set(x, y, m, 1.0);
+            }
+        }
+    }
+}
+
+/// Cheap deterministic per-pixel noise in [-1, 1].
+fn hash_noise(x: u32, y: u32, salt: u64) -> f32 {
+    let mut z = (x as u64) << 32 ^ (y as u64) ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+}
+
+/// Renders scene `index` of the set made with `seed`.
+pub fn render(width: u32, height: u32, seed: u64, index: u64) -> Scene {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ index.wrapping_mul(0x2545_F491_4F6C_DD1D));
+    let (w, h) = (width.max(8), height.max(8));
+    let (wf, hf) = (w as f32, h as f32);
+    let horizon = hf * rng.random_range(0.3..0.5);
+    let mut c = Canvas {
+        w,
+        h,
+        cells: vec![(GRASS, 1.0); (w * h) as usize],
+    };
+    // Sky above the horizon, brighter towards it.
+    for y in 0..horizon.ceil() as i64 {
+        for x in 0..w as i64 {
+            c.set(x, y, SKY, 0.8 + 0.3 * (y as f32 / horizon));
+        }
+    }
+    // Depth factor of a ground row: 0 at the horizon, 1 at the bottom.
+    let depth = |y: f32| ((y - horizon) / (hf - horizon)).clamp(0.0, 1.0);
+    // Bushes: dark patches on the grass.
+    for _ in 0..rng.random_range(0..4) {
+        let y = rng.random_range(horizon + 2.0..hf);
+        let s = depth(y).max(0.1);
+        c.ellipse(
+            rng.random_range(0.0..wf),
+            y,
+            wf * 0.12 * s,
+            hf * 0.05 * s,
+            BUSH,
+        );
+    }
+    // One or two paths running from the bottom edge towards the horizon.
+    for _ in 0..rng.random_range(1..=2) {
+        let m = if rng.random_bool(0.5) { DIRT } else { CONCRETE };
+        let bottom_x = rng.random_range(0.15..0.85) * wf;
+        let far_x = rng.random_range(0.3..0.7) * wf;
+        let bottom_w = rng.random_range(0.18..0.45) * wf;
+        let bend = rng.random_range(-0.15..0.15) * wf;
+        for y in horizon.ceil() as i64..h as i64 {
+            let s = depth(y as f32);
+            let centre = far_x + (bottom_x - far_x) * s + bend * (std::f32::consts::PI * s).sin();
+            let half = 0.5 * bottom_w * (0.06 + 0.94 * s);
+            for x in (centre - half).floor() as i64..(centre + half).ceil() as i64 {
+                c.set(x, y, m, 1.0);
+            }
+        }
+    }
+    // Maybe a pond.
+    if rng.random_bool(0.5) {
+        let y = rng.random_range(horizon + 0.2 * (hf - horizon)..hf * 0.95);
+        let s = depth(y);
+        c.ellipse(
+            rng.random_range(0.1..0.9) * wf,
+            y,
+            wf * 0.2 * s + 2.0,
+            hf * 0.06 * s + 1.0,
+            WATER,
+        );
+    }
+    // Rocks.
+    for _ in 0..rng.random_range(0..5) {
+        let y = rng.random_range(horizon + 2.0..hf);
+        let s = depth(y).max(0.1);
+        c.ellipse(
+            rng.random_range(0.0..wf),
+            y,
+            wf * 0.04 * s + 1.0,
+            hf * 0.035 * s + 1.0,
+            ROCK,
+        );
+    }
+    // Poles and trees stand on the ground; paint far ones first so near ones cover them.
+    let mut objects: Vec<(f32, bool, f32)> = (0..rng.random_range(0..6))
+        .map(|_| {
+            (
+                rng.random_range(horizon + 1.0..hf),
+                rng.random_bool(0.3),
+                rng.random_range(0.0..wf),
+            )
+        })
+        .collect();
+    objects.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for (base, is_pole, x) in objects {
+        let s = depth(base).max(0.15);
+        if is_pole {
+            let half = (wf * 0.006 * s).max(0.6);
+            c.rect(x - half, base - hf * 0.6 * s, x + half, base, POLE);
+        } else {
+            let trunk_h = hf * 0.25 * s;
+            let half = (wf * 0.012 * s).max(0.7);
+            c.rect(x - half, base - trunk_h, x + half, base, TRUNK);
+            let r = wf * 0.07 * s + 1.5;
+            c.ellipse(x, base - trunk_h - 0.6 * r, r, r * 1.1, CANOPY);
+        }
+    }
+    // Light: overall brightness, a colour tint and a left-right gradient.
+    let brightness = rng.random_range(0.6..1.3f32);
+    let tint: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.9..1.1f32));
+    let gradient = rng.random_range(-0.2..0.2f32);
+    let salt: u64 = rng.random();
+    let mut image = RgbImage::new(w, h);
+    let mut trav = GrayImage::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let (m, shade) = c.cells[(y * w + x) as usize];
+            let light = brightness * shade * (1.0 + gradient * (x as f32 / wf - 0.5));
+            let n = hash_noise(x, y, salt) * m.texture;
+            let px: [u8; 3] =
+                std::array::from_fn(|k| ((m.rgb[k] + n) * light * tint[k]).clamp(0.0, 255.0) as u8);
+            image.put_pixel(x, y, Rgb(px));
+            trav.put_pixel(x, y, Luma([(m.traversability * 255.0).round() as u8]));
+        }
+    }
+    Scene {
+        image,
+        traversability: trav,
+    }
+}
+
+/// Image file name of scene `index`.
+pub fn scene_name(index: u64) -> String {
+    format!("scene_{index:04}.png")
+}
+
+/// Writes `count` scenes under `dir` (see the module docs for the layout) and returns the image
+/// directory. Each PNG is written to a temporary file and renamed into place.
+pub fn write_dataset(
+    dir: &Path,
+    count: u64,
+    width: u32,
+    height: u32,
+    seed: u64,
+) -> Result<PathBuf> {
+    use rayon::prelude::*;
+    let images = dir.join("images");
+    let gts = dir.join("traversability");
+    for d in [&images, &gts] {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    (0..count).into_par_iter().try_for_each(|i| -> Result<()> {
+        let scene = render(width, height, seed, i);
+        let name = scene_name(i);
+        save_png_atomic(&images.join(&name), |p| scene.image.save(p))?;
+        save_png_atomic(&gts.join(&name), |p| scene.traversability.save(p))?;
+        Ok(())
+    })?;
+    Ok(images)
+}
+
+fn save_png_atomic(path: &Path, save: impl FnOnce(&Path) -> image::ImageResult<()>) -> Result<()> {
+    let tmp = path.with_extension("png.tmp.png");
+    save(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    Ok(())
+}
+
+/// Reads a traversability map written by `write_dataset` as values in [0, 1].
+pub fn load_traversability(path: &Path) -> Result<(u32, u32, Vec<f32>)> {
+    let img = image::open(path)
+        .with_context(|| format!("reading traversability map {}", path.display()))?
+        .into_luma8();
+    let (w, h) = img.dimensions();
+    Ok((
+        w,
+        h,
+        img.into_raw()
+            .into_iter()
+            .map(|v| v as f32 / 255.0)
+            .collect(),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scenes_are_deterministic_and_seed_dependent() {
+        let a = render(64, 40, 7, 3);
+        let b = render(64, 40, 7, 3);
+        assert_eq!(a.image.as_raw(), b.image.as_raw());
+        assert_eq!(a.traversability.as_raw(), b.traversability.as_raw());
+        let c = render(64, 40, 8, 3);
+        assert_ne!(a.image.as_raw(), c.image.as_raw());
+        let d = render(64, 40, 7, 4);
+        assert_ne!(a.image.as_raw(), d.image.as_raw());
+    }
+
+    #[test]
+    fn ground_truth_is_sane() {
+        for i in 0..8 {
+            let s = render(80, 48, 1, i);
+            assert_eq!(s.image.dimensions(), (80, 48));
+            assert_eq!(s.traversability.dimensions(), (80, 48));
+            // The top row is sky (or a canopy): impassable.
+            assert!((0..80).all(|x| s.traversability.get_pixel(x, 0)[0] == 0));
+            // Every value is one of the materials' levels.
+            let levels: Vec<u8> = [
+                SKY, GRASS, BUSH, DIRT, CONCRETE, WATER, ROCK, TRUNK, CANOPY, POLE,
+            ]
+            .iter()
+            .map(|m| (m.traversability * 255.0).round() as u8)
+            .collect();
+            assert!(s.traversability.pixels().all(|p| levels.contains(&p[0])));
+            // Every scene has a path reaching the bottom row, which is the most traversable.
+            let bottom_max = (0..80)
+                .map(|x| s.traversability.get_pixel(x, 47)[0])
+                .max()
+                .unwrap();
+            assert!(bottom_max >= 204, "scene {i}: bottom row max {bottom_max}");
+        }
+    }
+
+    #[test]
+    fn dataset_is_written_with_matching_maps() {
+        let dir = tempfile::tempdir().unwrap();
+        let images = write_dataset(dir.path(), 3, 40, 24, 5).unwrap();
+        let found = crate::images::find_images(&images).unwrap();
+        assert_eq!(
+            found,
+            vec!["scene_0000.png", "scene_0001.png", "scene_0002.png"]
+        );
+        let (w, h, gt) =
+            load_traversability(&dir.path().join("traversability/scene_0001.png")).unwrap();
+        assert_eq!((w, h), (40, 24));
+        let expected = render(40, 24, 5, 1);
+        assert_eq!(
+            gt[0],
+            expected.traversability.get_pixel(0, 0)[0] as f32 / 255.0
+        );
+        // No temporary files are left behind.
+        assert!(std::fs::read_dir(&images).unwrap().all(|e| !e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .contains("tmp")));
+    }
+}

@@ -1,1 +1,8 @@
 //! Training, evaluation and prediction with tch (feature `train`).
+//!
+//! `model` is the network, `loss` the pairwise losses, `data` turns label files and images into
+//! augmented batches, `checkpoint` saves and loads runs, `trainer` runs the loop, `infer` predicts
+//! maps and scores labels.
+
+pub mod loss;
+pub mod model;

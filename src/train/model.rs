@@ -1,0 +1,290 @@
+//! TravNet: a ResNet-18 encoder-decoder that maps an RGB image to per-pixel relative
+//! traversability in [0, 1]. A function of an `nn::Path`.
+//!
+//! The encoder's variables carry torchvision's ResNet-18 names at the root of the path
+//! (`conv1.weight`, `bn1.running_mean`, `layer1.0.conv1.weight`, `layer2.0.downsample.0.weight`,
+//! ...), so torchvision weights load without renaming. The rest sits under `bottleneck.*`,
+//! `decoder.<stage>.*` and `head.*`.
+//!
+//! Shapes for an HxW input (stride in brackets): conv1 64 [2] -> layer1 64 [4] -> layer2 128 [8]
+//! -> layer3 256 [16] -> layer4 512 [32] -> bottleneck 256 [32]. Each decoder stage takes the
+//! concatenation of the previous output and a skip, convolves, upsamples (nearest) to the next
+//! skip's size and convolves again; the last stage upsamples to HxW. Bias-free convolutions before
+//! BatchNorm (and in the bottleneck), a biased 1x1 head with a sigmoid: 15,730,849 trainable
+//! parameters.
+
+use tch::nn::{self, ModuleT};
+use tch::{Kind, Tensor};
+
+/// Name of the final layer, left out when a checkpoint initialises another model's encoder.
+pub const HEAD_PREFIX: &str = "head.";
+
+/// Architecture name written into checkpoint sidecars.
+pub const ARCHITECTURE: &str = "travnet-resnet18-unet";
+
+/// BatchNorm with torchvision's three buffers (`running_mean`, `running_var`,
+/// `num_batches_tracked`), so state dicts match name for name.
+#[derive(Debug)]
+struct BatchNorm {
+    inner: nn::BatchNorm,
+    num_batches_tracked: Tensor,
+}
+
+fn batch_norm(p: nn::Path, channels: i64) -> BatchNorm {
+    let inner = nn::batch_norm2d(&p, channels, Default::default());
+    let num_batches_tracked = p.add(
+        "num_batches_tracked",
+        Tensor::zeros([], (Kind::Int64, p.device())),
+        false,
+    );
+    BatchNorm {
+        inner,
+        num_batches_tracked,
+    }
+}
+
+impl ModuleT for BatchNorm {
+    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        if train {
+            tch::no_grad(|| {
+                let mut n = self.num_batches_tracked.shallow_clone();
+                n += 1;
+            });
+        }
+        self.inner.forward_t(xs, train)
+    }
+}
+
+fn conv(p: nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, padding: i64) -> nn::Conv2D {
+    let cfg = nn::ConvConfig {
+        stride,
+        padding,
+        bias: false,
+        ..Default::default()
+    };
+    nn::conv2d(p, c_in, c_out, k, cfg)
+}
+
+/// torchvision's BasicBlock.
+#[derive(Debug)]
+struct BasicBlock {
+    conv1: nn::Conv2D,
+    bn1: BatchNorm,
+    conv2: nn::Conv2D,
+    bn2: BatchNorm,
+    downsample: Option<(nn::Conv2D, BatchNorm)>,
+}
+
+fn basic_block(p: nn::Path, c_in: i64, c_out: i64, stride: i64) -> BasicBlock {
+    let downsample = (stride != 1 || c_in != c_out).then(|| {
+        let d = &p / "downsample";
+        (
+            conv(&d / "0", c_in, c_out, 1, stride, 0),
+            batch_norm(&d / "1", c_out),
+        )
+    });
+    BasicBlock {
+        conv1: conv(&p / "conv1", c_in, c_out, 3, stride, 1),
+        bn1: batch_norm(&p / "bn1", c_out),
+        conv2: conv(&p / "conv2", c_out, c_out, 3, 1, 1),
+        bn2: batch_norm(&p / "bn2", c_out),
+        downsample,
+    }
+}
+
+impl ModuleT for BasicBlock {
+    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        let y = self
+            .bn1
+            .forward_t(&xs.apply(&self.conv1), train)
+            .relu()
+            .apply(&self.conv2);
+        let y = self.bn2.forward_t(&y, train);
+        let identity = match &self.downsample {
+            Some((c, bn)) => bn.forward_t(&xs.apply(c), train),
+            None => xs.shallow_clone(),
+        };
+        (y + identity).relu()
+    }
+}
+
+fn layer(p: nn::Path, c_in: i64, c_out: i64, stride: i64) -> [BasicBlock; 2] {
+    [
+        basic_block(&p / "0", c_in, c_out, stride),
+        basic_block(&p / "1", c_out, c_out, 1),
+    ]
+}
+
+/// 3x3 conv + BN + ReLU.
+#[derive(Debug)]
+struct ConvBnRelu {
+    conv: nn::Conv2D,
+    bn: BatchNorm,
+}
+
+fn conv_bn_relu(p: nn::Path, c_in: i64, c_out: i64) -> ConvBnRelu {
+    ConvBnRelu {
+        conv: conv(&p / "conv", c_in, c_out, 3, 1, 1),
+        bn: batch_norm(&p / "bn", c_out),
+    }
+}
+
+impl ModuleT for ConvBnRelu {
+    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        self.bn.forward_t(&xs.apply(&self.conv), train).relu()
+    }
+}
+
+/// One decoder stage: conv, upsample to `size`, conv.
+#[derive(Debug)]
+struct UpStage {
+    before: ConvBnRelu,
+    after: ConvBnRelu,
+}
+
+impl UpStage {
+    fn forward_t(&self, xs: &Tensor, size: [i64; 2], train: bool) -> Tensor {
+        let y = self.before.forward_t(xs, train);
+        let y = y.upsample_nearest2d(size, None, None);
+        self.after.forward_t(&y, train)
+    }
+}
+
+/// The network. Build it with `TravNet::new(&vs.root())`.
+#[derive(Debug)]
+pub struct TravNet {
+    conv1: nn::Conv2D,
+    bn1: BatchNorm,
+    layers: [[BasicBlock; 2]; 4],
+    bottleneck: [nn::Conv2D; 2],
+    stages: [UpStage; 5],
+    head: nn::Conv2D,
+}
+
+/// (input channels, middle channels, output channels) of the five decoder stages.
+const STAGES: [(i64, i64, i64); 5] = [
+    (256 + 512, 256, 128),
+    (128 + 256, 128, 64),
+    (64 + 128, 64, 32),
+    (32 + 64, 32, 32),
+    (32 + 64, 32, 32),
+];
+
+impl TravNet {
+    pub fn new(p: &nn::Path) -> TravNet {
+        let b = p / "bottleneck";
+        let d = p / "decoder";
+        let stages = std::array::from_fn(|i| {
+            let (c_in, c_mid, c_out) = STAGES[i];
+            let s = &d / i;
+            UpStage {
+                before: conv_bn_relu(&s / "0", c_in, c_mid),
+                after: conv_bn_relu(&s / "1", c_mid, c_out),
+            }
+        });
+        TravNet {
+            conv1: conv(p / "conv1", 3, 64, 7, 2, 3),
+            bn1: batch_norm(p / "bn1", 64),
+            layers: [
+                layer(p / "layer1", 64, 64, 1),
+                layer(p / "layer2", 64, 128, 2),
+                layer(p / "layer3", 128, 256, 2),
+                layer(p / "layer4", 256, 512, 2),
+            ],
+            bottleneck: [
+                conv(&b / "0", 512, 256, 3, 1, 1),
+                conv(&b / "1", 256, 256, 3, 1, 1),
+            ],
+            stages,
+            head: nn::conv2d(p / "head", 32, 1, 1, Default::default()),
+        }
+    }
+
+    /// `xs`: N x 3 x H x W, ImageNet-normalised. Returns N x 1 x H x W in [0, 1].
+    pub fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        let size = xs.size();
+        let out_size = [size[2], size[3]];
+        let c1 = self.bn1.forward_t(&xs.apply(&self.conv1), train).relu();
+        let mut x = c1.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
+        // Skips, deepest first: layer4, layer3, layer2, layer1, conv1.
+        let mut skips = Vec::with_capacity(5);
+        for blocks in &self.layers {
+            for block in blocks {
+                x = block.forward_t(&x, train);
+            }
+            skips.push(x.shallow_clone());
+        }
+        skips.reverse();
+        skips.push(c1);
+        let mut y = x.apply(&self.bottleneck[0]).relu();
+        y = y.apply(&self.bottleneck[1]).relu();
+        y = Tensor::cat(&[&y, &skips[0]], 1);
+        for (i, stage) in self.stages.iter().enumerate() {
+            let next = skips.get(i + 1);
+            let target = next.map_or(out_size, |n| {
+                let s = n.size();
+                [s[2], s[3]]
+            });
+            y = stage.forward_t(&y, target, train);
+            if let Some(next) = next {
+                y = Tensor::cat(&[&y, next], 1);
+            }
+        }
+        y.apply(&self.head).sigmoid()
+    }
+}
+
+/// Number of trainable parameter elements in `vs`.
+pub fn trainable_parameters(vs: &nn::VarStore) -> i64 {
+    vs.trainable_variables()
+        .iter()
+        .map(|t| t.numel() as i64)
+        .sum()
+}
+
+/// Number of non-trainable elements (BatchNorm buffers) in `vs`.
+pub fn buffer_elements(vs: &nn::VarStore) -> i64 {
+    let trainable: i64 = trainable_parameters(vs);
+    let all: i64 = vs.variables().values().map(|t| t.numel() as i64).sum();
+    all - trainable
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn parameter_and_buffer_counts_match_the_design() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _net = TravNet::new(&vs.root());
+        assert_eq!(trainable_parameters(&vs), 15_730_849);
+        assert_eq!(buffer_elements(&vs), 11_230);
+        let names = vs.variables();
+        for n in [
+            "conv1.weight",
+            "bn1.running_var",
+            "bn1.num_batches_tracked",
+            "layer1.0.conv1.weight",
+            "layer2.0.downsample.0.weight",
+            "layer4.1.bn2.bias",
+            "head.weight",
+            "head.bias",
+        ] {
+            assert!(names.contains_key(n), "missing {n}");
+        }
+    }
+
+    #[test]
+    fn output_has_input_size_and_lies_in_unit_interval() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::new(&vs.root());
+        let x = Tensor::randn([2, 3, 30, 50], (Kind::Float, Device::Cpu));
+        let y = tch::no_grad(|| net.forward_t(&x, false));
+        assert_eq!(y.size(), vec![2, 1, 30, 50]);
+        let lo = y.min().double_value(&[]);
+        let hi = y.max().double_value(&[]);
+        assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi));
+    }
+}
