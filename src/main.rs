@@ -43,6 +43,9 @@ enum Command {
     Predict(cli::predict::Args),
     /// Run the built-in demo: synthetic scenes, simulated labels, training, HDR table.
     Demo(cli::demo::Args),
+    /// Test helper: append labels to a shard, printing each once it is durable.
+    #[command(name = "__append-test", hide = true)]
+    AppendTest(cli::append_test::Args),
 }
 
 fn main() -> ExitCode {
@@ -60,6 +63,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => cli::eval::run(a),
         Command::Predict(a) => cli::predict::run(a),
         Command::Demo(a) => cli::demo::run(a),
+        Command::AppendTest(a) => cli::append_test::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

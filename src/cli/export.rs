@@ -1,9 +1,84 @@
-//! `wrizz export` (stub: replaced by its issue's work).
+//! `wrizz export`: labels to the paper's reference CSV.
+
+use anyhow::{bail, Result};
+use std::path::PathBuf;
+
+use crate::labels::csv::export_csv;
+use crate::labels::merge::{merge_paths, ConflictPolicy};
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    /// imageA_name,imageB_name,width,height,labels with `(i,x,y,j,x,y,t)` tuples, 3 per row.
+    WrizzCsv,
+}
 
 /// Arguments of `wrizz export`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+#[command(after_help = "\
+Rows hold an image couple's intra A, intra B and cross label. Labels that cannot join such a \
+row get rows of their own (partial rows); 'skip' answers and cross labels between images of \
+different sizes cannot be written and are counted. Annotator, time and fingerprints are not in \
+the CSV.")]
+pub struct Args {
+    /// Output format.
+    #[arg(long, value_enum, default_value_t = Format::WrizzCsv)]
+    pub format: Format,
+    /// Labels files, shards or directories of shards (merged first).
+    #[arg(required = true, value_name = "MERGED.json")]
+    pub inputs: Vec<PathBuf>,
+    /// CSV file to write.
+    #[arg(short, long, value_name = "FILE.csv")]
+    pub output: PathBuf,
+    /// How conflicts are resolved when the inputs have any (as in `wrizz merge`).
+    #[arg(long, value_enum, default_value_t = ConflictPolicy::Majority)]
+    pub conflicts: ConflictPolicy,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`wrizz export` is not implemented yet")
+pub fn run(args: Args) -> Result<()> {
+    let merged = merge_paths(&args.inputs, args.conflicts)?;
+    for w in &merged.warnings {
+        eprintln!("warning: {w}");
+    }
+    if merged.summary.conflicts > 0 {
+        eprintln!(
+            "note: {} conflicting pairs resolved by --conflicts {}",
+            merged.summary.conflicts,
+            crate::labels::merge::policy_name(args.conflicts)
+        );
+    }
+    let (bytes, r) = export_csv(&merged.labels)?;
+    if r.labels == 0 && !merged.labels.is_empty() {
+        bail!(
+            "none of the {} labels can be written as CSV",
+            merged.labels.len()
+        );
+    }
+    crate::labels::io::write_atomic(&args.output, &bytes)?;
+    println!(
+        "wrote {} labels in {} rows to {} ({} full rows of 3, {} partial rows)",
+        r.labels,
+        r.rows,
+        args.output.display(),
+        r.full_rows,
+        r.partial_rows
+    );
+    if r.partial_rows > 0 {
+        println!(
+            "note: {} rows hold fewer than 3 labels: labels without an intra/cross partner got rows of their own",
+            r.partial_rows
+        );
+    }
+    if r.skipped_not_written > 0 {
+        println!(
+            "note: {} 'skip' answers not written (the CSV has no skip)",
+            r.skipped_not_written
+        );
+    }
+    if r.mixed_size_not_written > 0 {
+        println!(
+            "note: {} cross labels between images of different sizes not written (one width/height per row)",
+            r.mixed_size_not_written
+        );
+    }
+    Ok(())
 }

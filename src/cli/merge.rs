@@ -1,9 +1,56 @@
-//! `wrizz merge` (stub: replaced by its issue's work).
+//! `wrizz merge`: union of shards and label files into one sorted, deduplicated labels file.
+
+use anyhow::Result;
+use std::path::PathBuf;
+
+use crate::labels::files::write_labels_file;
+use crate::labels::merge::{merge_paths, render_summary, ConflictPolicy, Merged};
 
 /// Arguments of `wrizz merge`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+#[command(after_help = "\
+Exact duplicates (same pair, annotator and answer) collapse to one. A pair with different \
+answers is a conflict, resolved by --conflicts. The output is sorted, so merging again with \
+nothing new gives the same bytes; the output may be one of the inputs.")]
+pub struct Args {
+    /// Shards (*.jsonl), directories of shards (searched recursively) and labels files.
+    #[arg(required = true, value_name = "SHARDS_OR_DIRS")]
+    pub inputs: Vec<PathBuf>,
+    /// Labels file to write.
+    #[arg(short, long, value_name = "MERGED.json")]
+    pub output: PathBuf,
+    /// What to do with a pair whose answers differ. The default, majority, keeps the answer
+    /// most labels gave and drops the pair on a tie: two disagreeing annotators lose the pair
+    /// (an unreliable label), while a 2-to-1 vote keeps the consensus rather than wasting it.
+    #[arg(long, value_enum, default_value_t = ConflictPolicy::Majority)]
+    pub conflicts: ConflictPolicy,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`wrizz merge` is not implemented yet")
+/// Prints warnings and the first conflicts, as merge and stats do.
+pub fn print_findings(merged: &Merged) {
+    for w in &merged.warnings {
+        eprintln!("warning: {w}");
+    }
+    let list = &merged.summary.conflict_list;
+    const SHOWN: usize = 10;
+    for c in list.iter().take(SHOWN) {
+        let who: Vec<String> = c.answers.iter().map(|(a, t)| format!("{a}={t}")).collect();
+        println!("conflict: pair {} ({}): {}", c.pair, c.kind, who.join(" "));
+    }
+    if list.len() > SHOWN {
+        println!("... and {} more conflicting pairs", list.len() - SHOWN);
+    }
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let merged = merge_paths(&args.inputs, args.conflicts)?;
+    write_labels_file(&args.output, &merged.labels)?;
+    print!("{}", render_summary(&merged.summary));
+    print_findings(&merged);
+    println!(
+        "wrote {} labels to {}",
+        merged.labels.len(),
+        args.output.display()
+    );
+    Ok(())
 }

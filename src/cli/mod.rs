@@ -1,6 +1,7 @@
 //! One module per subcommand: its clap `Args` and a `run` that calls into the library.
 //! main.rs only dispatches.
 
+pub mod append_test;
 pub mod demo;
 pub mod eval;
 pub mod export;
@@ -9,6 +10,7 @@ pub mod label;
 pub mod merge;
 pub mod plan;
 pub mod predict;
+pub mod progress;
 pub mod stats;
 pub mod synth;
 pub mod train;

@@ -164,14 +164,28 @@ fn check_kind(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// The bytes of a labels file holding `labels` in the given order (callers sort them).
 pub fn encode_labels_file(labels: &[PairLabel]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(labels.len() * 360 + 64);
-    out.extend_from_slice(
-        format!("{{\"schema\":{SCHEMA_VERSION},\"kind\":\"{LABELS_KIND}\",\"labels\":[\n")
-            .as_bytes(),
-    );
-    for (i, l) in labels.iter().enumerate() {
-        serde_json::to_writer(&mut out, l).expect("labels always serialize");
-        out.extend_from_slice(if i + 1 < labels.len() { b",\n" } else { b"\n" });
+    // Chunks are encoded in parallel, then joined: serialization is a third of a big merge.
+    let chunks: Vec<Vec<u8>> = labels
+        .par_chunks(8192)
+        .map(|chunk| {
+            let mut out = Vec::with_capacity(chunk.len() * 400);
+            for l in chunk {
+                serde_json::to_writer(&mut out, l).expect("labels always serialize");
+                out.extend_from_slice(b",\n");
+            }
+            out
+        })
+        .collect();
+    let header = format!("{{\"schema\":{SCHEMA_VERSION},\"kind\":\"{LABELS_KIND}\",\"labels\":[\n");
+    let mut out = Vec::with_capacity(header.len() + chunks.iter().map(Vec::len).sum::<usize>() + 4);
+    out.extend_from_slice(header.as_bytes());
+    for c in &chunks {
+        out.extend_from_slice(c);
+    }
+    // The last label has no comma after it.
+    if !labels.is_empty() {
+        out.truncate(out.len() - 2);
+        out.push(b'\n');
     }
     out.extend_from_slice(b"]}\n");
     out

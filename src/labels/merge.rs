@@ -135,9 +135,11 @@ pub fn merge_sources(sources: Vec<LabelSource>, policy: ConflictPolicy) -> Merge
 }
 
 /// Merges effective labels (retractions already applied per shard).
-pub fn merge(mut labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
-    labels.par_sort_unstable_by(label_order);
+pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
+    let (labels, annotators) = sort_labels(labels);
     let before = labels.len();
+    // Sorted: duplicates are neighbours. Kept: the first, i.e. the earliest.
+    let mut labels = labels;
     labels.dedup_by(|later, earlier| {
         later.pair == earlier.pair
             && later.annotator == earlier.annotator
@@ -154,22 +156,22 @@ pub fn merge(mut labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
     let mut ratings: Vec<(usize, usize)> = Vec::new();
     let mut start = 0;
     while start < labels.len() {
-        let end = start
-            + labels[start..]
-                .iter()
-                .position(|l| l.pair != labels[start].pair)
-                .unwrap_or(labels.len() - start);
-        let group = &labels[start..end];
+        let mut end = start + 1;
+        while end < labels.len() && labels[end].pair == labels[start].pair {
+            end += 1;
+        }
         let range = start..end;
         start = end;
-        if group.len() == 1 {
+        if range.len() == 1 {
             continue;
         }
+        let group = &labels[range.clone()];
         collect_ratings(group, &mut ratings);
-        let mut answers: Vec<Ordinal> = group.iter().filter_map(|l| l.answer.ordinal()).collect();
-        answers.sort();
-        answers.dedup();
-        if answers.len() < 2 {
+        let mut seen = [false; 3];
+        for o in group.iter().filter_map(|l| l.answer.ordinal()) {
+            seen[class(o)] = true;
+        }
+        if seen.iter().filter(|&&x| x).count() < 2 {
             continue;
         }
         record_conflict(group, &mut summary);
@@ -193,32 +195,121 @@ pub fn merge(mut labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
         .filter_map(|(l, k)| k.then_some(l))
         .collect();
     summary.agreement = agreement(&ratings);
-    for l in &kept {
-        let who = summary.annotators.entry(l.annotator.clone()).or_default();
-        match l.answer {
-            Answer::Skip => {
-                who.skipped += 1;
-                summary.skipped += 1;
-            }
-            Answer::Ordinal(o) => {
-                who.labels += 1;
-                summary.labels += 1;
-                *summary.by_kind.entry(l.kind.to_string()).or_default() += 1;
-                *summary.by_value.entry(o.t().to_string()).or_default() += 1;
-            }
-        }
-    }
-    for t in ["-1", "0", "1"] {
-        summary.by_value.entry(t.to_string()).or_default();
-    }
-    for k in ["intra", "cross"] {
-        summary.by_kind.entry(k.to_string()).or_default();
-    }
+    count_output(&kept, &annotators, &mut summary);
     Merged {
         labels: kept,
         summary,
         warnings: Vec::new(),
     }
+}
+
+// Counts per annotator, kind and value, in arrays (no allocation per label).
+fn count_output(kept: &[PairLabel], annotators: &[String], summary: &mut Summary) {
+    let rank: std::collections::HashMap<&str, usize> = annotators
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (a.as_str(), i))
+        .collect();
+    let mut per = vec![AnnotatorCounts::default(); annotators.len()];
+    let mut by_kind = [0usize; 2];
+    let mut by_value = [0usize; 3];
+    let mut last: Option<(&str, usize)> = None;
+    for l in kept {
+        // Sorted by pair, not annotator; but runs of one annotator are common (one shard).
+        let i = match last {
+            Some((name, i)) if name == l.annotator => i,
+            _ => rank[l.annotator.as_str()],
+        };
+        last = Some((&l.annotator, i));
+        match l.answer {
+            Answer::Skip => per[i].skipped += 1,
+            Answer::Ordinal(o) => {
+                per[i].labels += 1;
+                by_kind[(l.kind == PairKind::Cross) as usize] += 1;
+                by_value[class(o)] += 1;
+            }
+        }
+    }
+    summary.labels = by_value.iter().sum();
+    summary.skipped = per.iter().map(|c| c.skipped).sum();
+    summary.annotators = annotators
+        .iter()
+        .zip(per)
+        .filter(|(_, c)| c.labels + c.skipped > 0)
+        .map(|(a, c)| (a.clone(), c))
+        .collect();
+    summary.by_kind = [("intra", by_kind[0]), ("cross", by_kind[1])]
+        .into_iter()
+        .map(|(k, n)| (k.to_string(), n))
+        .collect();
+    summary.by_value = [("-1", by_value[0]), ("0", by_value[1]), ("1", by_value[2])]
+        .into_iter()
+        .map(|(k, n)| (k.to_string(), n))
+        .collect();
+}
+
+/// Sorts by `label_order`, returning the distinct annotators sorted too. Sorts compact keys
+/// (pair id as u64, annotator rank, answer) and moves each label once: sorting the ~200-byte
+/// labels themselves would move each one ~20 times.
+fn sort_labels(labels: Vec<PairLabel>) -> (Vec<PairLabel>, Vec<String>) {
+    let mut names: Vec<&str> = {
+        let mut set: std::collections::HashSet<&str> = std::collections::HashSet::new();
+        let mut last: Option<&str> = None;
+        for l in &labels {
+            if last != Some(l.annotator.as_str()) {
+                set.insert(&l.annotator);
+                last = Some(&l.annotator);
+            }
+        }
+        set.into_iter().collect()
+    };
+    names.sort_unstable();
+    let annotators: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+    // Valid pair ids are 16 lower-case hex digits, whose numeric order is their text order.
+    let hex_key = |id: &PairId| -> Option<u64> {
+        let s = id.0.as_bytes();
+        (s.len() == 16 && s.iter().all(|c| matches!(c, b'0'..=b'9' | b'a'..=b'f')))
+            .then(|| u64::from_str_radix(&id.0, 16).ok())
+            .flatten()
+    };
+    if labels.iter().any(|l| hex_key(&l.pair).is_none()) {
+        let mut labels = labels;
+        labels.par_sort_unstable_by(label_order);
+        return (labels, annotators);
+    }
+    let rank: std::collections::HashMap<&str, u32> = names
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (*a, i as u32))
+        .collect();
+    let answer_rank = |a: Answer| -> u8 {
+        match a {
+            Answer::Ordinal(o) => class(o) as u8,
+            Answer::Skip => 3,
+        }
+    };
+    let mut keys: Vec<(u64, u32, u8, u32)> = Vec::with_capacity(labels.len());
+    let mut last: Option<(&str, u32)> = None;
+    for (i, l) in labels.iter().enumerate() {
+        let r = match last {
+            Some((name, r)) if name == l.annotator => r,
+            _ => rank[l.annotator.as_str()],
+        };
+        last = Some((&l.annotator, r));
+        let pair = hex_key(&l.pair).expect("checked above");
+        keys.push((pair, r, answer_rank(l.answer), i as u32));
+    }
+    keys.par_sort_unstable_by(|x, y| {
+        (x.0, x.1, x.2)
+            .cmp(&(y.0, y.1, y.2))
+            .then_with(|| label_order(&labels[x.3 as usize], &labels[y.3 as usize]))
+    });
+    let mut slots: Vec<Option<PairLabel>> = labels.into_iter().map(Some).collect();
+    let sorted = keys
+        .iter()
+        .map(|k| slots[k.3 as usize].take().expect("each index once"))
+        .collect();
+    (sorted, annotators)
 }
 
 fn class(o: Ordinal) -> usize {

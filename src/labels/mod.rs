@@ -5,8 +5,10 @@
 //! - `shard`: append-only JSON Lines shards (write + fsync, read, retractions).
 //! - `files`: reading any label file (shards, directories, labels files); the labels file format.
 //! - `merge`: union of sources, duplicates, conflicts, agreement.
+//! - `csv`: the paper's reference CSV, export and import.
 //! - `io`: atomic writes.
 
+pub mod csv;
 pub mod files;
 pub mod format;
 pub mod io;

@@ -115,7 +115,18 @@ pub struct ExtendReport {
 
 /// Lists the images under `root` and reads their sizes and fingerprints, in parallel.
 pub fn scan_images(root: &Path) -> Result<Vec<PlanImage>> {
+    scan_images_with(root, &|_| {}, &|| {})
+}
+
+/// As `scan_images`, calling `found(n)` once the n images are listed and `tick()` after each is
+/// read (for a progress bar).
+pub fn scan_images_with(
+    root: &Path,
+    found: &dyn Fn(usize),
+    tick: &(dyn Fn() + Sync),
+) -> Result<Vec<PlanImage>> {
     let paths = crate::images::find_images(root)?;
+    found(paths.len());
     if paths.is_empty() {
         bail!(
             "{}: no images found (looked for {})",
@@ -127,6 +138,7 @@ pub fn scan_images(root: &Path) -> Result<Vec<PlanImage>> {
         .into_par_iter()
         .map(|rel| {
             let info = crate::images::image_info(&crate::images::resolve(root, &rel))?;
+            tick();
             Ok(PlanImage {
                 path: rel,
                 w: info.width,

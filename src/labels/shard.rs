@@ -318,6 +318,24 @@ pub fn read_shard(path: &Path) -> Result<ShardContents> {
 
 /// `read_shard` on bytes already in memory (`path` is for messages).
 pub fn parse_shard(path: &Path, bytes: &[u8]) -> Result<ShardContents> {
+    parse_lines(path, bytes, None)
+}
+
+/// Reads a shard and reports every bad line ("file:line: why"), not just the first: what
+/// `wrizz validate` shows. The contents hold the good records.
+pub fn check_shard(path: &Path) -> Result<(ShardContents, Vec<String>)> {
+    let bytes = io::read_named(path)?;
+    let mut errors = Vec::new();
+    let contents = parse_lines(path, &bytes, Some(&mut errors))?;
+    Ok((contents, errors))
+}
+
+// With `errors`, bad lines are collected there; without, the first one is the error.
+fn parse_lines(
+    path: &Path,
+    bytes: &[u8],
+    mut errors: Option<&mut Vec<String>>,
+) -> Result<ShardContents> {
     let mut out = ShardContents {
         path: path.to_path_buf(),
         // Label lines are ~350 bytes; a close guess avoids regrowing big vectors.
@@ -346,11 +364,22 @@ pub fn parse_shard(path: &Path, bytes: &[u8]) -> Result<ShardContents> {
                 "{}:{line_no}: torn last line (a write interrupted by a crash); skipped",
                 path.display()
             )),
-            Err(why) => bail!("{}:{line_no}: {why}", path.display()),
+            Err(why) => {
+                let msg = format!("{}:{line_no}: {why}", path.display());
+                match errors.as_deref_mut() {
+                    Some(all) => all.push(msg),
+                    None => bail!(msg),
+                }
+            }
         }
     }
-    let unmatched = apply_retractions_report(&out.records, &out.line_numbers);
-    for line in unmatched {
+    // Only undo can leave a retraction unmatched; most shards have none, skip the pass then.
+    let unmatched = if out.records.iter().any(|r| matches!(r, Record::Retract(_))) {
+        effective_indices(&out.records).1
+    } else {
+        Vec::new()
+    };
+    for line in unmatched.into_iter().map(|i| out.line_numbers[i]) {
         out.warnings.push(format!(
             "{}:{line}: retraction of a pair with no label to retract; ignored",
             path.display()
@@ -363,54 +392,47 @@ pub fn parse_shard(path: &Path, bytes: &[u8]) -> Result<ShardContents> {
 /// (pair, annotator) the latest label not retracted. Also returns how many retractions had no
 /// label to retract (they are ignored).
 pub fn apply_retractions(records: impl IntoIterator<Item = Record>) -> (Vec<PairLabel>, usize) {
-    let mut slots: Vec<Option<PairLabel>> = Vec::new();
-    let mut stacks: HashMap<(PairId, String), Vec<usize>> = HashMap::new();
-    let mut unmatched = 0;
-    for record in records {
-        match record {
-            Record::Label(l) => {
-                let key = (l.pair.clone(), l.annotator.clone());
-                stacks.entry(key).or_default().push(slots.len());
-                slots.push(Some(l));
-            }
-            Record::Retract(r) => match stacks.get_mut(&(r.pair, r.annotator)) {
-                Some(stack) if !stack.is_empty() => {
-                    let i = stack.pop().expect("not empty");
-                    slots[i] = None;
-                }
-                _ => unmatched += 1,
-            },
-        }
-    }
-    // Only the top of each stack is in effect; the labels under it were superseded.
-    let mut keep = vec![false; slots.len()];
-    for stack in stacks.values() {
-        if let Some(&top) = stack.last() {
-            keep[top] = true;
-        }
-    }
-    let labels = slots
+    let records: Vec<Record> = records.into_iter().collect();
+    let (keep, unmatched) = effective_indices(&records);
+    let labels = records
         .into_iter()
         .zip(keep)
-        .filter_map(|(l, k)| if k { l } else { None })
+        .filter_map(|(r, k)| match r {
+            Record::Label(l) if k => Some(l),
+            _ => None,
+        })
         .collect();
-    (labels, unmatched)
+    (labels, unmatched.len())
 }
 
-// Line numbers of retractions that have nothing to retract.
-fn apply_retractions_report(records: &[Record], lines: &[usize]) -> Vec<usize> {
-    let mut depth: HashMap<(&PairId, &str), usize> = HashMap::new();
+/// Which records are effective labels, and the indices of retractions with nothing to retract.
+fn effective_indices(records: &[Record]) -> (Vec<bool>, Vec<usize>) {
+    // Per (pair, annotator) a stack of label indices, kept as a linked list through `below`
+    // so that a key costs no allocation of its own (shards can hold a million labels).
+    const NONE: usize = usize::MAX;
+    let mut below = vec![NONE; records.len()];
+    let mut top: HashMap<(&str, &str), usize> = HashMap::with_capacity(records.len());
     let mut unmatched = Vec::new();
-    for (r, &line) in records.iter().zip(lines) {
-        match r {
-            Record::Label(l) => *depth.entry((&l.pair, l.annotator.as_str())).or_default() += 1,
-            Record::Retract(r) => match depth.get_mut(&(&r.pair, r.annotator.as_str())) {
-                Some(d) if *d > 0 => *d -= 1,
-                _ => unmatched.push(line),
+    for (i, record) in records.iter().enumerate() {
+        match record {
+            Record::Label(l) => {
+                let t = top.entry((&l.pair.0, &l.annotator)).or_insert(NONE);
+                below[i] = std::mem::replace(t, i);
+            }
+            Record::Retract(r) => match top.get_mut(&(r.pair.0.as_str(), r.annotator.as_str())) {
+                Some(t) if *t != NONE => *t = below[*t],
+                _ => unmatched.push(i),
             },
         }
     }
-    unmatched
+    // Only the top of each stack is in effect; retracted ones were popped, the rest superseded.
+    let mut keep = vec![false; records.len()];
+    for &t in top.values() {
+        if t != NONE {
+            keep[t] = true;
+        }
+    }
+    (keep, unmatched)
 }
 
 /// The shard files in `dir` and its subdirectories (`*.jsonl`), sorted.

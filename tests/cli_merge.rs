@@ -1,0 +1,169 @@
+//! `wrizz merge`, `wrizz stats` and `wrizz validate` on shards written through ShardWriter.
+
+mod common;
+use common::*;
+use std::path::Path;
+use wrizz::labels::files::read_labels_file;
+use wrizz::labels::format::{Answer, Ordinal, PairLabel, Record, Retraction};
+use wrizz::labels::plan::{Plan, PlanSettings};
+use wrizz::labels::shard::ShardWriter;
+
+fn label_of(plan: &Plan, pair: usize, t: i8, who: &str) -> PairLabel {
+    let p = &plan.pairs[pair];
+    PairLabel {
+        pair: p.id.clone(),
+        kind: p.kind,
+        a: p.a.clone(),
+        b: p.b.clone(),
+        answer: Answer::Ordinal(Ordinal::from_t(t).unwrap()),
+        annotator: who.into(),
+        time: format!("2026-12-13T06:00:{pair:02}.000Z"),
+        shown_ms: 700,
+    }
+}
+
+/// Images, a plan of 9 pairs, and shards: ann labels 0..6 (undoing one), bob labels 3..9,
+/// agreeing on 3 and 4, disagreeing on 5, and skipping 8.
+fn setup(root: &Path) -> Plan {
+    write_pngs(&root.join("images"), 6, 30, 20);
+    let plan = Plan::for_directory(&root.join("images"), PlanSettings::default()).unwrap();
+    let shards = root.join("shards");
+    let mut ann = ShardWriter::create(&shards, "ann").unwrap();
+    for i in 0..6 {
+        ann.append(&Record::Label(label_of(&plan, i, 1, "ann")))
+            .unwrap();
+    }
+    ann.append(&Record::Retract(Retraction {
+        pair: plan.pairs[0].id.clone(),
+        annotator: "ann".into(),
+        time: "2026-12-13T06:01:00.000Z".into(),
+    }))
+    .unwrap();
+    let mut bob = ShardWriter::create(&shards, "bob").unwrap();
+    for (i, t) in [(3, 1), (4, 1), (5, -1), (6, 0), (7, 0)] {
+        bob.append(&Record::Label(label_of(&plan, i, t, "bob")))
+            .unwrap();
+    }
+    let mut skip = label_of(&plan, 8, 0, "bob");
+    skip.answer = Answer::Skip;
+    bob.append(&Record::Label(skip)).unwrap();
+    plan
+}
+
+#[test]
+fn merge_counts_resolves_conflicts_and_is_idempotent() {
+    let t = tempfile::tempdir().unwrap();
+    setup(t.path());
+    let shards = t.path().join("shards");
+    let merged = t.path().join("merged.json");
+    let out = ok(&["merge", s(&shards), "-o", s(&merged)]);
+    // ann: 1..6 (5 labels), bob: 3..8 (5 ordinal + 1 skip); pair 5 conflicts and majority
+    // drops it on the 1-1 tie: 10 - 2 = 8 ordinal labels.
+    assert!(
+        out.contains("conflicts                1   pairs, policy majority, 2 labels dropped"),
+        "{out}"
+    );
+    assert!(out.contains("ann vs bob"), "{out}");
+    assert!(out.contains("conflict: pair"), "{out}");
+    let labels = read_labels_file(&merged).unwrap();
+    assert_eq!(
+        labels.iter().filter(|l| l.answer != Answer::Skip).count(),
+        8
+    );
+    assert_eq!(labels.len(), 9);
+    // Agreement over pairs 3, 4, 5: 2 of 3.
+    assert!(out.contains("66.7%   over 3 rating pairs"), "{out}");
+
+    // Merging again, the output among the inputs, changes nothing.
+    let first = std::fs::read(&merged).unwrap();
+    ok(&["merge", s(&shards), s(&merged), "-o", s(&merged)]);
+    assert_eq!(std::fs::read(&merged).unwrap(), first);
+
+    let keep = t.path().join("keep.json");
+    ok(&[
+        "merge",
+        s(&shards),
+        "-o",
+        s(&keep),
+        "--conflicts",
+        "keep-all",
+    ]);
+    assert_eq!(read_labels_file(&keep).unwrap().len(), 11);
+    let drop = t.path().join("drop.json");
+    ok(&["merge", s(&shards), "-o", s(&drop), "--conflicts", "drop"]);
+    assert_eq!(read_labels_file(&drop).unwrap().len(), 9);
+}
+
+#[test]
+fn stats_json_has_the_documented_keys() {
+    let t = tempfile::tempdir().unwrap();
+    setup(t.path());
+    let out = ok(&["stats", "--json", s(&t.path().join("shards"))]);
+    let v: serde_json::Value = serde_json::from_str(&out).expect("one JSON object");
+    assert_eq!(v["labels"], 10);
+    assert_eq!(v["skipped"], 1);
+    assert_eq!(v["conflicts"], 1);
+    assert_eq!(v["by_value"]["1"], 7);
+    assert_eq!(v["by_value"]["-1"], 1);
+    assert_eq!(v["by_value"]["0"], 2);
+    assert_eq!(v["annotators"]["ann"]["labels"], 5);
+    assert_eq!(v["annotators"]["bob"]["skipped"], 1);
+    assert_eq!(v["agreement"]["pairs"], 3);
+    let table = ok(&["stats", s(&t.path().join("shards"))]);
+    assert!(
+        table.contains("B more (t=1)") && table.contains("bob"),
+        "{table}"
+    );
+}
+
+#[test]
+fn torn_tail_is_a_warning_and_a_bad_line_an_error_naming_file_and_line() {
+    let t = tempfile::tempdir().unwrap();
+    setup(t.path());
+    let shards = t.path().join("shards");
+    let shard = std::fs::read_dir(&shards)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_str().unwrap().starts_with("bob-"))
+        .unwrap();
+    let good = std::fs::read(&shard).unwrap();
+    let mut torn = good.clone();
+    torn.extend_from_slice(b"{\"schema\":1,\"op\":\"lab");
+    std::fs::write(&shard, &torn).unwrap();
+    let o = wrizz(&["stats", "--json", s(&shards)]);
+    assert!(o.status.success());
+    assert!(stderr(&o).contains(":7: torn last line"), "{}", stderr(&o));
+
+    let mut bad = good.clone();
+    bad.extend_from_slice(b"{\"schema\":1,\"op\":\"label\"}\n");
+    std::fs::write(&shard, &bad).unwrap();
+    let merged = t.path().join("m.json");
+    let err = fails(&["merge", s(&shards), "-o", s(&merged)]);
+    let name = shard.file_name().unwrap().to_str().unwrap();
+    assert!(err.contains(&format!("{name}:7:")), "{err}");
+    assert!(!merged.exists());
+    let err = fails(&["validate", s(&shards)]);
+    assert!(
+        err.contains(&format!("{name}:7:")) && err.contains("1 problem"),
+        "{err}"
+    );
+
+    let err = fails(&["merge", s(&t.path().join("missing")), "-o", s(&merged)]);
+    assert!(err.contains("missing: no such file"), "{err}");
+}
+
+#[test]
+fn validate_checks_labels_against_images() {
+    let t = tempfile::tempdir().unwrap();
+    setup(t.path());
+    let images = t.path().join("images");
+    let shards = t.path().join("shards");
+    let merged = t.path().join("merged.json");
+    ok(&["merge", s(&shards), "-o", s(&merged)]);
+    let out = ok(&["validate", s(&shards), s(&merged), "--images", s(&images)]);
+    assert!(out.contains("agree with 6 images"), "{out}");
+    write_png(&images.join("img03.png"), 30, 20, 99);
+    let err = fails(&["validate", s(&shards), s(&merged), "--images", s(&images)]);
+    assert!(err.contains("img03.png changed"), "{err}");
+    assert!(err.contains("merged.json"), "{err}");
+}

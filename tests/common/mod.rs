@@ -1,0 +1,63 @@
+//! Shared helpers of the CLI tests: tiny generated PNGs and running the real binary.
+#![allow(dead_code)]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+/// Writes `n` distinct w x h PNGs named img00.png, img01.png, ... into `dir`.
+pub fn write_pngs(dir: &Path, n: usize, w: u32, h: u32) {
+    std::fs::create_dir_all(dir).unwrap();
+    for i in 0..n {
+        write_png(&dir.join(format!("img{i:02}.png")), w, h, i as u8);
+    }
+}
+
+pub fn write_png(path: &Path, w: u32, h: u32, shade: u8) {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([shade.wrapping_mul(37), (x * 7) as u8, (y * 5) as u8])
+    });
+    img.save(path).unwrap();
+}
+
+/// Runs `wrizz ARGS` and returns its output.
+pub fn wrizz(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(args)
+        .output()
+        .expect("the wrizz binary runs")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Runs and asserts success, returning stdout.
+pub fn ok(args: &[&str]) -> String {
+    let o = wrizz(args);
+    assert!(
+        o.status.success(),
+        "wrizz {args:?} failed:\nstdout: {}\nstderr: {}",
+        stdout(&o),
+        stderr(&o)
+    );
+    stdout(&o)
+}
+
+/// Runs and asserts failure, returning stderr + stdout.
+pub fn fails(args: &[&str]) -> String {
+    let o = wrizz(args);
+    assert!(
+        !o.status.success(),
+        "wrizz {args:?} should have failed:\nstdout: {}",
+        stdout(&o)
+    );
+    format!("{}{}", stderr(&o), stdout(&o))
+}
+
+pub fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
