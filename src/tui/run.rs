@@ -173,7 +173,15 @@ pub fn run(session: Session) -> Result<Summary> {
             signal: None,
         });
     }
-    let mut writer = ShardWriter::create(&session.shard_dir, &session.annotator)?;
+    // The shard is created at the first record, so a session that labels nothing leaves no
+    // empty file; the directory is checked now so a bad path fails before the screen opens.
+    std::fs::create_dir_all(&session.shard_dir).with_context(|| {
+        format!(
+            "cannot create shard directory {}",
+            session.shard_dir.display()
+        )
+    })?;
+    let mut writer: Option<ShardWriter> = None;
     let expected = expected_images(&start.pending, &session.images_root);
     let t0 = Instant::now();
     let clock = || Clock {
@@ -238,7 +246,12 @@ pub fn run(session: Session) -> Result<Summary> {
                 for effect in state.update(action, &clock()) {
                     match effect {
                         Effect::Append(record) => {
-                            if let Err(e) = writer.append(&record) {
+                            let appended = match &mut writer {
+                                Some(w) => w.append(&record),
+                                None => ShardWriter::create(&session.shard_dir, &session.annotator)
+                                    .and_then(|w| writer.insert(w).append(&record)),
+                            };
+                            if let Err(e) = appended {
                                 failure = Some(e);
                                 break 'session;
                             }
@@ -265,7 +278,7 @@ pub fn run(session: Session) -> Result<Summary> {
     Ok(Summary {
         labels: state.history().len(),
         records: state.records_written,
-        shard: Some(writer.path().to_path_buf()),
+        shard: writer.as_ref().map(|w| w.path().to_path_buf()),
         done: state.done(),
         total: state.total,
         bad_images: state.bad_images.clone().into_iter().collect(),

@@ -1,0 +1,290 @@
+//! End to end: the real `wrizz label` in a real terminal (tmux), driven by keystrokes.
+//! Labels 10 pairs, undoes one, quits and checks the shard record by record; then kills a
+//! session with SIGKILL mid-way and checks the next one resumes with nothing acknowledged lost.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use wrizz::labels::format::{Answer, Ordinal, PairId, Record};
+use wrizz::labels::plan::{scan_images, Plan, PlanSettings};
+use wrizz::labels::shard::{apply_retractions, list_shards, read_shard};
+
+const BIN: &str = env!("CARGO_BIN_EXE_wrizz");
+
+/// A private tmux server (own socket), killed when dropped.
+struct Tmux {
+    socket: String,
+}
+
+impl Tmux {
+    fn new() -> Tmux {
+        let ok = Command::new("tmux").arg("-V").output();
+        if !ok.map(|o| o.status.success()).unwrap_or(false) {
+            panic!(
+                "tmux is not installed: run `make test`, which installs it (apt-get install tmux)"
+            );
+        }
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos();
+        Tmux {
+            socket: format!("wrizz-e2e-{}-{nanos}", std::process::id()),
+        }
+    }
+
+    fn cmd(&self, args: &[&str]) -> String {
+        let out = Command::new("tmux")
+            .arg("-L")
+            .arg(&self.socket)
+            .args(args)
+            .output()
+            .expect("running tmux");
+        assert!(
+            out.status.success(),
+            "tmux {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
+    /// Starts `wrizz label` in a new 160x48 session; its pid goes to `pid_file`.
+    fn start(&self, name: &str, dir: &Path, pid_file: &Path) {
+        let script = format!(
+            "echo $$ > '{pid}'; cd '{dir}' && env COLORTERM=truecolor TERM=xterm-256color '{bin}' label plan.json --annotator e2e --shard-dir labels; echo WRIZZ-EXIT=$?; sleep 120",
+            pid = pid_file.display(),
+            dir = dir.display(),
+            bin = BIN
+        );
+        // `sh -c` with `exec` would lose the exit line; the binary runs as the shell's child
+        // and its own pid is found with pgrep below.
+        self.cmd(&[
+            "new-session",
+            "-d",
+            "-x",
+            "160",
+            "-y",
+            "48",
+            "-s",
+            name,
+            "sh",
+            "-c",
+            &script,
+        ]);
+    }
+
+    fn screen(&self, name: &str) -> String {
+        self.cmd(&["capture-pane", "-p", "-t", name])
+    }
+
+    /// Polls the screen until `pred` holds, or fails with the screen after 30 s.
+    fn wait_for(&self, name: &str, what: &str, pred: impl Fn(&str) -> bool) -> String {
+        let start = Instant::now();
+        loop {
+            let s = self.screen(name);
+            if pred(&s) {
+                return s;
+            }
+            if start.elapsed() > Duration::from_secs(30) {
+                panic!("timed out waiting for {what}; screen:\n{s}");
+            }
+            std::thread::sleep(Duration::from_millis(40));
+        }
+    }
+
+    fn wait_text(&self, name: &str, text: &str) -> String {
+        self.wait_for(name, text, |s| s.contains(text))
+    }
+
+    fn keys(&self, name: &str, key: &str) {
+        self.cmd(&["send-keys", "-t", name, key]);
+    }
+}
+
+impl Drop for Tmux {
+    fn drop(&mut self) {
+        let _ = Command::new("tmux")
+            .args(["-L", &self.socket, "kill-server"])
+            .output();
+    }
+}
+
+fn shown_pair(screen: &str) -> PairId {
+    let title = screen.lines().next().unwrap_or("");
+    let at = title.find(" pair ").expect("a pair in the title") + 6;
+    PairId(title[at..at + 16].to_string())
+}
+
+fn write_dataset(dir: &Path) -> Plan {
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    for i in 0..10u32 {
+        let img = image::RgbImage::from_fn(48, 32, |x, y| {
+            image::Rgb([(x * 5 + i * 20) as u8, (y * 7) as u8, (i * 25) as u8])
+        });
+        img.save(images.join(format!("frame{i:02}.png"))).unwrap();
+    }
+    // Image paths in the plan are relative to the plan file's directory.
+    let scanned = scan_images(dir).unwrap();
+    let plan = Plan::new(scanned, PlanSettings::default()).unwrap();
+    plan.save(&dir.join("plan.json")).unwrap();
+    plan
+}
+
+fn effective(shards: &[PathBuf]) -> Vec<(PairId, Answer)> {
+    let mut out = Vec::new();
+    for s in shards {
+        let c = read_shard(s).unwrap();
+        assert!(c.warnings.is_empty(), "{}: {:?}", s.display(), c.warnings);
+        out.extend(
+            apply_retractions(c.records)
+                .0
+                .into_iter()
+                .map(|l| (l.pair, l.answer)),
+        );
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn label_undo_quit_then_resume_after_sigkill() {
+    let tmux = Tmux::new();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let plan = write_dataset(dir);
+    let total = plan.pairs.len();
+    assert!(total >= 14, "plan has {total} pairs");
+    let pid_file = dir.join("pid");
+
+    // Session 1: 10 labels, one undo, quit.
+    tmux.start("one", dir, &pid_file);
+    let mut screen = tmux.wait_text("one", &format!(" 0/{total} done"));
+    let keys = [
+        "Left", "Right", "Down", "s", "a", "d", "=", "x", "Left", "Right",
+    ];
+    let answers = [
+        Answer::Ordinal(Ordinal::AMore),
+        Answer::Ordinal(Ordinal::BMore),
+        Answer::Ordinal(Ordinal::Equal),
+        Answer::Ordinal(Ordinal::Equal),
+        Answer::Ordinal(Ordinal::AMore),
+        Answer::Ordinal(Ordinal::BMore),
+        Answer::Ordinal(Ordinal::Equal),
+        Answer::Skip,
+        Answer::Ordinal(Ordinal::AMore),
+        Answer::Ordinal(Ordinal::BMore),
+    ];
+    let mut expected = Vec::new();
+    for (i, (key, answer)) in keys.iter().zip(answers).enumerate() {
+        let pair = shown_pair(&screen);
+        tmux.keys("one", key);
+        screen = tmux.wait_text("one", &format!(" {}/{total} done", i + 1));
+        assert_ne!(shown_pair(&screen), pair, "the next pair is shown");
+        expected.push((pair, answer));
+    }
+    tmux.keys("one", "u");
+    screen = tmux.wait_text("one", &format!(" 9/{total} done"));
+    let undone = expected.pop().unwrap();
+    assert_eq!(shown_pair(&screen), undone.0, "the undone pair is back");
+    assert!(
+        screen.contains("UNDONE: was B more traversable"),
+        "{screen}"
+    );
+    tmux.keys("one", "q");
+    let screen = tmux.wait_text("one", "WRIZZ-EXIT=0");
+    assert!(
+        screen.contains("9 labels this session (11 records)"),
+        "{screen}"
+    );
+
+    let shards = list_shards(&dir.join("labels")).unwrap();
+    assert_eq!(shards.len(), 1);
+    let records = read_shard(&shards[0]).unwrap().records;
+    assert_eq!(records.len(), 11, "10 labels and 1 retraction");
+    match &records[10] {
+        Record::Retract(r) => {
+            assert_eq!(r.pair, undone.0);
+            assert_eq!(r.annotator, "e2e");
+        }
+        other => panic!("last record should be the retraction: {other:?}"),
+    }
+    for r in &records[..10] {
+        let Record::Label(l) = r else { panic!("{r:?}") };
+        let planned = plan.pairs.iter().find(|p| p.id == l.pair).unwrap();
+        assert_eq!((&l.a, &l.b, l.kind), (&planned.a, &planned.b, planned.kind));
+        assert_eq!(l.annotator, "e2e");
+        assert!(l.time.ends_with('Z') && l.time.len() == 24, "{}", l.time);
+    }
+    let mut want = expected.clone();
+    want.sort();
+    assert_eq!(effective(&shards), want);
+
+    // Session 2: resumes at 9, labels two, then is killed with SIGKILL.
+    tmux.start("two", dir, &pid_file);
+    let mut screen = tmux.wait_text("two", &format!(" 9/{total} done"));
+    assert_eq!(
+        shown_pair(&screen),
+        undone.0,
+        "the undone pair is first again"
+    );
+    for (i, key) in ["d", "a"].iter().enumerate() {
+        let pair = shown_pair(&screen);
+        tmux.keys("two", key);
+        screen = tmux.wait_text("two", &format!(" {}/{total} done", 10 + i));
+        let answer = if *key == "d" {
+            Answer::Ordinal(Ordinal::BMore)
+        } else {
+            Answer::Ordinal(Ordinal::AMore)
+        };
+        expected.push((pair, answer));
+    }
+    let shell: u32 = std::fs::read_to_string(&pid_file)
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    let child = Command::new("pgrep")
+        .args(["-P", &shell.to_string()])
+        .output()
+        .unwrap();
+    let pid = String::from_utf8_lossy(&child.stdout)
+        .lines()
+        .next()
+        .expect("the labeler's pid")
+        .trim()
+        .to_string();
+    // A label in flight: its key may or may not be acknowledged before the kill.
+    tmux.keys("two", "s");
+    let killed = Command::new("kill").args(["-9", &pid]).status().unwrap();
+    assert!(killed.success());
+    tmux.wait_text("two", "WRIZZ-EXIT=137");
+
+    // Session 3: everything acknowledged is there.
+    tmux.start("three", dir, &pid_file);
+    let screen = tmux.wait_for("three", "the resumed session", |s| {
+        s.contains(&format!(" 11/{total} done")) || s.contains(&format!(" 12/{total} done"))
+    });
+    let in_flight_saved = screen.contains(&format!(" 12/{total} done"));
+    tmux.keys("three", "q");
+    tmux.wait_text("three", "WRIZZ-EXIT=0");
+    let shards = list_shards(&dir.join("labels")).unwrap();
+    let got = effective(&shards);
+    let mut want = expected.clone();
+    want.sort();
+    if in_flight_saved {
+        assert_eq!(got.len(), 12);
+        for w in &want {
+            assert!(got.contains(w), "lost {w:?}");
+        }
+    } else {
+        assert_eq!(got, want);
+    }
+    // The session that only quit wrote no shard of its own.
+    let nonempty = shards
+        .iter()
+        .filter(|s| std::fs::metadata(s).unwrap().len() > 0)
+        .count();
+    assert_eq!(nonempty, 2, "{shards:?}");
+}
