@@ -51,8 +51,10 @@ impl Tmux {
 
     /// Starts `wrizz label` in a new 160x48 session; its pid goes to `pid_file`.
     fn start(&self, name: &str, dir: &Path, pid_file: &Path) {
+        // After the labeler exits: its exit status, and whether the tty is back in canonical
+        // mode (raw mode off).
         let script = format!(
-            "echo $$ > '{pid}'; cd '{dir}' && env COLORTERM=truecolor TERM=xterm-256color '{bin}' label plan.json --annotator e2e --shard-dir labels; echo WRIZZ-EXIT=$?; sleep 120",
+            "echo $$ > '{pid}'; cd '{dir}' && env COLORTERM=truecolor TERM=xterm-256color '{bin}' label plan.json --annotator e2e --shard-dir labels; echo WRIZZ-EXIT=$?; stty -a | tr ' ;' '\\n\\n' | grep -x -e icanon -e -icanon | sed 's/^/TTY=/'; sleep 120",
             pid = pid_file.display(),
             dir = dir.display(),
             bin = BIN
@@ -97,6 +99,19 @@ impl Tmux {
         self.wait_for(name, text, |s| s.contains(text))
     }
 
+    /// (alternate screen on, cursor visible) as tmux sees the pane.
+    fn modes(&self, name: &str) -> (bool, bool) {
+        let out = self.cmd(&[
+            "display-message",
+            "-p",
+            "-t",
+            name,
+            "#{alternate_on} #{cursor_flag}",
+        ]);
+        let mut it = out.split_whitespace();
+        (it.next() == Some("1"), it.next() == Some("1"))
+    }
+
     fn keys(&self, name: &str, key: &str) {
         self.cmd(&["send-keys", "-t", name, key]);
     }
@@ -114,6 +129,21 @@ fn shown_pair(screen: &str) -> PairId {
     let title = screen.lines().next().unwrap_or("");
     let at = title.find(" pair ").expect("a pair in the title") + 6;
     PairId(title[at..at + 16].to_string())
+}
+
+/// The pid of the labeler: the child of the shell that wrote `pid_file`.
+fn labeler_pid(pid_file: &Path) -> String {
+    let shell = std::fs::read_to_string(pid_file)
+        .unwrap()
+        .trim()
+        .to_string();
+    let child = Command::new("pgrep").args(["-P", &shell]).output().unwrap();
+    String::from_utf8_lossy(&child.stdout)
+        .lines()
+        .next()
+        .expect("the labeler's pid")
+        .trim()
+        .to_string()
 }
 
 fn write_dataset(dir: &Path) -> Plan {
@@ -240,21 +270,7 @@ fn label_undo_quit_then_resume_after_sigkill() {
         };
         expected.push((pair, answer));
     }
-    let shell: u32 = std::fs::read_to_string(&pid_file)
-        .unwrap()
-        .trim()
-        .parse()
-        .unwrap();
-    let child = Command::new("pgrep")
-        .args(["-P", &shell.to_string()])
-        .output()
-        .unwrap();
-    let pid = String::from_utf8_lossy(&child.stdout)
-        .lines()
-        .next()
-        .expect("the labeler's pid")
-        .trim()
-        .to_string();
+    let pid = labeler_pid(&pid_file);
     // A label in flight: its key may or may not be acknowledged before the kill.
     tmux.keys("two", "s");
     let killed = Command::new("kill").args(["-9", &pid]).status().unwrap();
@@ -287,4 +303,54 @@ fn label_undo_quit_then_resume_after_sigkill() {
         .filter(|s| std::fs::metadata(s).unwrap().len() > 0)
         .count();
     assert_eq!(nonempty, 2, "{shards:?}");
+}
+
+#[test]
+fn sigterm_and_sighup_restore_the_terminal_and_keep_the_shard() {
+    let tmux = Tmux::new();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let plan = write_dataset(dir);
+    let total = plan.pairs.len();
+    let pid_file = dir.join("pid");
+    for (round, signal) in ["TERM", "HUP"].iter().enumerate() {
+        let name = format!("sig{signal}");
+        tmux.start(&name, dir, &pid_file);
+        let done_before = 2 * round;
+        tmux.wait_text(&name, &format!(" {done_before}/{total} done"));
+        assert_eq!(
+            tmux.modes(&name),
+            (true, false),
+            "alternate screen, cursor hidden"
+        );
+        for i in 1..=2 {
+            tmux.keys(&name, "Right");
+            tmux.wait_text(&name, &format!(" {}/{total} done", done_before + i));
+        }
+        let pid = labeler_pid(&pid_file);
+        let sent = Command::new("kill")
+            .args([&format!("-{signal}"), &pid])
+            .status()
+            .unwrap();
+        assert!(sent.success());
+        let screen = tmux.wait_text(&name, "TTY=");
+        assert!(screen.contains("WRIZZ-EXIT=0"), "{screen}");
+        assert!(
+            screen.contains(&format!("stopped by SIG{signal}")),
+            "{screen}"
+        );
+        assert!(screen.contains("TTY=icanon"), "raw mode left on:\n{screen}");
+        assert_eq!(
+            tmux.modes(&name),
+            (false, true),
+            "alternate screen left, cursor shown"
+        );
+    }
+    let shards = list_shards(&dir.join("labels")).unwrap();
+    assert_eq!(shards.len(), 2, "one shard per session");
+    let got = effective(&shards);
+    assert_eq!(got.len(), 4);
+    assert!(got
+        .iter()
+        .all(|(_, a)| *a == Answer::Ordinal(Ordinal::BMore)));
 }

@@ -199,3 +199,19 @@ mod tests {
         assert!(table.contains("| Left, a | A is more traversable (t = -1) |"));
     }
 }
+
+#[cfg(test)]
+mod doc_tests {
+    #[test]
+    fn docs_key_table_matches_the_key_table() {
+        let doc = std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/labeling.md"),
+        )
+        .expect("docs/labeling.md");
+        assert!(
+            doc.contains(&super::markdown_table()),
+            "docs/labeling.md's key table is out of date; paste keys::markdown_table():\n{}",
+            super::markdown_table()
+        );
+    }
+}

@@ -235,8 +235,12 @@ pub fn run(session: Session) -> Result<Summary> {
             .iter()
             .any(|n| !state.images.contains_key(n));
         let timeout = Duration::from_millis(if loading { 10 } else { 200 });
-        if !event::poll(timeout)? {
-            continue;
+        match event::poll(timeout) {
+            Ok(true) => {}
+            Ok(false) => continue,
+            // A signal arriving during the wait: the flags are checked at the top.
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e.into()),
         }
         match event::read()? {
             Event::Key(key) => {
