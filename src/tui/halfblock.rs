@@ -251,6 +251,9 @@ pub fn paint(buf: &mut Buffer, fit: &Fit, img: &RgbImage, mode: ColorMode) {
     }
 }
 
+/// How many half-block pixels one source pixel becomes in the loupe.
+pub const LOUPE_ZOOM: u32 = 2;
+
 /// A crop of `src` around `p` magnified to `out_w` x `out_h` pixels (nearest neighbour, so source
 /// pixels show as blocks), and where `p` lands in it. The window is shifted, not shrunk, at the
 /// image borders.
@@ -258,8 +261,8 @@ pub fn loupe(src: &RgbImage, p: Point, out_w: u32, out_h: u32) -> (RgbImage, (u3
     let (sw, sh) = src.dimensions();
     let out_w = out_w.max(1);
     let out_h = out_h.max(1);
-    // About 1/10 of the image's short side, at least 12 source pixels tall.
-    let win_h = (sw.min(sh) / 10).max(12).min(sh);
+    // Magnified LOUPE_ZOOM times (at least 8 source pixels tall, at most the whole image).
+    let win_h = (out_h / LOUPE_ZOOM).max(8).min(sh);
     let win_w = ((win_h as u64 * out_w as u64 / out_h as u64) as u32).clamp(1, sw);
     let x0 = p.x.saturating_sub(win_w / 2).min(sw - win_w);
     let y0 = p.y.saturating_sub(win_h / 2).min(sh - win_h);

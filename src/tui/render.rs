@@ -368,7 +368,7 @@ fn draw_loupe(state: &State, frame: &mut Frame, r: Rect, ep: &Endpoint, color: R
     }
     let (w, h) = (r.width as u32, 2 * r.height as u32);
     let (mut img, (px, py)) = halfblock::loupe(&pic.src, ep.point(), w, h);
-    halfblock::draw_crosshair(&mut img, px, py, color, halfblock::arm_for(w, h));
+    halfblock::draw_crosshair(&mut img, px, py, color, halfblock::arm_for(w, h).max(5));
     let fit = Fit {
         area: r,
         src_w: w,
