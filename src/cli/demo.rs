@@ -1,9 +1,66 @@
-//! `wrizz demo` (stub: replaced by its issue's work).
+//! `wrizz demo`: the whole pipeline on synthetic scenes in a few minutes on a CPU.
+
+use std::path::PathBuf;
 
 /// Arguments of `wrizz demo`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+#[command(
+    after_help = "Synthesises scenes with known traversability, plans point pairs on them, answers them with a simulated annotator, trains on CPU at a reduced resolution and prints the HDR of the untrained and the trained model on held-out scenes. Everything goes under --out (default demo-out/)."
+)]
+pub struct Args {
+    /// Output directory (scenes, labels, run, heatmaps).
+    #[arg(long, default_value = "demo-out", value_name = "DIR")]
+    pub out: PathBuf,
+    /// Training epochs.
+    #[arg(long, default_value_t = 12)]
+    pub epochs: usize,
+    /// Training scenes (test scenes are a third of this).
+    #[arg(long, default_value_t = 48)]
+    pub scenes: u64,
+    /// Train with the mean teacher (slower; pays off on long runs, not in a short demo).
+    #[arg(long)]
+    pub mean_teacher: bool,
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+}
 
+#[cfg(not(feature = "train"))]
 pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`wrizz demo` is not implemented yet")
+    anyhow::bail!(super::train::NO_TRAIN_FEATURE)
+}
+
+#[cfg(feature = "train")]
+pub fn run(args: Args) -> anyhow::Result<()> {
+    use crate::train::demo::{run, DemoConfig};
+    let started = std::time::Instant::now();
+    let mut cfg = DemoConfig::new(args.out.clone());
+    cfg.epochs = args.epochs;
+    cfg.train_scenes = args.scenes;
+    cfg.test_scenes = (args.scenes / 3).max(2);
+    cfg.mean_teacher = args.mean_teacher;
+    cfg.seed = args.seed;
+    let stop = super::train::stop_flag()?;
+    let r = run(&cfg, stop, &|m| println!("{m}"))?;
+    println!();
+    print!("{}", r.table);
+    println!();
+    let hdr = |r: &crate::metrics::HdrReport| {
+        r.table_i
+            .all
+            .map_or("-".into(), |v| format!("{:.1}%", 100.0 * v))
+    };
+    println!(
+        "HDR at tau 0.25 on held-out scenes: untrained {} -> trained {} (lower is better)",
+        hdr(&r.untrained),
+        hdr(&r.trained)
+    );
+    println!("outputs in {}/:", args.out.display());
+    println!("  scenes/{{train,test}}/images, scenes/*/traversability  synthetic scenes and ground truth");
+    println!("  labels/train.labels.json, labels/test.labels.json     simulated labels");
+    println!("  run/best.safetensors (+ .json)                        trained checkpoint");
+    for h in &r.heatmaps {
+        println!("  {}", h.display());
+    }
+    println!("finished in {:.0} s", started.elapsed().as_secs_f64());
+    Ok(())
 }

@@ -1,9 +1,52 @@
-//! `wrizz eval` (stub: replaced by its issue's work).
+//! `wrizz eval`: HDR tables of checkpoints on labeled pairs.
+
+use std::path::PathBuf;
+
+use super::train::DeviceArg;
 
 /// Arguments of `wrizz eval`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+#[command(
+    after_help = "Example:\n  wrizz eval --model runs/a runs/b/best.safetensors --images data/images --labels test.labels.json\n\nPrints Table I (HDR, HDR= and HDR≠ at tau 0.25) and Table II (HDR at tau 0.1, 0.25, 0.5), checkpoints side by side. Skipped labels are left out."
+)]
+pub struct Args {
+    /// Checkpoints (.safetensors) or run directories (their best.safetensors).
+    #[arg(long, value_name = "CKPT", num_args = 1.., required = true)]
+    pub model: Vec<PathBuf>,
+    /// Directory the labels' image paths are relative to.
+    #[arg(long, value_name = "DIR")]
+    pub images: PathBuf,
+    /// Label shards, directories of shards or merged label files to score against.
+    #[arg(long, value_name = "FILE", num_args = 1.., required = true)]
+    pub labels: Vec<PathBuf>,
+    /// Print JSON instead of tables.
+    #[arg(long)]
+    pub json: bool,
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    pub device: DeviceArg,
+}
 
+#[cfg(not(feature = "train"))]
 pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`wrizz eval` is not implemented yet")
+    anyhow::bail!(super::train::NO_TRAIN_FEATURE)
+}
+
+#[cfg(feature = "train")]
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let device = super::train::device(args.device)?;
+    let reports =
+        crate::train::infer::eval_checkpoints(&args.model, &args.images, &args.labels, device)?;
+    if args.json {
+        let models: Vec<serde_json::Value> = reports
+            .iter()
+            .map(|(name, r)| serde_json::json!({"model": name, "hdr": r}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({ "models": models }))?
+        );
+    } else {
+        print!("{}", crate::metrics::format_tables(&reports));
+    }
+    Ok(())
 }

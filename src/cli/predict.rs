@@ -1,9 +1,73 @@
-//! `wrizz predict` (stub: replaced by its issue's work).
+//! `wrizz predict`: traversability heatmaps for images.
+
+use std::path::PathBuf;
+
+use super::train::DeviceArg;
 
 /// Arguments of `wrizz predict`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+#[command(
+    after_help = "For each image writes <stem>.heatmap.png (warm = more traversable), <stem>.overlay.png (heatmap over the photo) and <stem>.trav.png (8-bit grayscale map, value/255 = traversability) into OUT_DIR."
+)]
+pub struct Args {
+    /// Checkpoint (.safetensors) or run directory (its best.safetensors).
+    #[arg(long, value_name = "CKPT")]
+    pub model: PathBuf,
+    /// Images, or directories of images.
+    #[arg(value_name = "IMAGES", required = true)]
+    pub images: Vec<PathBuf>,
+    /// Output directory.
+    #[arg(short = 'o', long = "out", value_name = "OUT_DIR")]
+    pub out: PathBuf,
+    /// Also show each heatmap in the terminal.
+    #[arg(long)]
+    pub show: bool,
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    pub device: DeviceArg,
+}
 
+#[cfg(not(feature = "train"))]
 pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`wrizz predict` is not implemented yet")
+    anyhow::bail!(super::train::NO_TRAIN_FEATURE)
+}
+
+#[cfg(feature = "train")]
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let device = super::train::device(args.device)?;
+    let mut files = Vec::new();
+    for p in &args.images {
+        if p.is_dir() {
+            for rel in crate::images::find_images(p)? {
+                files.push(crate::images::resolve(p, &rel));
+            }
+        } else if p.is_file() {
+            files.push(p.clone());
+        } else {
+            anyhow::bail!("{}: no such image or directory", p.display());
+        }
+    }
+    if files.is_empty() {
+        anyhow::bail!("no images found in the given paths");
+    }
+    let model = crate::train::checkpoint::load(&args.model, device)?;
+    let written = crate::train::predict::predict_images(&model, &files, &args.out, device)?;
+    for w in &written {
+        println!(
+            "{} -> {}, {}",
+            w.source.display(),
+            w.heatmap.display(),
+            w.overlay.display()
+        );
+        if args.show {
+            let conf = viuer::Config {
+                absolute_offset: false,
+                width: Some(60),
+                ..Default::default()
+            };
+            let img = image::open(&w.heatmap)?;
+            viuer::print(&img, &conf)
+                .map_err(|e| anyhow::anyhow!("showing {}: {e}", w.heatmap.display()))?;
+        }
+    }
+    Ok(())
 }

@@ -1,9 +1,48 @@
-//! `wrizz synth` (stub: replaced by its issue's work).
+//! `wrizz synth`: procedural outdoor scenes with ground-truth traversability.
+
+use std::path::PathBuf;
 
 /// Arguments of `wrizz synth`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+#[command(
+    after_help = "Writes DIR/images/scene_NNNN.png and DIR/traversability/scene_NNNN.png, an 8-bit grayscale map of the same size where value/255 is the ground-truth traversability (0 impassable, 255 best)."
+)]
+pub struct Args {
+    /// Output directory.
+    #[arg(short = 'o', long = "out", value_name = "DIR")]
+    pub out: PathBuf,
+    /// Number of scenes.
+    #[arg(long, default_value_t = 32)]
+    pub count: u64,
+    /// Scene size, WxH (width first).
+    #[arg(long, default_value = "424x240", value_name = "WxH")]
+    pub size: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`wrizz synth` is not implemented yet")
+/// Parses "WxH".
+pub fn parse_wxh(s: &str) -> anyhow::Result<(u32, u32)> {
+    let bad = || {
+        anyhow::anyhow!("--size must be WxH with sides of at least 8, e.g. 424x240; got \"{s}\"")
+    };
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    let w: u32 = w.trim().parse().map_err(|_| bad())?;
+    let h: u32 = h.trim().parse().map_err(|_| bad())?;
+    if w < 8 || h < 8 {
+        return Err(bad());
+    }
+    Ok((w, h))
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (w, h) = parse_wxh(&args.size)?;
+    let images = crate::synth::write_dataset(&args.out, args.count, w, h, args.seed)?;
+    println!(
+        "wrote {} scenes of {w}x{h} to {} (ground truth in {})",
+        args.count,
+        images.display(),
+        args.out.join("traversability").display()
+    );
+    Ok(())
 }

@@ -4,5 +4,11 @@
 //! augmented batches, `checkpoint` saves and loads runs, `trainer` runs the loop, `infer` predicts
 //! maps and scores labels.
 
+pub mod checkpoint;
+pub mod data;
+pub mod demo;
+pub mod infer;
 pub mod loss;
 pub mod model;
+pub mod predict;
+pub mod trainer;

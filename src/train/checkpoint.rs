@@ -1,0 +1,341 @@
+//! Checkpoints: the weights as safetensors (torchvision-compatible names, see `model`) and a JSON
+//! sidecar with the same stem saying what they are.
+//!
+//! A run directory holds `best.safetensors` + `best.json` (best validation HDR so far),
+//! `last.safetensors` + `last.json` (end of the latest epoch, or where Ctrl-C stopped it) and,
+//! with mean teacher, `last.student.safetensors` for `--resume`. The model in `best`/`last` is
+//! the one that was evaluated: the teacher under mean teacher, the student otherwise.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use tch::{nn, Device, Tensor};
+
+use super::data::{Size, MEAN, STD};
+use super::loss::LossKind;
+use super::model::{self, TravNet};
+use crate::metrics::HdrReport;
+
+pub const SIDECAR_KIND: &str = "wrizz-checkpoint";
+pub const SIDECAR_SCHEMA: u32 = 1;
+
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct Normalization {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl Default for Normalization {
+    fn default() -> Self {
+        Normalization {
+            mean: MEAN,
+            std: STD,
+        }
+    }
+}
+
+/// A label file the run trained on, and its content hash.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct LabelFile {
+    pub path: String,
+    pub sha256: String,
+}
+
+/// The JSON beside each checkpoint.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct Sidecar {
+    pub schema: u32,
+    pub kind: String,
+    pub architecture: String,
+    /// Input resolution, height x width.
+    pub size: Size,
+    pub normalization: Normalization,
+    /// "mean-teacher" or "init" (plain supervised training).
+    pub variant: String,
+    pub loss: LossKind,
+    pub labels: Vec<LabelFile>,
+    pub val_labels: Vec<LabelFile>,
+    /// Epochs completed (1-based), out of `epochs`.
+    pub epoch: usize,
+    pub epochs: usize,
+    pub seed: u64,
+    /// Mean training loss of the last epoch.
+    pub train_loss: Option<f64>,
+    /// Validation HDR of this model, when there were validation pairs.
+    pub metrics: Option<HdrReport>,
+    /// Whether the run was interrupted (Ctrl-C) during this epoch.
+    #[serde(default)]
+    pub interrupted: bool,
+    pub time: String,
+}
+
+/// Hashes label files for the sidecar; directories hash each file inside, in order.
+pub fn hash_label_files(paths: &[PathBuf]) -> Result<Vec<LabelFile>> {
+    use sha2::{Digest, Sha256};
+    let mut out = Vec::new();
+    for p in paths {
+        let files: Vec<PathBuf> = if p.is_dir() {
+            let mut v: Vec<PathBuf> = walkdir::WalkDir::new(p)
+                .into_iter()
+                .filter_map(|e| e.ok())
+                .filter(|e| e.file_type().is_file())
+                .map(|e| e.into_path())
+                .collect();
+            v.sort();
+            v
+        } else {
+            vec![p.clone()]
+        };
+        for f in files {
+            let bytes = std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?;
+            out.push(LabelFile {
+                path: f.display().to_string(),
+                sha256: hex::encode(Sha256::digest(&bytes)),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The sidecar path of a checkpoint: `x.safetensors` -> `x.json`.
+pub fn sidecar_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json")
+}
+
+/// A `--model` argument: a `.safetensors` file, or a run directory (its `best.safetensors`).
+pub fn resolve_model(arg: &Path) -> Result<PathBuf> {
+    let p = if arg.is_dir() {
+        arg.join("best.safetensors")
+    } else {
+        arg.to_path_buf()
+    };
+    if !p.is_file() {
+        bail!(
+            "no checkpoint at {} (give a .safetensors file or a run directory from `wrizz train`)",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+/// Writes the variables of `vs` to `path` (a `.safetensors` name) atomically.
+pub fn save_weights(vs: &nn::VarStore, path: &Path) -> Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let stem = path.file_stem().unwrap_or_default().to_string_lossy();
+    let tmp = dir.join(format!(".{stem}.tmp.safetensors"));
+    vs.save(&tmp)
+        .with_context(|| format!("writing checkpoint {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("replacing {}", path.display()))?;
+    crate::labels::io::sync_dir(dir);
+    Ok(())
+}
+
+/// Writes weights and sidecar (sidecar last, so a sidecar always describes complete weights).
+pub fn save(vs: &nn::VarStore, path: &Path, sidecar: &Sidecar) -> Result<()> {
+    save_weights(vs, path)?;
+    let json = serde_json::to_vec_pretty(sidecar).expect("a sidecar serialises");
+    crate::labels::io::write_atomic(&sidecar_path(path), &json)
+}
+
+pub fn read_sidecar(weights: &Path) -> Result<Sidecar> {
+    let p = sidecar_path(weights);
+    let bytes = std::fs::read(&p).with_context(|| {
+        format!(
+            "cannot read the checkpoint's sidecar {} (every wrizz checkpoint has one beside it)",
+            p.display()
+        )
+    })?;
+    let s: Sidecar = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a wrizz sidecar", p.display()))?;
+    if s.kind != SIDECAR_KIND || s.schema != SIDECAR_SCHEMA {
+        bail!(
+            "{}: kind {:?} schema {}, expected {SIDECAR_KIND:?} schema {SIDECAR_SCHEMA}",
+            p.display(),
+            s.kind,
+            s.schema
+        );
+    }
+    if s.architecture != model::ARCHITECTURE {
+        bail!("{}: unknown architecture {:?}", p.display(), s.architecture);
+    }
+    Ok(s)
+}
+
+/// A model ready to run.
+pub struct Loaded {
+    pub vs: nn::VarStore,
+    pub net: TravNet,
+    pub sidecar: Sidecar,
+    pub path: PathBuf,
+}
+
+/// Loads a checkpoint (file or run directory) onto `device`.
+pub fn load(arg: &Path, device: Device) -> Result<Loaded> {
+    let path = resolve_model(arg)?;
+    let sidecar = read_sidecar(&path)?;
+    let mut vs = nn::VarStore::new(device);
+    let net = TravNet::new(&vs.root());
+    vs.load(&path)
+        .with_context(|| format!("loading weights {}", path.display()))?;
+    Ok(Loaded {
+        vs,
+        net,
+        sidecar,
+        path,
+    })
+}
+
+/// What `init_encoder` took from a file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InitReport {
+    pub loaded: usize,
+    pub ignored: Vec<String>,
+}
+
+/// Initialises `vs` from a safetensors file: torchvision ResNet-18 weights (`conv1.weight`,
+/// `layer1.0.bn1.running_mean`, ...; `fc.*` ignored) or a wrizz checkpoint (all but the head).
+/// A name both know with a different shape is an error; names only the file has are ignored.
+pub fn init_encoder(vs: &mut nn::VarStore, file: &Path) -> Result<InitReport> {
+    let tensors = Tensor::read_safetensors(file)
+        .with_context(|| format!("reading --init weights {}", file.display()))?;
+    let mut vars = vs.variables();
+    let mut report = InitReport {
+        loaded: 0,
+        ignored: Vec::new(),
+    };
+    for (name, src) in tensors {
+        let target = if name.starts_with(model::HEAD_PREFIX) {
+            None
+        } else {
+            vars.get_mut(&name)
+        };
+        let Some(dst) = target else {
+            report.ignored.push(name);
+            continue;
+        };
+        if dst.size() != src.size() {
+            bail!(
+                "{}: tensor {name} has shape {:?}, the model expects {:?}",
+                file.display(),
+                src.size(),
+                dst.size()
+            );
+        }
+        tch::no_grad(|| dst.copy_(&src.to_kind(dst.kind()).to_device(dst.device())));
+        report.loaded += 1;
+    }
+    if report.loaded == 0 {
+        bail!(
+            "{}: no tensor matches the model (expected torchvision ResNet-18 names like conv1.weight, or a wrizz checkpoint)",
+            file.display()
+        );
+    }
+    report.ignored.sort();
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Kind;
+
+    fn sidecar() -> Sidecar {
+        Sidecar {
+            schema: SIDECAR_SCHEMA,
+            kind: SIDECAR_KIND.into(),
+            architecture: model::ARCHITECTURE.into(),
+            size: Size {
+                height: 32,
+                width: 48,
+            },
+            normalization: Normalization::default(),
+            variant: "init".into(),
+            loss: LossKind::Rizz,
+            labels: vec![],
+            val_labels: vec![],
+            epoch: 1,
+            epochs: 1,
+            seed: 0,
+            train_loss: Some(0.5),
+            metrics: None,
+            interrupted: false,
+            time: crate::labels::format::now_utc(),
+        }
+    }
+
+    #[test]
+    fn save_load_round_trip_gives_same_outputs() {
+        tch::manual_seed(1);
+        let dir = tempfile::tempdir().unwrap();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::new(&vs.root());
+        let x = Tensor::randn([2, 3, 32, 48], (Kind::Float, Device::Cpu));
+        // A training pass moves the BatchNorm statistics away from their initial values.
+        let _ = net.forward_t(&x, true);
+        let before = tch::no_grad(|| net.forward_t(&x, false));
+        let path = dir.path().join("m.safetensors");
+        save(&vs, &path, &sidecar()).unwrap();
+        let loaded = load(dir.path().join("m.safetensors").as_path(), Device::Cpu).unwrap();
+        let after = tch::no_grad(|| loaded.net.forward_t(&x, false));
+        assert_eq!(before.size(), after.size());
+        let diff = (&before - &after).abs().max().double_value(&[]);
+        assert_eq!(diff, 0.0);
+        assert_eq!(loaded.sidecar, sidecar_with_time(&loaded.sidecar));
+        let nbt = loaded.vs.variables()["bn1.num_batches_tracked"].int64_value(&[]);
+        assert_eq!(nbt, 1);
+        // No temp files left.
+        let names: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+    }
+
+    fn sidecar_with_time(s: &Sidecar) -> Sidecar {
+        Sidecar {
+            time: s.time.clone(),
+            ..sidecar()
+        }
+    }
+
+    #[test]
+    fn init_loads_torchvision_names_and_skips_fc_and_head() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("resnet18.safetensors");
+        let conv1 = Tensor::full([64, 3, 7, 7], 0.25, (Kind::Float, Device::Cpu));
+        let rm = Tensor::full([128], 3.0, (Kind::Float, Device::Cpu));
+        let fc = Tensor::zeros([1000, 512], (Kind::Float, Device::Cpu));
+        let head = Tensor::full([1, 32, 1, 1], 9.0, (Kind::Float, Device::Cpu));
+        Tensor::write_safetensors(
+            &[
+                ("conv1.weight", &conv1),
+                ("layer2.0.bn1.running_mean", &rm),
+                ("fc.weight", &fc),
+                ("head.weight", &head),
+            ],
+            &file,
+        )
+        .unwrap();
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let _net = TravNet::new(&vs.root());
+        let report = init_encoder(&mut vs, &file).unwrap();
+        assert_eq!(report.loaded, 2);
+        assert_eq!(report.ignored, vec!["fc.weight", "head.weight"]);
+        let v = vs.variables();
+        assert_eq!(v["conv1.weight"].double_value(&[5, 1, 3, 3]), 0.25);
+        assert_eq!(v["layer2.0.bn1.running_mean"].double_value(&[7]), 3.0);
+        assert_ne!(v["head.weight"].double_value(&[0, 0, 0, 0]), 9.0);
+        // Still trainable after the copy.
+        assert!(v["conv1.weight"].requires_grad());
+
+        let bad = dir.path().join("bad.safetensors");
+        let wrong = Tensor::zeros([3, 3], (Kind::Float, Device::Cpu));
+        Tensor::write_safetensors(&[("conv1.weight", &wrong)], &bad).unwrap();
+        let err = format!("{:#}", init_encoder(&mut vs, &bad).unwrap_err());
+        assert!(
+            err.contains("conv1.weight") && err.contains("shape"),
+            "{err}"
+        );
+    }
+}

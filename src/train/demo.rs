@@ -1,0 +1,247 @@
+//! The built-in demo: synthetic scenes, planned pairs, simulated annotator, a short CPU training
+//! run, and the HDR of the untrained and trained model on held-out scenes.
+
+use anyhow::{Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use tch::{nn, Device};
+
+use super::checkpoint::{self, Normalization, Sidecar};
+use super::data::Size;
+use super::model::{self, TravNet};
+use super::trainer::{self, TrainConfig};
+use crate::labels::format::{Answer, Ordinal, PairLabel};
+use crate::labels::plan::{Plan, PlanSettings};
+
+/// Demo knobs (the CLI exposes them).
+#[derive(Clone, Debug)]
+pub struct DemoConfig {
+    pub out: PathBuf,
+    pub train_scenes: u64,
+    pub test_scenes: u64,
+    /// Scene size (width, height) in pixels.
+    pub scene_size: (u32, u32),
+    /// Network input size.
+    pub size: Size,
+    pub epochs: usize,
+    pub mean_teacher: bool,
+    pub seed: u64,
+    pub progress: bool,
+}
+
+impl DemoConfig {
+    pub fn new(out: PathBuf) -> DemoConfig {
+        DemoConfig {
+            out,
+            train_scenes: 48,
+            test_scenes: 16,
+            scene_size: (224, 128),
+            size: Size {
+                height: 64,
+                width: 112,
+            },
+            epochs: 12,
+            mean_teacher: false,
+            seed: 7,
+            progress: true,
+        }
+    }
+}
+
+/// Differences of ground truth below this are answered "equal".
+pub const EQUAL_BELOW: f32 = 0.1;
+/// The simulated annotator perceives each point's traversability with this much uniform noise.
+pub const PERCEPTION_NOISE: f32 = 0.04;
+
+/// The simulated annotator's answer for ground-truth values `a` and `b`.
+pub fn annotate(a: f32, b: f32, rng: &mut impl Rng) -> Ordinal {
+    let na = a + rng.random_range(-PERCEPTION_NOISE..=PERCEPTION_NOISE);
+    let nb = b + rng.random_range(-PERCEPTION_NOISE..=PERCEPTION_NOISE);
+    if (nb - na).abs() < EQUAL_BELOW {
+        Ordinal::Equal
+    } else if nb > na {
+        Ordinal::BMore
+    } else {
+        Ordinal::AMore
+    }
+}
+
+/// Synthesises a scene set in `dir`, plans pairs on it and labels them from ground truth into
+/// `labels`. Returns the image directory and the labels.
+pub fn make_labeled_set(
+    dir: &Path,
+    labels: &Path,
+    count: u64,
+    scene_size: (u32, u32),
+    seed: u64,
+    settings: PlanSettings,
+) -> Result<(PathBuf, Vec<PairLabel>)> {
+    let images = crate::synth::write_dataset(dir, count, scene_size.0, scene_size.1, seed)?;
+    let plan = Plan::for_directory(&images, settings)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xA11_07A7E);
+    let mut gt_cache: std::collections::HashMap<String, (u32, Vec<f32>)> = Default::default();
+    let mut gt = |image: &str, x: u32, y: u32| -> Result<f32> {
+        if !gt_cache.contains_key(image) {
+            let path = crate::images::resolve(&dir.join("traversability"), image);
+            let (w, _, v) = crate::synth::load_traversability(&path)?;
+            gt_cache.insert(image.to_string(), (w, v));
+        }
+        let (w, v) = &gt_cache[image];
+        Ok(v[(y * w + x) as usize])
+    };
+    let time = crate::labels::format::now_utc();
+    let mut out = Vec::with_capacity(plan.pairs.len());
+    for p in &plan.pairs {
+        let ga = gt(&p.a.image, p.a.x, p.a.y)?;
+        let gb = gt(&p.b.image, p.b.x, p.b.y)?;
+        out.push(PairLabel {
+            pair: p.id.clone(),
+            kind: p.kind,
+            a: p.a.clone(),
+            b: p.b.clone(),
+            answer: Answer::Ordinal(annotate(ga, gb, &mut rng)),
+            annotator: "simulated".into(),
+            time: time.clone(),
+            shown_ms: 0,
+        });
+    }
+    out.sort_by(|a, b| a.pair.cmp(&b.pair));
+    crate::labels::files::write_labels_file(labels, &out)?;
+    Ok((images, out))
+}
+
+/// Saves a freshly initialised network as the "untrained" checkpoint.
+fn save_untrained(path: &Path, size: Size, seed: u64) -> Result<()> {
+    tch::manual_seed(seed as i64);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let _net = TravNet::new(&vs.root());
+    let side = Sidecar {
+        schema: checkpoint::SIDECAR_SCHEMA,
+        kind: checkpoint::SIDECAR_KIND.into(),
+        architecture: model::ARCHITECTURE.into(),
+        size,
+        normalization: Normalization::default(),
+        variant: "untrained".into(),
+        loss: super::loss::LossKind::Rizz,
+        labels: vec![],
+        val_labels: vec![],
+        epoch: 0,
+        epochs: 0,
+        seed,
+        train_loss: None,
+        metrics: None,
+        interrupted: false,
+        time: crate::labels::format::now_utc(),
+    };
+    checkpoint::save(&vs, path, &side)
+}
+
+/// What the demo produced.
+pub struct DemoResult {
+    pub table: String,
+    pub untrained: crate::metrics::HdrReport,
+    pub trained: crate::metrics::HdrReport,
+    pub heatmaps: Vec<PathBuf>,
+}
+
+pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Result<DemoResult> {
+    let out = &cfg.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let settings = |seed| PlanSettings {
+        seed,
+        intra_per_image: 12,
+        cross_per_image_pair: 6,
+        min_separation: 0.05,
+        bottom_bias: 0.5,
+        overlap: 0.0,
+    };
+    say(format!(
+        "[1/4] synthesising {} training and {} test scenes ({}x{}), planning pairs and labeling them with a simulated annotator",
+        cfg.train_scenes, cfg.test_scenes, cfg.scene_size.0, cfg.scene_size.1
+    ));
+    let train_labels = out.join("labels/train.labels.json");
+    let test_labels = out.join("labels/test.labels.json");
+    let (train_images, train_set) = make_labeled_set(
+        &out.join("scenes/train"),
+        &train_labels,
+        cfg.train_scenes,
+        cfg.scene_size,
+        cfg.seed,
+        settings(cfg.seed),
+    )?;
+    let (test_images, test_set) = make_labeled_set(
+        &out.join("scenes/test"),
+        &test_labels,
+        cfg.test_scenes,
+        cfg.scene_size,
+        cfg.seed.wrapping_add(1_000_003),
+        settings(cfg.seed + 1),
+    )?;
+    let count =
+        |s: &[PairLabel], o: Ordinal| s.iter().filter(|l| l.answer == Answer::Ordinal(o)).count();
+    say(format!(
+        "      {} training labels ({} equal), {} test labels ({} equal)",
+        train_set.len(),
+        count(&train_set, Ordinal::Equal),
+        test_set.len(),
+        count(&test_set, Ordinal::Equal)
+    ));
+
+    let untrained = out.join("untrained.safetensors");
+    save_untrained(&untrained, cfg.size, cfg.seed)?;
+    let run_dir = out.join("run");
+    say(format!(
+        "[2/4] training on CPU at {} for {} epochs ({})",
+        cfg.size,
+        cfg.epochs,
+        if cfg.mean_teacher {
+            "mean teacher"
+        } else {
+            "student only"
+        }
+    ));
+    let mut tc = TrainConfig::new(
+        train_images.clone(),
+        vec![train_labels.clone()],
+        run_dir.clone(),
+    );
+    tc.size = cfg.size;
+    tc.epochs = cfg.epochs;
+    tc.lr_step = (cfg.epochs * 2 / 3).max(1);
+    tc.mean_teacher = cfg.mean_teacher;
+    tc.seed = cfg.seed;
+    tc.progress = cfg.progress;
+    tc.val_fraction = 0.1;
+    let summary = trainer::train(&tc, stop, &|m| say(format!("      {m}")))?;
+    if summary.interrupted {
+        anyhow::bail!(
+            "demo interrupted during training; partial run in {}",
+            run_dir.display()
+        );
+    }
+
+    say("[3/4] scoring the untrained and the trained model on the held-out test scenes".into());
+    let models = [untrained.clone(), run_dir.join("best.safetensors")];
+    let mut reports =
+        super::infer::eval_checkpoints(&models, &test_images, &[test_labels.clone()], Device::Cpu)?;
+    reports[0].0 = "untrained".into();
+    reports[1].0 = "trained".into();
+    let table = crate::metrics::format_tables(&reports);
+
+    say("[4/4] writing heatmaps of the first test scenes".into());
+    let model = checkpoint::load(&run_dir, Device::Cpu)?;
+    let shown: Vec<PathBuf> = (0..cfg.test_scenes.min(4))
+        .map(|i| test_images.join(crate::synth::scene_name(i)))
+        .collect();
+    let written =
+        super::predict::predict_images(&model, &shown, &out.join("heatmaps"), Device::Cpu)?;
+    Ok(DemoResult {
+        table,
+        untrained: reports[0].1.clone(),
+        trained: reports[1].1.clone(),
+        heatmaps: written.into_iter().map(|w| w.overlay).collect(),
+    })
+}
