@@ -553,4 +553,98 @@ mod tests {
             "{e}"
         );
     }
+    #[test]
+    fn tiny_run_lowers_loss_and_hdr_on_its_own_pairs() {
+        use crate::labels::plan::PlanSettings;
+        let dir = tempfile::tempdir().unwrap();
+        let labels = dir.path().join("labels.json");
+        let settings = PlanSettings {
+            seed: 3,
+            intra_per_image: 12,
+            cross_per_image_pair: 6,
+            bottom_bias: 0.5,
+            ..Default::default()
+        };
+        let (images, _) = super::super::demo::make_labeled_set(
+            &dir.path().join("set"),
+            &labels,
+            6,
+            (48, 32),
+            3,
+            settings,
+        )
+        .unwrap();
+        let mut cfg =
+            TrainConfig::new(images.clone(), vec![labels.clone()], dir.path().join("run"));
+        cfg.val_labels = vec![labels.clone()];
+        cfg.size = Size {
+            height: 32,
+            width: 48,
+        };
+        cfg.epochs = 12;
+        cfg.batch = 1;
+        cfg.mean_teacher = false;
+        cfg.augment = false;
+        cfg.progress = false;
+        cfg.seed = 5;
+        let untrained = dir.path().join("untrained.safetensors");
+        super::super::demo::save_untrained(&untrained, cfg.size, cfg.seed).unwrap();
+        let summary = train(&cfg, Arc::new(AtomicBool::new(false)), &|_| {}).unwrap();
+        assert_eq!(summary.epochs_done, 12);
+        let losses = &summary.epoch_losses;
+        assert!(
+            losses.last().unwrap() < &(losses[0] * 0.8),
+            "loss did not fall: {losses:?}"
+        );
+        let reports = infer::eval_checkpoints(
+            &[untrained, summary.best_path.clone()],
+            &images,
+            &[labels],
+            Device::Cpu,
+        )
+        .unwrap();
+        let before = reports[0].1.table_i.all.unwrap();
+        let after = reports[1].1.table_i.all.unwrap();
+        assert!(
+            after < before - 0.05,
+            "HDR {before} -> {after}, losses {losses:?}"
+        );
+    }
+
+    #[test]
+    fn diverging_run_stops_with_a_clear_error() {
+        use crate::labels::plan::PlanSettings;
+        let dir = tempfile::tempdir().unwrap();
+        let labels = dir.path().join("labels.json");
+        let settings = PlanSettings {
+            seed: 1,
+            intra_per_image: 4,
+            ..Default::default()
+        };
+        let (images, _) = super::super::demo::make_labeled_set(
+            &dir.path().join("set"),
+            &labels,
+            4,
+            (48, 32),
+            1,
+            settings,
+        )
+        .unwrap();
+        let mut cfg = TrainConfig::new(images, vec![labels], dir.path().join("run"));
+        cfg.size = Size {
+            height: 32,
+            width: 48,
+        };
+        cfg.epochs = 5;
+        cfg.batch = 1;
+        cfg.val_fraction = 0.0;
+        cfg.progress = false;
+        // Adam moves every weight by about lr per step: 1e30 overflows float32 within a step or two.
+        cfg.lr = 1e30;
+        let err = train(&cfg, Arc::new(AtomicBool::new(false)), &|_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("training loss became"), "{err}");
+        assert!(err.contains("--lr"), "{err}");
+    }
 }

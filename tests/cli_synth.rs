@@ -1,0 +1,70 @@
+//! `wrizz synth` through the real binary: layout, sizes, determinism.
+
+use std::process::Command;
+
+fn synth(dir: &std::path::Path, seed: &str) {
+    let out = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args([
+            "synth",
+            "-o",
+            dir.to_str().unwrap(),
+            "--count",
+            "3",
+            "--size",
+            "40x24",
+            "--seed",
+            seed,
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn synth_writes_images_and_ground_truth_deterministically() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        dir.path().join("a"),
+        dir.path().join("b"),
+        dir.path().join("c"),
+    );
+    synth(&a, "4");
+    synth(&b, "4");
+    synth(&c, "5");
+    for name in ["scene_0000.png", "scene_0002.png"] {
+        for sub in ["images", "traversability"] {
+            let pa = a.join(sub).join(name);
+            assert_eq!(
+                image::image_dimensions(&pa).unwrap(),
+                (40, 24),
+                "{}",
+                pa.display()
+            );
+            assert_eq!(
+                std::fs::read(&pa).unwrap(),
+                std::fs::read(b.join(sub).join(name)).unwrap()
+            );
+        }
+        assert_ne!(
+            std::fs::read(a.join("images").join(name)).unwrap(),
+            std::fs::read(c.join("images").join(name)).unwrap()
+        );
+    }
+    let gt = image::open(a.join("traversability/scene_0000.png")).unwrap();
+    assert_eq!(gt.color(), image::ColorType::L8);
+}
+
+#[test]
+fn synth_rejects_a_bad_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(["synth", "-o", dir.path().to_str().unwrap(), "--size", "big"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("WxH"));
+}

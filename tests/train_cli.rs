@@ -1,0 +1,266 @@
+//! `wrizz train`, `eval` and `predict` through the real binary on tiny synthetic data.
+#![cfg(feature = "train")]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use wrizz::labels::plan::PlanSettings;
+
+fn wrizz(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(args)
+        .output()
+        .expect("the wrizz binary runs")
+}
+
+fn ok(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "failed: {}\nstdout:\n{}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Six 48x32 scenes with simulated labels.
+fn dataset(dir: &Path) -> (PathBuf, PathBuf) {
+    let labels = dir.join("labels.json");
+    let settings = PlanSettings {
+        seed: 2,
+        intra_per_image: 6,
+        cross_per_image_pair: 3,
+        ..Default::default()
+    };
+    let (images, _) =
+        wrizz::train::demo::make_labeled_set(&dir.join("set"), &labels, 6, (48, 32), 2, settings)
+            .unwrap();
+    (images, labels)
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn sidecar(p: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+}
+
+const TINY: &[&str] = &["--size", "32x48", "--batch", "2", "--seed", "1"];
+
+#[test]
+fn train_then_eval_then_predict() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    let mut args = vec![
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--out",
+        s(&run),
+        "--epochs",
+        "2",
+    ];
+    args.extend_from_slice(TINY);
+    let stdout = ok(&wrizz(&args));
+    assert!(stdout.contains("epoch 2/2"), "{stdout}");
+    assert!(stdout.contains("val HDR"), "{stdout}");
+    for f in [
+        "best.safetensors",
+        "best.json",
+        "last.safetensors",
+        "last.json",
+        "last.student.safetensors",
+    ] {
+        assert!(run.join(f).is_file(), "missing {f}");
+    }
+    let side = sidecar(&run.join("last.json"));
+    assert_eq!(side["epoch"], 2);
+    assert_eq!(side["size"]["height"], 32);
+    assert_eq!(side["variant"], "mean-teacher");
+    assert_eq!(side["labels"][0]["sha256"].as_str().unwrap().len(), 64);
+
+    // Resume continues from epoch 2 to 3.
+    let mut args = vec![
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--resume",
+        s(&run),
+        "--epochs",
+        "3",
+    ];
+    args.extend_from_slice(TINY);
+    let stdout = ok(&wrizz(&args));
+    assert!(
+        stdout.contains("resuming") && stdout.contains("epoch 3/3"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("epoch 1/3"), "{stdout}");
+    assert_eq!(sidecar(&run.join("last.json"))["epoch"], 3);
+
+    // Eval: JSON with every non-skipped label scored, and the text tables.
+    let n_labels = wrizz::labels::files::load_labels(&[&labels]).unwrap().len() as u64;
+    let json = ok(&wrizz(&[
+        "eval",
+        "--model",
+        s(&run),
+        s(&run.join("last.safetensors")),
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["models"].as_array().unwrap().len(), 2);
+    assert_eq!(v["models"][0]["hdr"]["table_i"]["pairs"], n_labels);
+    let hdr = v["models"][0]["hdr"]["table_i"]["all"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&hdr));
+    let text = ok(&wrizz(&[
+        "eval",
+        "--model",
+        s(&run),
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+    ]));
+    assert!(
+        text.contains("Table I") && text.contains("Table II") && text.contains("HDR≠"),
+        "{text}"
+    );
+
+    // Predict: heatmap and overlay at the image's own size.
+    let out = dir.path().join("pred");
+    let img = images.join("scene_0000.png");
+    let stdout = ok(&wrizz(&[
+        "predict",
+        "--model",
+        s(&run),
+        s(&img),
+        "-o",
+        s(&out),
+    ]));
+    assert!(stdout.contains("scene_0000.heatmap.png"), "{stdout}");
+    for f in [
+        "scene_0000.heatmap.png",
+        "scene_0000.overlay.png",
+        "scene_0000.trav.png",
+    ] {
+        let dims = image::image_dimensions(out.join(f)).unwrap();
+        let expected = if f.ends_with("trav.png") {
+            (48, 32)
+        } else {
+            (48, 32)
+        };
+        assert_eq!(dims, expected, "{f}");
+    }
+}
+
+#[test]
+fn same_seed_gives_the_same_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let mut losses = vec![];
+    for k in 0..2 {
+        let run = dir.path().join(format!("run{k}"));
+        let mut args = vec![
+            "train",
+            "--images",
+            s(&images),
+            "--labels",
+            s(&labels),
+            "--out",
+            s(&run),
+            "--epochs",
+            "1",
+            "--no-mean-teacher",
+        ];
+        args.extend_from_slice(TINY);
+        ok(&wrizz(&args));
+        losses.push(
+            sidecar(&run.join("last.json"))["train_loss"]
+                .as_f64()
+                .unwrap(),
+        );
+    }
+    assert_eq!(losses[0], losses[1]);
+}
+
+#[test]
+fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args([
+            "train",
+            "--images",
+            s(&images),
+            "--labels",
+            s(&labels),
+            "--out",
+            s(&run),
+            "--epochs",
+            "500",
+        ])
+        .args(TINY)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    // Wait for the first finished epoch, then interrupt.
+    for line in lines.by_ref() {
+        if line.unwrap().starts_with("epoch 1/500") {
+            break;
+        }
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
+    let status = child.wait().unwrap();
+    assert!(status.success(), "exit {status}; output {rest:?}");
+    assert!(rest.iter().any(|l| l.contains("interrupted")), "{rest:?}");
+    let side = sidecar(&run.join("last.json"));
+    assert_eq!(side["interrupted"], true);
+    assert!(run.join("last.student.safetensors").is_file());
+}
+
+#[test]
+fn missing_labels_fail_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = wrizz(&[
+        "train",
+        "--images",
+        s(dir.path()),
+        "--labels",
+        "nowhere.labels.json",
+        "--out",
+        s(&dir.path().join("r")),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("nowhere.labels.json"), "{err}");
+    let out = wrizz(&[
+        "eval",
+        "--model",
+        s(&dir.path().join("none")),
+        "--images",
+        s(dir.path()),
+        "--labels",
+        "x.json",
+    ]);
+    assert!(!out.status.success());
+}
