@@ -52,5 +52,7 @@ pub fn run(args: Args) -> Result<()> {
         merged.labels.len(),
         args.output.display()
     );
+    // The process ends now: freeing a million labels one by one would only add time.
+    std::mem::forget(merged);
     Ok(())
 }

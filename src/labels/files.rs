@@ -164,35 +164,164 @@ fn check_kind(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// The bytes of a labels file holding `labels` in the given order (callers sort them).
 pub fn encode_labels_file(labels: &[PairLabel]) -> Vec<u8> {
-    // Chunks are encoded in parallel, then joined: serialization is a third of a big merge.
-    let chunks: Vec<Vec<u8>> = labels
-        .par_chunks(8192)
-        .map(|chunk| {
-            let mut out = Vec::with_capacity(chunk.len() * 400);
-            for l in chunk {
-                serde_json::to_writer(&mut out, l).expect("labels always serialize");
-                out.extend_from_slice(b",\n");
-            }
-            out
-        })
-        .collect();
+    encode_labels_file_parts(labels).concat()
+}
+
+/// A labels file as consecutive byte blocks (header, label chunks, footer), encoded in
+/// parallel; written one after another they are the file. Serializing is a third of a big
+/// merge, and joining the blocks would copy the whole file once more.
+pub fn encode_labels_file_parts(labels: &[PairLabel]) -> Vec<Vec<u8>> {
+    let n = labels.len();
     let header = format!("{{\"schema\":{SCHEMA_VERSION},\"kind\":\"{LABELS_KIND}\",\"labels\":[\n");
-    let mut out = Vec::with_capacity(header.len() + chunks.iter().map(Vec::len).sum::<usize>() + 4);
-    out.extend_from_slice(header.as_bytes());
-    for c in &chunks {
-        out.extend_from_slice(c);
+    let mut parts = vec![header.into_bytes()];
+    parts.par_extend(labels.par_chunks(8192).enumerate().map(|(c, chunk)| {
+        let mut out = Vec::with_capacity(chunk.len() * 400);
+        for (i, l) in chunk.iter().enumerate() {
+            encode_label(&mut out, l);
+            // Every label but the last is followed by a comma.
+            out.extend_from_slice(if c * 8192 + i + 1 < n { b",\n" } else { b"\n" });
+        }
+        out
+    }));
+    parts.push(b"]}\n".to_vec());
+    parts
+}
+
+/// Appends `l` as JSON, byte for byte what `serde_json::to_writer(out, l)` writes (a test checks
+/// that), without serde's per-byte string escaping: serializing was a third of a big merge.
+pub fn encode_label(out: &mut Vec<u8>, l: &PairLabel) {
+    fn string(out: &mut Vec<u8>, s: &str) {
+        // No early exit: a branch-free scan of these short strings vectorizes.
+        let needs_escape = s.bytes().fold(false, |acc, b| {
+            acc | (b < 0x20) | (b == b'"') | (b == b'\\')
+        });
+        if needs_escape {
+            serde_json::to_writer(&mut *out, s).expect("strings always serialize");
+        } else {
+            out.push(b'"');
+            out.extend_from_slice(s.as_bytes());
+            out.push(b'"');
+        }
     }
-    // The last label has no comma after it.
-    if !labels.is_empty() {
-        out.truncate(out.len() - 2);
-        out.push(b'\n');
+    fn number(out: &mut Vec<u8>, v: impl std::fmt::Display) {
+        use std::io::Write;
+        write!(out, "{v}").expect("writing to a Vec cannot fail");
     }
-    out.extend_from_slice(b"]}\n");
-    out
+    fn endpoint(out: &mut Vec<u8>, e: &super::format::Endpoint) {
+        out.extend_from_slice(b"{\"image\":");
+        string(out, &e.image);
+        out.extend_from_slice(b",\"x\":");
+        number(out, e.x);
+        out.extend_from_slice(b",\"y\":");
+        number(out, e.y);
+        out.extend_from_slice(b",\"w\":");
+        number(out, e.w);
+        out.extend_from_slice(b",\"h\":");
+        number(out, e.h);
+        out.extend_from_slice(b",\"fp\":");
+        string(out, &e.fp);
+        out.push(b'}');
+    }
+    out.extend_from_slice(b"{\"pair\":");
+    string(out, &l.pair.0);
+    out.extend_from_slice(b",\"kind\":");
+    out.extend_from_slice(match l.kind {
+        super::format::PairKind::Intra => b"\"intra\"",
+        super::format::PairKind::Cross => b"\"cross\"",
+    });
+    out.extend_from_slice(b",\"a\":");
+    endpoint(out, &l.a);
+    out.extend_from_slice(b",\"b\":");
+    endpoint(out, &l.b);
+    out.extend_from_slice(b",\"answer\":");
+    match l.answer {
+        super::format::Answer::Ordinal(o) => number(out, o.t()),
+        super::format::Answer::Skip => out.extend_from_slice(b"\"skip\""),
+    }
+    out.extend_from_slice(b",\"annotator\":");
+    string(out, &l.annotator);
+    out.extend_from_slice(b",\"time\":");
+    string(out, &l.time);
+    out.extend_from_slice(b",\"shown_ms\":");
+    number(out, l.shown_ms);
+    out.push(b'}');
 }
 
 /// Writes a labels file atomically.
 pub fn write_labels_file(path: &Path, labels: &[PairLabel]) -> Result<()> {
-    io::write_atomic(path, &encode_labels_file(labels))
+    io::write_atomic_parts(path, &encode_labels_file_parts(labels))
         .with_context(|| format!("writing labels to {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::labels::format::{Answer, Endpoint, Ordinal, PairId, PairKind, Point};
+
+    #[test]
+    fn hand_encoder_writes_exactly_what_serde_writes() {
+        let ep = |image: &str, x: u32| Endpoint {
+            image: image.into(),
+            x,
+            y: 4_000_000_000,
+            w: u32::MAX,
+            h: u32::MAX,
+            fp: "sha256:0f".into(),
+        };
+        for (image, annotator, answer, kind) in [
+            (
+                "plain.png",
+                "ann",
+                Answer::Ordinal(Ordinal::AMore),
+                PairKind::Intra,
+            ),
+            (
+                "quo\"te\\back.png",
+                "tab\there",
+                Answer::Skip,
+                PairKind::Cross,
+            ),
+            (
+                "ünïcödé/ctrl\u{1}.png",
+                "new\nline",
+                Answer::Ordinal(Ordinal::BMore),
+                PairKind::Cross,
+            ),
+        ] {
+            let l = PairLabel {
+                pair: PairId::of(image, Point::new(0, 1), image, Point::new(2, 3)),
+                kind,
+                a: ep(image, 0),
+                b: ep("b.png", 12345),
+                answer,
+                annotator: annotator.into(),
+                time: "2026-12-13T06:00:00.123Z".into(),
+                shown_ms: u64::MAX,
+            };
+            let mut ours = Vec::new();
+            encode_label(&mut ours, &l);
+            assert_eq!(
+                String::from_utf8(ours).unwrap(),
+                serde_json::to_string(&l).unwrap()
+            );
+        }
+    }
+
+    #[test]
+    fn labels_file_round_trips_and_rejects_plans_and_other_schemas() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.json");
+        write_labels_file(&p, &[]).unwrap();
+        assert!(read_labels_file(&p).unwrap().is_empty());
+        std::fs::write(&p, br#"{"schema":1,"kind":"wrizz-plan","settings":{}}"#).unwrap();
+        let e = read_labels_file(&p).unwrap_err().to_string();
+        assert!(e.contains("m.json") && e.contains("is a plan"), "{e}");
+        std::fs::write(
+            &p,
+            br#"{"schema":3,"kind":"wrizz-labels","labels":[{"x":1}]}"#,
+        )
+        .unwrap();
+        let e = read_labels_file(&p).unwrap_err().to_string();
+        assert!(e.contains("schema 3"), "{e}");
+    }
 }

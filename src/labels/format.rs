@@ -169,10 +169,48 @@ pub struct PairId(pub String);
 
 impl PairId {
     pub fn of(a_image: &str, a: Point, b_image: &str, b: Point) -> Self {
-        let mut h = Sha256::new();
-        h.update(format!("{}\n{} {}\n{}\n{} {}", a_image, a.x, a.y, b_image, b.x, b.y).as_bytes());
-        PairId(hex::encode(&h.finalize()[..8]))
+        PairId(hex::encode(pair_digest(a_image, a, b_image, b)))
     }
+
+    /// Whether this is the id of those points: `*self == PairId::of(..)` without allocating
+    /// (every label read is checked this way, so it is on the merge hot path).
+    pub fn is_of(&self, a_image: &str, a: Point, b_image: &str, b: Point) -> bool {
+        let mut hex = [0u8; 16];
+        hex::encode_to_slice(pair_digest(a_image, a, b_image, b), &mut hex)
+            .expect("8 bytes are 16 hex digits");
+        self.0.as_bytes() == hex
+    }
+}
+
+// The first 8 bytes of SHA-256 over "{a_image}\n{ax} {ay}\n{b_image}\n{bx} {by}", fed in pieces
+// (the same digest as hashing the joined text).
+fn pair_digest(a_image: &str, a: Point, b_image: &str, b: Point) -> [u8; 8] {
+    fn decimal(mut v: u32, buf: &mut [u8; 10]) -> &[u8] {
+        let mut i = buf.len();
+        loop {
+            i -= 1;
+            buf[i] = b'0' + (v % 10) as u8;
+            v /= 10;
+            if v == 0 {
+                return &buf[i..];
+            }
+        }
+    }
+    let mut buf = [0u8; 10];
+    let mut h = Sha256::new();
+    h.update(a_image.as_bytes());
+    h.update(b"\n");
+    h.update(decimal(a.x, &mut buf));
+    h.update(b" ");
+    h.update(decimal(a.y, &mut buf));
+    h.update(b"\n");
+    h.update(b_image.as_bytes());
+    h.update(b"\n");
+    h.update(decimal(b.x, &mut buf));
+    h.update(b" ");
+    h.update(decimal(b.y, &mut buf));
+    let digest = h.finalize();
+    digest[..8].try_into().expect("SHA-256 has 32 bytes")
 }
 
 impl fmt::Display for PairId {
@@ -283,11 +321,10 @@ pub fn validate_pair(
         }
         _ => {}
     }
-    let expected = PairId::of(&a.image, a.point(), &b.image, b.point());
-    if *id != expected {
+    if !id.is_of(&a.image, a.point(), &b.image, b.point()) {
         return Err(Invalid::WrongId {
             got: id.0.clone(),
-            expected: expected.0,
+            expected: PairId::of(&a.image, a.point(), &b.image, b.point()).0,
         });
     }
     Ok(())
@@ -368,6 +405,19 @@ mod tests {
         assert_eq!(a, b);
         assert_ne!(a, c);
         assert_eq!(a.0.len(), 16);
+        // The documented definition, computed the plain way: ids must never change.
+        let text = "x.png\n1 2\nx.png\n3 4";
+        assert_eq!(a.0, hex::encode(&Sha256::digest(text.as_bytes())[..8]));
+        assert!(a.is_of("x.png", Point::new(1, 2), "x.png", Point::new(3, 4)));
+        assert!(!a.is_of("x.png", Point::new(1, 2), "x.png", Point::new(3, 5)));
+        let big = PairId::of(
+            "d/e.png",
+            Point::new(4_000_000_000, 0),
+            "f.png",
+            Point::new(10, 999),
+        );
+        let text = "d/e.png\n4000000000 0\nf.png\n10 999";
+        assert_eq!(big.0, hex::encode(&Sha256::digest(text.as_bytes())[..8]));
     }
 
     #[test]

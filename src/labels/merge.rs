@@ -136,28 +136,25 @@ pub fn merge_sources(sources: Vec<LabelSource>, policy: ConflictPolicy) -> Merge
 
 /// Merges effective labels (retractions already applied per shard).
 pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
-    let (labels, annotators) = sort_labels(labels);
-    let before = labels.len();
-    // Sorted: duplicates are neighbours. Kept: the first, i.e. the earliest.
-    let mut labels = labels;
-    labels.dedup_by(|later, earlier| {
-        later.pair == earlier.pair
-            && later.annotator == earlier.annotator
-            && later.answer == earlier.answer
+    // Everything below works on compact sorted keys; each label is moved once, at the end.
+    let (mut keys, annotators) = sorted_keys(&labels);
+    let before = keys.len();
+    // Sorted: duplicates (same pair, annotator, answer) are neighbours; the first is earliest.
+    keys.dedup_by(|later, earlier| {
+        (later.0, later.1, later.2) == (earlier.0, earlier.1, earlier.2)
     });
     let mut summary = Summary {
-        duplicates: before - labels.len(),
+        duplicates: before - keys.len(),
         policy,
         ..Summary::default()
     };
 
-    // Decide per label first, then move the kept ones out: no clones on the hot path.
-    let mut keep = vec![true; labels.len()];
+    let mut keep = vec![true; keys.len()];
     let mut ratings: Vec<(usize, usize)> = Vec::new();
     let mut start = 0;
-    while start < labels.len() {
+    while start < keys.len() {
         let mut end = start + 1;
-        while end < labels.len() && labels[end].pair == labels[start].pair {
+        while end < keys.len() && keys[end].0 == keys[start].0 {
             end += 1;
         }
         let range = start..end;
@@ -165,8 +162,11 @@ pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
         if range.len() == 1 {
             continue;
         }
-        let group = &labels[range.clone()];
-        collect_ratings(group, &mut ratings);
+        let group: Vec<&PairLabel> = keys[range.clone()]
+            .iter()
+            .map(|k| &labels[k.3 as usize])
+            .collect();
+        collect_ratings(&group, &mut ratings);
         let mut seen = [false; 3];
         for o in group.iter().filter_map(|l| l.answer.ordinal()) {
             seen[class(o)] = true;
@@ -174,11 +174,11 @@ pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
         if seen.iter().filter(|&&x| x).count() < 2 {
             continue;
         }
-        record_conflict(group, &mut summary);
+        record_conflict(&group, &mut summary);
         let keep_answer = match policy {
             ConflictPolicy::KeepAll => continue,
             ConflictPolicy::Drop => None,
-            ConflictPolicy::Majority => majority(group),
+            ConflictPolicy::Majority => majority(&group),
         };
         for (l, k) in group.iter().zip(&mut keep[range]) {
             if let Answer::Ordinal(o) = l.answer {
@@ -189,13 +189,20 @@ pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
             }
         }
     }
-    let kept: Vec<PairLabel> = labels
-        .into_iter()
-        .zip(keep)
-        .filter_map(|(l, k)| k.then_some(l))
-        .collect();
     summary.agreement = agreement(&ratings);
-    count_output(&kept, &annotators, &mut summary);
+    let kept_keys: Vec<&(u64, u32, u8, u32)> = keys
+        .iter()
+        .zip(keep)
+        .filter(|(_, k)| *k)
+        .map(|(key, _)| key)
+        .collect();
+    let kept_ranks: Vec<u32> = kept_keys.iter().map(|k| k.1).collect();
+    let mut slots: Vec<Option<PairLabel>> = labels.into_iter().map(Some).collect();
+    let kept: Vec<PairLabel> = kept_keys
+        .iter()
+        .map(|key| slots[key.3 as usize].take().expect("each index once"))
+        .collect();
+    count_output(&kept, &kept_ranks, &annotators, &mut summary);
     Merged {
         labels: kept,
         summary,
@@ -203,24 +210,13 @@ pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
     }
 }
 
-// Counts per annotator, kind and value, in arrays (no allocation per label).
-fn count_output(kept: &[PairLabel], annotators: &[String], summary: &mut Summary) {
-    let rank: std::collections::HashMap<&str, usize> = annotators
-        .iter()
-        .enumerate()
-        .map(|(i, a)| (a.as_str(), i))
-        .collect();
+// Counts per annotator (by rank, as in the keys), kind and value: arrays, no lookups.
+fn count_output(kept: &[PairLabel], ranks: &[u32], annotators: &[String], summary: &mut Summary) {
     let mut per = vec![AnnotatorCounts::default(); annotators.len()];
     let mut by_kind = [0usize; 2];
     let mut by_value = [0usize; 3];
-    let mut last: Option<(&str, usize)> = None;
-    for l in kept {
-        // Sorted by pair, not annotator; but runs of one annotator are common (one shard).
-        let i = match last {
-            Some((name, i)) if name == l.annotator => i,
-            _ => rank[l.annotator.as_str()],
-        };
-        last = Some((&l.annotator, i));
+    for (l, &r) in kept.iter().zip(ranks) {
+        let i = r as usize;
         match l.answer {
             Answer::Skip => per[i].skipped += 1,
             Answer::Ordinal(o) => {
@@ -248,14 +244,15 @@ fn count_output(kept: &[PairLabel], annotators: &[String], summary: &mut Summary
         .collect();
 }
 
-/// Sorts by `label_order`, returning the distinct annotators sorted too. Sorts compact keys
-/// (pair id as u64, annotator rank, answer) and moves each label once: sorting the ~200-byte
-/// labels themselves would move each one ~20 times.
-fn sort_labels(labels: Vec<PairLabel>) -> (Vec<PairLabel>, Vec<String>) {
+/// (pair, annotator, answer, index) per label, sorted as `label_order` sorts the labels:
+/// pair and annotator as ranks (the pair id's value, or its rank among the ids), answer as
+/// -1, 0, 1, skip = 0..4. Also the distinct annotators, sorted. Sorting these 24-byte keys rather
+/// than the ~200-byte labels saves moving every label ~20 times.
+fn sorted_keys(labels: &[PairLabel]) -> (Vec<(u64, u32, u8, u32)>, Vec<String>) {
     let mut names: Vec<&str> = {
         let mut set: std::collections::HashSet<&str> = std::collections::HashSet::new();
         let mut last: Option<&str> = None;
-        for l in &labels {
+        for l in labels {
             if last != Some(l.annotator.as_str()) {
                 set.insert(&l.annotator);
                 last = Some(&l.annotator);
@@ -265,18 +262,6 @@ fn sort_labels(labels: Vec<PairLabel>) -> (Vec<PairLabel>, Vec<String>) {
     };
     names.sort_unstable();
     let annotators: Vec<String> = names.iter().map(|s| s.to_string()).collect();
-    // Valid pair ids are 16 lower-case hex digits, whose numeric order is their text order.
-    let hex_key = |id: &PairId| -> Option<u64> {
-        let s = id.0.as_bytes();
-        (s.len() == 16 && s.iter().all(|c| matches!(c, b'0'..=b'9' | b'a'..=b'f')))
-            .then(|| u64::from_str_radix(&id.0, 16).ok())
-            .flatten()
-    };
-    if labels.iter().any(|l| hex_key(&l.pair).is_none()) {
-        let mut labels = labels;
-        labels.par_sort_unstable_by(label_order);
-        return (labels, annotators);
-    }
     let rank: std::collections::HashMap<&str, u32> = names
         .iter()
         .enumerate()
@@ -288,28 +273,48 @@ fn sort_labels(labels: Vec<PairLabel>) -> (Vec<PairLabel>, Vec<String>) {
             Answer::Skip => 3,
         }
     };
-    let mut keys: Vec<(u64, u32, u8, u32)> = Vec::with_capacity(labels.len());
-    let mut last: Option<(&str, u32)> = None;
-    for (i, l) in labels.iter().enumerate() {
-        let r = match last {
-            Some((name, r)) if name == l.annotator => r,
-            _ => rank[l.annotator.as_str()],
-        };
-        last = Some((&l.annotator, r));
-        let pair = hex_key(&l.pair).expect("checked above");
-        keys.push((pair, r, answer_rank(l.answer), i as u32));
-    }
-    keys.par_sort_unstable_by(|x, y| {
+    // Valid pair ids are 16 lower-case hex digits, whose numeric order is their text order.
+    let hex_key = |id: &PairId| -> Option<u64> {
+        let s = id.0.as_bytes();
+        (s.len() == 16 && s.iter().all(|c| matches!(c, b'0'..=b'9' | b'a'..=b'f')))
+            .then(|| u64::from_str_radix(&id.0, 16).ok())
+            .flatten()
+    };
+    let all_hex = labels.par_iter().all(|l| hex_key(&l.pair).is_some());
+    let mut keys: Vec<(u64, u32, u8, u32)> = labels
+        .par_iter()
+        .enumerate()
+        .map(|(i, l)| {
+            let pair = if all_hex {
+                hex_key(&l.pair).expect("checked")
+            } else {
+                0
+            };
+            (
+                pair,
+                rank[l.annotator.as_str()],
+                answer_rank(l.answer),
+                i as u32,
+            )
+        })
+        .collect();
+    let full = |x: &(u64, u32, u8, u32), y: &(u64, u32, u8, u32)| {
         (x.0, x.1, x.2)
             .cmp(&(y.0, y.1, y.2))
             .then_with(|| label_order(&labels[x.3 as usize], &labels[y.3 as usize]))
-    });
-    let mut slots: Vec<Option<PairLabel>> = labels.into_iter().map(Some).collect();
-    let sorted = keys
-        .iter()
-        .map(|k| slots[k.3 as usize].take().expect("each index once"))
-        .collect();
-    (sorted, annotators)
+    };
+    keys.par_sort_unstable_by(full);
+    if !all_hex {
+        // Ids that are not ours: the sort above compared them as text; number them in order.
+        let mut rank = 0u64;
+        for i in 1..keys.len() {
+            if labels[keys[i].3 as usize].pair != labels[keys[i - 1].3 as usize].pair {
+                rank += 1;
+            }
+            keys[i].0 = rank;
+        }
+    }
+    (keys, annotators)
 }
 
 fn class(o: Ordinal) -> usize {
@@ -317,7 +322,7 @@ fn class(o: Ordinal) -> usize {
 }
 
 // The answer more labels gave than any other, if there is one.
-fn majority(group: &[PairLabel]) -> Option<Ordinal> {
+fn majority(group: &[&PairLabel]) -> Option<Ordinal> {
     let mut counts = [0usize; 3];
     for o in group.iter().filter_map(|l| l.answer.ordinal()) {
         counts[class(o)] += 1;
@@ -331,7 +336,7 @@ fn majority(group: &[PairLabel]) -> Option<Ordinal> {
     Ordinal::from_t(i as i8 - 1)
 }
 
-fn record_conflict(group: &[PairLabel], summary: &mut Summary) {
+fn record_conflict(group: &[&PairLabel], summary: &mut Summary) {
     summary.conflicts += 1;
     let answers: Vec<(String, i8)> = group
         .iter()
@@ -361,7 +366,7 @@ fn record_conflict(group: &[PairLabel], summary: &mut Summary) {
 }
 
 // One (first rater's class, second rater's class) per two annotators of the pair.
-fn collect_ratings(group: &[PairLabel], out: &mut Vec<(usize, usize)>) {
+fn collect_ratings(group: &[&PairLabel], out: &mut Vec<(usize, usize)>) {
     // Per annotator (the group is sorted by annotator) the answer given latest.
     let mut per: Vec<(&str, &str, Ordinal)> = Vec::new();
     for l in group {

@@ -405,13 +405,51 @@ pub fn apply_retractions(records: impl IntoIterator<Item = Record>) -> (Vec<Pair
     (labels, unmatched.len())
 }
 
+/// A quick non-cryptographic hasher (FxHash's multiply-rotate) for keys no one picks to
+/// collide: SipHash showed up in merge profiles.
+#[derive(Clone, Copy, Default)]
+struct FastHash;
+
+impl std::hash::BuildHasher for FastHash {
+    type Hasher = FxHasher;
+    fn build_hasher(&self) -> FxHasher {
+        FxHasher(0)
+    }
+}
+
+struct FxHasher(u64);
+
+impl std::hash::Hasher for FxHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        const K: u64 = 0x517c_c1b7_2722_0a95;
+        let mut chunks = bytes.chunks_exact(8);
+        for c in &mut chunks {
+            let v = u64::from_le_bytes(c.try_into().expect("8 bytes"));
+            self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(K);
+        }
+        for &b in chunks.remainder() {
+            self.0 = (self.0.rotate_left(5) ^ b as u64).wrapping_mul(K);
+        }
+    }
+    fn write_u8(&mut self, v: u8) {
+        self.write(&[v]);
+    }
+    fn write_usize(&mut self, v: usize) {
+        self.write(&v.to_le_bytes());
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
 /// Which records are effective labels, and the indices of retractions with nothing to retract.
 fn effective_indices(records: &[Record]) -> (Vec<bool>, Vec<usize>) {
     // Per (pair, annotator) a stack of label indices, kept as a linked list through `below`
     // so that a key costs no allocation of its own (shards can hold a million labels).
     const NONE: usize = usize::MAX;
     let mut below = vec![NONE; records.len()];
-    let mut top: HashMap<(&str, &str), usize> = HashMap::with_capacity(records.len());
+    let mut top: HashMap<(&str, &str), usize, FastHash> =
+        HashMap::with_capacity_and_hasher(records.len(), FastHash);
     let mut unmatched = Vec::new();
     for (i, record) in records.iter().enumerate() {
         match record {
