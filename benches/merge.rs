@@ -63,7 +63,11 @@ fn write_shards(dir: &Path, total: usize) {
         for j in 0..per {
             let i = s * per + j;
             // Every tenth label is on a pair the next shard (another annotator) also has.
-            let pair = if i % 10 == 0 { (i + per) % total } else { i };
+            let pair = if i.is_multiple_of(10) {
+                (i + per) % total
+            } else {
+                i
+            };
             let l = label_for_pair(pair, &annotator, s as u64);
             out.extend(encode_record(&Record::Label(l.clone())));
             if j % 100 == 99 {

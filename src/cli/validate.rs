@@ -98,7 +98,8 @@ fn check_file(path: &Path) -> Checked {
                         h: im.h,
                         fp: im.fp.clone(),
                     };
-                    *out.claims.entry(c).or_default() += 0;
+                    // Listed images are checked even if no pair uses them.
+                    out.claims.entry(c).or_default();
                 }
                 for p in &plan.pairs {
                     add(&mut out, &p.a);

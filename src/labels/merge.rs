@@ -190,7 +190,7 @@ pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
         }
     }
     summary.agreement = agreement(&ratings);
-    let kept_keys: Vec<&(u64, u32, u8, u32)> = keys
+    let kept_keys: Vec<&Key> = keys
         .iter()
         .zip(keep)
         .filter(|(_, k)| *k)
@@ -244,11 +244,14 @@ fn count_output(kept: &[PairLabel], ranks: &[u32], annotators: &[String], summar
         .collect();
 }
 
+/// A label's sort key: (pair, annotator rank, answer rank, index into the labels).
+type Key = (u64, u32, u8, u32);
+
 /// (pair, annotator, answer, index) per label, sorted as `label_order` sorts the labels:
 /// pair and annotator as ranks (the pair id's value, or its rank among the ids), answer as
 /// -1, 0, 1, skip = 0..4. Also the distinct annotators, sorted. Sorting these 24-byte keys rather
 /// than the ~200-byte labels saves moving every label ~20 times.
-fn sorted_keys(labels: &[PairLabel]) -> (Vec<(u64, u32, u8, u32)>, Vec<String>) {
+fn sorted_keys(labels: &[PairLabel]) -> (Vec<Key>, Vec<String>) {
     let mut names: Vec<&str> = {
         let mut set: std::collections::HashSet<&str> = std::collections::HashSet::new();
         let mut last: Option<&str> = None;
@@ -281,7 +284,7 @@ fn sorted_keys(labels: &[PairLabel]) -> (Vec<(u64, u32, u8, u32)>, Vec<String>) 
             .flatten()
     };
     let all_hex = labels.par_iter().all(|l| hex_key(&l.pair).is_some());
-    let mut keys: Vec<(u64, u32, u8, u32)> = labels
+    let mut keys: Vec<Key> = labels
         .par_iter()
         .enumerate()
         .map(|(i, l)| {
@@ -298,7 +301,7 @@ fn sorted_keys(labels: &[PairLabel]) -> (Vec<(u64, u32, u8, u32)>, Vec<String>) 
             )
         })
         .collect();
-    let full = |x: &(u64, u32, u8, u32), y: &(u64, u32, u8, u32)| {
+    let full = |x: &Key, y: &Key| {
         (x.0, x.1, x.2)
             .cmp(&(y.0, y.1, y.2))
             .then_with(|| label_order(&labels[x.3 as usize], &labels[y.3 as usize]))
