@@ -219,6 +219,11 @@ pub fn arm_for(px_w: u32, px_h: u32) -> u32 {
     (px_w.min(px_h) / 14).clamp(2, 6)
 }
 
+/// A cell whose two pixels are each within this much (per channel, of 255) of the cell to its
+/// left takes that cell's colours. Invisible, but the terminal then gets no colour escape for
+/// it: a third less output on photos (docs/benchmarks.md). Crosshair colours differ far more.
+pub const RUN_TOLERANCE: i16 = 6;
+
 /// Paints `img` (already `fit.px_w` x `fit.px_h`) into the buffer at `fit`; letterbox cells are
 /// left blank with the terminal's default colours.
 pub fn paint(buf: &mut Buffer, fit: &Fit, img: &RgbImage, mode: ColorMode) {
@@ -228,12 +233,26 @@ pub fn paint(buf: &mut Buffer, fit: &Fit, img: &RgbImage, mode: ColorMode) {
         let y = gy.checked_sub(fit.off_y)?;
         (x < img.width() && y < img.height()).then(|| *img.get_pixel(x, y))
     };
+    let close =
+        |a: Rgb<u8>, b: Rgb<u8>| (0..3).all(|i| (a[i] as i16 - b[i] as i16).abs() <= RUN_TOLERANCE);
     for row in area.top()..area.bottom() {
+        let mut prev: Option<(Rgb<u8>, Rgb<u8>)> = None;
         for col in area.left()..area.right() {
             let gx = (col - fit.area.x) as u32;
             let gy = 2 * (row - fit.area.y) as u32;
-            let upper = pixel(gx, gy);
-            let lower = pixel(gx, gy + 1);
+            let mut upper = pixel(gx, gy);
+            let mut lower = pixel(gx, gy + 1);
+            if let (Some(u), Some(l)) = (upper, lower) {
+                match prev {
+                    Some((pu, pl)) if close(u, pu) && close(l, pl) => {
+                        upper = Some(pu);
+                        lower = Some(pl);
+                    }
+                    _ => prev = Some((u, l)),
+                }
+            } else {
+                prev = None;
+            }
             let Some(cell) = buf.cell_mut((col, row)) else {
                 continue;
             };
@@ -317,6 +336,23 @@ mod tests {
         assert_eq!(c.bg, Color::Rgb(100, 100, 7));
         paint(&mut buf, &f, &img, ColorMode::Indexed);
         assert!(matches!(buf[(0, 0)].fg, Color::Indexed(_)));
+    }
+
+    #[test]
+    fn near_equal_neighbours_share_colours_but_a_crosshair_does_not() {
+        let mut img = RgbImage::from_fn(6, 2, |x, _| Rgb([100 + x as u8, 50, 50]));
+        img.put_pixel(4, 0, Rgb([0, 230, 255]));
+        let f = Fit::new(6, 2, Rect::new(0, 0, 6, 1)).unwrap();
+        let mut buf = Buffer::empty(Rect::new(0, 0, 6, 1));
+        paint(&mut buf, &f, &img, ColorMode::TrueColor);
+        // Cells 1..=3 are within the tolerance of cell 0 and repeat its colours.
+        for x in 1..4 {
+            assert_eq!(buf[(x, 0)].fg, Color::Rgb(100, 50, 50), "cell {x}");
+        }
+        assert_eq!(buf[(4, 0)].fg, Color::Rgb(0, 230, 255));
+        assert_eq!(buf[(4, 0)].bg, Color::Rgb(104, 50, 50));
+        // After the crosshair the run restarts from the true colour.
+        assert_eq!(buf[(5, 0)].fg, Color::Rgb(105, 50, 50));
     }
 
     #[test]
