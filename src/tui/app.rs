@@ -199,6 +199,22 @@ impl State {
         out
     }
 
+    /// Drops pending pairs that `done_elsewhere` says need not be shown any more (another
+    /// annotator labeled them meanwhile in the same shard directory). The pair on screen and
+    /// pairs brought back by undo stay. Returns how many were dropped.
+    pub fn drop_pending(&mut self, done_elsewhere: impl Fn(&PlannedPair) -> bool) -> usize {
+        let keep_front = self.view == View::Next;
+        let before = self.pending.len();
+        let mut index = 0;
+        self.pending.retain(|p| {
+            index += 1;
+            (keep_front && index == 1) || p.previous.is_some() || !done_elsewhere(&p.pair)
+        });
+        let dropped = before - self.pending.len();
+        self.done_before += dropped;
+        dropped
+    }
+
     /// Stores a decoded (or failed) image; failures are remembered for the quit summary.
     pub fn set_image(&mut self, name: &str, slot: ImageSlot) {
         if let ImageSlot::Failed(why) = &slot {
@@ -492,6 +508,17 @@ mod tests {
         assert!(s.update(B, &at(4)).is_empty());
         assert_eq!(s.update(Action::Quit, &at(5)), vec![Effect::Quit]);
         assert!(s.quitting);
+    }
+
+    #[test]
+    fn pairs_labeled_elsewhere_are_dropped_but_not_the_one_on_screen() {
+        let mut s = state(4);
+        let ids: Vec<_> = s.pending().map(|p| p.pair.id.clone()).collect();
+        let all = |_: &PlannedPair| true;
+        assert_eq!(s.drop_pending(all), 3);
+        assert_eq!(s.shown().unwrap().pair.id, ids[0]);
+        assert_eq!(s.done(), 5);
+        assert_eq!(s.total, 6);
     }
 
     #[test]

@@ -19,6 +19,20 @@ pub fn labeled_by(shards: &[Vec<Record>]) -> HashMap<PairId, HashSet<String>> {
     by
 }
 
+/// Whether `annotator` need not see `pair`: they labeled it, or someone else did and it is not
+/// an overlap pair.
+pub fn is_done_for(
+    by: &HashMap<PairId, HashSet<String>>,
+    pair: &PlannedPair,
+    annotator: &str,
+) -> bool {
+    match by.get(&pair.id) {
+        None => false,
+        Some(who) if who.contains(annotator) => true,
+        Some(_) => !pair.overlap,
+    }
+}
+
 /// What a session starts from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Resume {
@@ -41,12 +55,7 @@ pub fn resume(plan: &[PlannedPair], shards: &[Vec<Record>], annotator: &str) -> 
         if !seen.insert(pair.id.clone()) {
             continue;
         }
-        let hidden = match by.get(&pair.id) {
-            None => false,
-            Some(who) if who.contains(annotator) => true,
-            Some(_) => !pair.overlap,
-        };
-        if hidden {
+        if is_done_for(&by, pair, annotator) {
             done += 1;
         } else {
             pending.push(pair.clone());

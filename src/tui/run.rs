@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Once};
+use std::sync::{mpsc, Arc, Once};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -16,17 +16,20 @@ use ratatui::backend::CrosstermBackend;
 use ratatui::layout::Rect;
 use ratatui::Terminal;
 
-use crate::labels::format::{now_utc, PlannedPair};
+use crate::labels::format::{now_utc, PlannedPair, Record};
 use crate::labels::shard::{read_shard_dir, ShardWriter};
 use crate::tui::app::{Clock, Effect, State};
 use crate::tui::halfblock::ColorMode;
 use crate::tui::keys::action_for;
 use crate::tui::prefetch::{Expected, Prefetcher};
 use crate::tui::render;
-use crate::tui::resume::resume;
+use crate::tui::resume::{is_done_for, labeled_by, resume};
 
 /// Pairs decoded ahead of the one on screen.
 pub const LOOKAHEAD: usize = 4;
+
+/// How often the shard directory is re-read for other sessions' labels.
+pub const REFRESH_EVERY: Duration = Duration::from_secs(20);
 
 /// What a labeling session needs.
 pub struct Session {
@@ -202,6 +205,11 @@ pub fn run(session: Session) -> Result<Summary> {
     let backend = CrosstermBackend::new(BufWriter::with_capacity(1 << 18, io::stdout()));
     let mut term = Terminal::new(backend)?;
 
+    // Other sessions may be labeling the same plan into the same directory: every
+    // REFRESH_EVERY the shards are re-read on a thread and pairs they labeled meanwhile are
+    // dropped from this session's queue (overlap pairs excepted, as on resume).
+    let mut refresh: Option<mpsc::Receiver<Vec<Vec<Record>>>> = None;
+    let mut last_refresh = Instant::now();
     let mut signal = None;
     let mut failure: Option<anyhow::Error> = None;
     let mut dirty = true;
@@ -210,6 +218,33 @@ pub fn run(session: Session) -> Result<Summary> {
         if let Some((name, _)) = flags.iter().find(|(_, f)| f.load(Ordering::Relaxed)) {
             signal = Some(*name);
             break;
+        }
+        if refresh.is_none() && last_refresh.elapsed() >= REFRESH_EVERY {
+            let (tx, rx) = mpsc::channel();
+            let dir = session.shard_dir.clone();
+            std::thread::spawn(move || {
+                if let Ok(shards) = read_shard_dir(&dir) {
+                    let _ = tx.send(shards.into_iter().map(|s| s.records).collect());
+                }
+            });
+            refresh = Some(rx);
+        }
+        if let Some(rx) = &refresh {
+            match rx.try_recv() {
+                Ok(records) => {
+                    let by = labeled_by(&records);
+                    if state.drop_pending(|p| is_done_for(&by, p, &session.annotator)) > 0 {
+                        dirty = true;
+                    }
+                    refresh = None;
+                    last_refresh = Instant::now();
+                }
+                Err(mpsc::TryRecvError::Disconnected) => {
+                    refresh = None;
+                    last_refresh = Instant::now();
+                }
+                Err(mpsc::TryRecvError::Empty) => {}
+            }
         }
         let size = term.size()?;
         let area = Rect::new(0, 0, size.width, size.height);
