@@ -51,13 +51,19 @@ impl Tmux {
 
     /// Starts `wrizz label` in a new 160x48 session; its pid goes to `pid_file`.
     fn start(&self, name: &str, dir: &Path, pid_file: &Path) {
+        self.start_with(name, dir, pid_file, "plan.json")
+    }
+
+    /// As `start`, labeling `input` (a plan file or an image directory, relative to `dir`).
+    fn start_with(&self, name: &str, dir: &Path, pid_file: &Path, input: &str) {
         // After the labeler exits: its exit status, and whether the tty is back in canonical
         // mode (raw mode off).
         let script = format!(
-            "echo $$ > '{pid}'; cd '{dir}' && env COLORTERM=truecolor TERM=xterm-256color '{bin}' label plan.json --annotator e2e --shard-dir labels; echo WRIZZ-EXIT=$?; stty -a | tr ' ;' '\\n\\n' | grep -x -e icanon -e -icanon | sed 's/^/TTY=/'; sleep 120",
+            "echo $$ > '{pid}'; cd '{dir}' && env COLORTERM=truecolor TERM=xterm-256color '{bin}' label '{input}' --annotator e2e --shard-dir labels; echo WRIZZ-EXIT=$?; stty -a | tr ' ;' '\\n\\n' | grep -x -e icanon -e -icanon | sed 's/^/TTY=/'; sleep 120",
             pid = pid_file.display(),
             dir = dir.display(),
-            bin = BIN
+            bin = BIN,
+            input = input
         );
         // `sh -c` with `exec` would lose the exit line; the binary runs as the shell's child
         // and its own pid is found with pgrep below.
@@ -353,4 +359,60 @@ fn sigterm_and_sighup_restore_the_terminal_and_keep_the_shard() {
     assert!(got
         .iter()
         .all(|(_, a)| *a == Answer::Ordinal(Ordinal::BMore)));
+}
+
+#[test]
+fn a_corrupt_image_shows_a_placeholder_can_be_skipped_and_is_listed_at_quit() {
+    let tmux = Tmux::new();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let plan = write_dataset(dir);
+    let total = plan.pairs.len();
+    let first = &plan.pairs[0];
+    std::fs::write(dir.join(&first.a.image), b"truncated").unwrap();
+    let pid_file = dir.join("pid");
+    tmux.start("bad", dir, &pid_file);
+    let screen = tmux.wait_text("bad", "press x to skip this pair");
+    assert!(screen.contains("changed since it was planned"), "{screen}");
+    assert_eq!(shown_pair(&screen), first.id);
+    tmux.keys("bad", "x");
+    tmux.wait_text("bad", &format!(" 1/{total} done"));
+    tmux.keys("bad", "q");
+    let screen = tmux.wait_text("bad", "TTY=");
+    assert!(screen.contains("WRIZZ-EXIT=0"), "{screen}");
+    assert!(
+        screen.contains("images that could not be shown:"),
+        "{screen}"
+    );
+    assert!(screen.contains(&first.a.image), "{screen}");
+    let got = effective(&list_shards(&dir.join("labels")).unwrap());
+    assert_eq!(got, vec![(first.id.clone(), Answer::Skip)]);
+}
+
+#[test]
+fn an_image_directory_is_planned_on_the_fly_and_resumes() {
+    let tmux = Tmux::new();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    write_dataset(dir);
+    // The same images give the same plan as `wrizz plan` with default settings.
+    let expected = Plan::new(
+        scan_images(&dir.join("images")).unwrap(),
+        PlanSettings::default(),
+    )
+    .unwrap();
+    let total = expected.pairs.len();
+    let pid_file = dir.join("pid");
+    tmux.start_with("dir1", dir, &pid_file, "images");
+    let screen = tmux.wait_text("dir1", &format!(" 0/{total} done"));
+    assert_eq!(shown_pair(&screen), expected.pairs[0].id);
+    tmux.keys("dir1", "a");
+    tmux.wait_text("dir1", &format!(" 1/{total} done"));
+    tmux.keys("dir1", "q");
+    tmux.wait_text("dir1", "WRIZZ-EXIT=0");
+    tmux.start_with("dir2", dir, &pid_file, "images");
+    let screen = tmux.wait_text("dir2", &format!(" 1/{total} done"));
+    assert_eq!(shown_pair(&screen), expected.pairs[1].id);
+    tmux.keys("dir2", "q");
+    tmux.wait_text("dir2", "WRIZZ-EXIT=0");
 }

@@ -18,6 +18,8 @@ pub struct Clock {
 }
 
 /// What the run loop must do after an update, in order.
+// One effect per key press: boxing the record would buy nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Effect {
     /// Append and fsync this record to the session's shard before anything else is shown.

@@ -135,7 +135,7 @@ impl Fit {
     /// The terminal cell (column, row) and half holding resized-image pixel (px, py).
     pub fn pixel_to_cell(&self, px: u32, py: u32) -> (u16, u16, Half) {
         let gy = self.off_y + py;
-        let half = if gy % 2 == 0 {
+        let half = if gy.is_multiple_of(2) {
             Half::Upper
         } else {
             Half::Lower

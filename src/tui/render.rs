@@ -253,11 +253,14 @@ fn draw_status(state: &State, shown: Option<Shown>, frame: &mut Frame, r: Rect, 
     );
 }
 
+/// A point to mark: its endpoint, crosshair colour and letter.
+type Mark<'a> = (&'a Endpoint, Rgb<u8>, &'static str);
+
 fn draw_pair(state: &State, s: Shown, frame: &mut Frame, lay: &Layout) {
     let (color_a, color_b) = marker_colors(s.answer);
     let a = (&s.pair.a, color_a, "A");
     let b = (&s.pair.b, color_b, "B");
-    let groups: Vec<(&Panel, Vec<(&Endpoint, Rgb<u8>, &str)>)> = match s.pair.kind {
+    let groups: Vec<(&Panel, Vec<Mark>)> = match s.pair.kind {
         PairKind::Intra => vec![(&lay.images[0], vec![a, b])],
         PairKind::Cross => vec![(&lay.images[0], vec![a]), (&lay.images[1], vec![b])],
     };
@@ -295,13 +298,7 @@ fn placeholder(frame: &mut Frame, r: Rect, lines: Vec<Line>) {
     );
 }
 
-fn draw_image(
-    state: &State,
-    frame: &mut Frame,
-    r: Rect,
-    name: &str,
-    marks: &[(&Endpoint, Rgb<u8>, &str)],
-) {
+fn draw_image(state: &State, frame: &mut Frame, r: Rect, name: &str, marks: &[Mark]) {
     let pic = match state.images.get(name) {
         Some(ImageSlot::Ready(p)) => p,
         Some(ImageSlot::Failed(why)) => {
