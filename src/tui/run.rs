@@ -111,12 +111,9 @@ fn install_panic_hook() {
     ONCE.call_once(|| {
         let previous = std::panic::take_hook();
         std::panic::set_hook(Box::new(move |info| {
-            // Only the labeler's own thread owns the terminal; a prefetch thread's panic is
-            // caught and becomes a placeholder.
-            if std::thread::current()
-                .name()
-                .is_none_or(|n| !n.starts_with("wrizz-prefetch"))
-            {
+            // Only the main thread owns the terminal; a prefetch thread's panic is caught and
+            // becomes a placeholder, a refresh thread's only skips that refresh.
+            if std::thread::current().name() == Some("main") {
                 restore_terminal();
             }
             previous(info);
@@ -222,12 +219,17 @@ pub fn run(session: Session) -> Result<Summary> {
         if refresh.is_none() && last_refresh.elapsed() >= REFRESH_EVERY {
             let (tx, rx) = mpsc::channel();
             let dir = session.shard_dir.clone();
-            std::thread::spawn(move || {
-                if let Ok(shards) = read_shard_dir(&dir) {
-                    let _ = tx.send(shards.into_iter().map(|s| s.records).collect());
-                }
-            });
-            refresh = Some(rx);
+            let spawned = std::thread::Builder::new()
+                .name("wrizz-refresh".into())
+                .spawn(move || {
+                    if let Ok(shards) = read_shard_dir(&dir) {
+                        let _ = tx.send(shards.into_iter().map(|s| s.records).collect());
+                    }
+                });
+            match spawned {
+                Ok(_) => refresh = Some(rx),
+                Err(_) => last_refresh = Instant::now(),
+            }
         }
         if let Some(rx) = &refresh {
             match rx.try_recv() {
