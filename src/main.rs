@@ -43,6 +43,9 @@ enum Command {
     Predict(cli::predict::Args),
     /// Run the built-in demo: synthetic scenes, simulated labels, training, HDR table.
     Demo(cli::demo::Args),
+    /// Measure trainer and inference throughput (for docs/benchmarks.md).
+    #[command(hide = true)]
+    BenchTrain(cli::bench_train::Args),
 }
 
 fn main() -> ExitCode {
@@ -60,6 +63,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => cli::eval::run(a),
         Command::Predict(a) => cli::predict::run(a),
         Command::Demo(a) => cli::demo::run(a),
+        Command::BenchTrain(a) => cli::bench_train::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,6 +1,7 @@
 //! One module per subcommand: its clap `Args` and a `run` that calls into the library.
 //! main.rs only dispatches.
 
+pub mod bench_train;
 pub mod demo;
 pub mod eval;
 pub mod export;

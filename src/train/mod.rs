@@ -4,6 +4,7 @@
 //! augmented batches, `checkpoint` saves and loads runs, `trainer` runs the loop, `infer` predicts
 //! maps and scores labels.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod data;
 pub mod demo;

@@ -95,6 +95,8 @@ pub struct TrainSummary {
     pub last_loss: Option<f64>,
     /// Mean loss of each epoch, in order.
     pub epoch_losses: Vec<f64>,
+    /// Training images per second of each epoch (the step loop, without validation).
+    pub images_per_second: Vec<f64>,
     pub best_path: PathBuf,
 }
 
@@ -322,6 +324,7 @@ pub fn train(
         best: None,
         last_loss: None,
         epoch_losses: vec![],
+        images_per_second: vec![],
         best_path: best_path.clone(),
     };
     let sidecar =
@@ -452,6 +455,7 @@ pub fn train(
             Ok(())
         });
         bar.finish_and_clear();
+        let train_secs = started.elapsed().as_secs_f64();
         result?;
         let mean_loss = (steps_done > 0).then(|| loss_sum / steps_done as f64);
         summary.last_loss = mean_loss.or(summary.last_loss);
@@ -475,7 +479,8 @@ pub fn train(
             let scored = infer::evaluate(eval_net, &ds.cache, &ds.val_pairs, cfg.device)?;
             Some(metrics::report(&scored))
         };
-        let rate = images_seen as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        let rate = images_seen as f64 / train_secs.max(1e-9);
+        summary.images_per_second.push(rate);
         let hdr_text = match &metrics {
             Some(m) => format!(
                 "val HDR {} (= {}, ≠ {}) at tau 0.25 on {} pairs",

@@ -1,0 +1,102 @@
+//! Throughput measurements behind the hidden `wrizz bench-train` (figures go to
+//! docs/benchmarks.md): the pure training step on ready-made tensors, the end-to-end trainer
+//! (data, augmentation, mean teacher), and batch-1 inference latency.
+
+use anyhow::Result;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Instant;
+use tch::nn::{self, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+use super::data::Size;
+use super::loss::{pairwise_loss, LossKind};
+use super::model::TravNet;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Images per second of forward + backward + Adam on random tensors of `images` images.
+pub fn pure_step(size: Size, images: i64, steps: usize) -> Result<f64> {
+    tch::manual_seed(0);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = TravNet::new(&vs.root());
+    let mut opt = nn::Adam::default().build(&vs, 1e-3)?;
+    let (h, w) = (size.height as i64, size.width as i64);
+    let x = Tensor::randn([images, 3, h, w], (Kind::Float, Device::Cpu));
+    let n = images * h * w;
+    let ia = Tensor::randint(n, [64], (Kind::Int64, Device::Cpu));
+    let ib = Tensor::randint(n, [64], (Kind::Int64, Device::Cpu));
+    let t = Tensor::randint(3, [64], (Kind::Int64, Device::Cpu)) - 1;
+    let mut times = Vec::new();
+    for k in 0..steps + 1 {
+        let start = Instant::now();
+        let flat = net.forward_t(&x, true).view([-1]);
+        let loss = pairwise_loss(
+            LossKind::Rizz,
+            &flat.index_select(0, &ia),
+            &flat.index_select(0, &ib),
+            &t,
+            0.5,
+        );
+        opt.backward_step(&loss);
+        if k > 0 {
+            times.push(start.elapsed().as_secs_f64());
+        }
+    }
+    Ok(images as f64 / median(times))
+}
+
+/// Median batch-1 inference latency in milliseconds (eval mode, no grad).
+pub fn inference_ms(size: Size, runs: usize) -> f64 {
+    tch::manual_seed(0);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = TravNet::new(&vs.root());
+    let x = Tensor::randn(
+        [1, 3, size.height as i64, size.width as i64],
+        (Kind::Float, Device::Cpu),
+    );
+    let mut times = Vec::new();
+    tch::no_grad(|| {
+        for k in 0..runs + 2 {
+            let start = Instant::now();
+            let y = net.forward_t(&x, false);
+            let _ = y.double_value(&[0, 0, 0, 0]);
+            if k >= 2 {
+                times.push(start.elapsed().as_secs_f64() * 1000.0);
+            }
+        }
+    });
+    median(times)
+}
+
+/// End-to-end trainer images/s (mean teacher, augmentation, prefetch) on synthetic scenes.
+pub fn end_to_end(size: Size, scenes: u64, epochs: usize) -> Result<f64> {
+    let dir = tempfile::tempdir()?;
+    let labels = dir.path().join("labels.json");
+    let settings = crate::labels::plan::PlanSettings {
+        seed: 1,
+        intra_per_image: 4,
+        cross_per_image_pair: 2,
+        ..Default::default()
+    };
+    let (images, _) = super::demo::make_labeled_set(
+        &dir.path().join("set"),
+        &labels,
+        scenes,
+        (size.width, size.height),
+        1,
+        settings,
+    )?;
+    let mut cfg = super::trainer::TrainConfig::new(images, vec![labels], dir.path().join("run"));
+    cfg.size = size;
+    cfg.epochs = epochs;
+    cfg.val_fraction = 0.0;
+    cfg.rebalance = false;
+    let s = super::trainer::train(&cfg, Arc::new(AtomicBool::new(false)), &|m| {
+        eprintln!("{m}")
+    })?;
+    Ok(median(s.images_per_second))
+}
