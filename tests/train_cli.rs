@@ -155,12 +155,7 @@ fn train_then_eval_then_predict() {
         "scene_0000.trav.png",
     ] {
         let dims = image::image_dimensions(out.join(f)).unwrap();
-        let expected = if f.ends_with("trav.png") {
-            (48, 32)
-        } else {
-            (48, 32)
-        };
-        assert_eq!(dims, expected, "{f}");
+        assert_eq!(dims, (48, 32), "{f}");
     }
 }
 

@@ -112,6 +112,12 @@ impl ImageCache {
     }
 }
 
+/// A resolved pair with the source sizes its label states for A and B.
+pub type StatedPair = (Pair, (u32, u32), (u32, u32));
+
+/// A pair's endpoints placed in a batch: (slot, x, y) of A and of B, and t.
+type PlacedPair = ((usize, u32, u32), (usize, u32, u32), i8);
+
 /// Turns labels into pairs over one image table. Skipped answers are dropped. Each endpoint must
 /// lie inside its image as the label states the size; a label whose stated size disagrees with
 /// the file on disk is an error naming the image.
@@ -119,7 +125,7 @@ pub fn resolve_pairs(
     labels: &[PairLabel],
     names: &mut Vec<String>,
     index: &mut HashMap<String, usize>,
-) -> Vec<(Pair, (u32, u32), (u32, u32))> {
+) -> Vec<StatedPair> {
     let mut id = |n: &str| -> usize {
         if let Some(&i) = index.get(n) {
             return i;
@@ -145,7 +151,7 @@ pub fn resolve_pairs(
 }
 
 /// Checks that the labels' stated image sizes match the decoded images.
-pub fn check_sizes(cache: &ImageCache, stated: &[(Pair, (u32, u32), (u32, u32))]) -> Result<()> {
+pub fn check_sizes(cache: &ImageCache, stated: &[StatedPair]) -> Result<()> {
     for (p, sa, sb) in stated {
         for (img, s) in [(p.a_image, sa), (p.b_image, sb)] {
             if cache.source_sizes[img] != *s {
@@ -453,7 +459,7 @@ struct ItemViews {
     student: [Vec<f32>; 2],
     teacher: Option<[Vec<f32>; 2]>,
     /// (slot, x, y) of A and B, and t.
-    pairs: Vec<((usize, u32, u32), (usize, u32, u32), i8)>,
+    pairs: Vec<PlacedPair>,
 }
 
 fn augment_item(

@@ -225,8 +225,12 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
 
     say("[3/4] scoring the untrained and the trained model on the held-out test scenes".into());
     let models = [untrained.clone(), run_dir.join("best.safetensors")];
-    let mut reports =
-        super::infer::eval_checkpoints(&models, &test_images, &[test_labels.clone()], Device::Cpu)?;
+    let mut reports = super::infer::eval_checkpoints(
+        &models,
+        &test_images,
+        std::slice::from_ref(&test_labels),
+        Device::Cpu,
+    )?;
     reports[0].0 = "untrained".into();
     reports[1].0 = "trained".into();
     let table = crate::metrics::format_tables(&reports);

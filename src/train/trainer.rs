@@ -185,7 +185,7 @@ fn prepare(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<Dataset> {
     let mut items = data::make_items(&train_pairs);
     let mut val_pairs: Vec<Pair> = val.iter().map(|t| t.0).collect();
     if cfg.val_labels.is_empty() && cfg.val_fraction > 0.0 && items.len() >= 2 {
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5EED_0F_7A1);
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0005_EED0_F7A1);
         items.shuffle(&mut rng);
         let n_val =
             ((items.len() as f64 * cfg.val_fraction).round() as usize).clamp(1, items.len() - 1);
