@@ -97,9 +97,10 @@ pub struct Args {
     pub seed: u64,
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     pub device: DeviceArg,
-    /// Arithmetic precision. Only fp32 is implemented so far; bf16 is refused.
-    #[arg(long, value_enum, default_value_t = PrecisionArg::Fp32)]
-    pub precision: PrecisionArg,
+    /// Training arithmetic: bf16 computes in bf16 channels-last with fp32 master weights and
+    /// loss. Default: bf16 where the CPU has AMX-BF16, else fp32. Evaluation is always fp32.
+    #[arg(long, value_enum)]
+    pub precision: Option<PrecisionArg>,
     /// Do not oversample image pairs holding inequality labels.
     #[arg(long)]
     pub no_rebalance: bool,
@@ -151,9 +152,6 @@ pub fn stop_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBoo
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
     use crate::train::trainer::{train, TrainConfig};
-    if args.precision == PrecisionArg::Bf16 {
-        anyhow::bail!("--precision bf16 is not implemented yet; use --precision fp32");
-    }
     let (out, resume) = match (&args.out, &args.resume) {
         (_, Some(r)) => (r.clone(), true),
         (Some(o), None) => (o.clone(), false),
@@ -183,6 +181,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.device = device(args.device)?;
     cfg.rebalance = !args.no_rebalance;
     cfg.augment = !args.no_augment;
+    cfg.precision = match args.precision {
+        Some(PrecisionArg::Fp32) => crate::train::model::Precision::Fp32,
+        Some(PrecisionArg::Bf16) => crate::train::model::Precision::Bf16,
+        None => crate::train::model::Precision::default_for_cpu(),
+    };
     let stop = stop_flag()?;
     let summary = train(&cfg, stop, &|m| println!("{m}"))?;
     if !summary.interrupted {

@@ -11,7 +11,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::data::Size;
 use super::loss::{pairwise_loss, LossKind};
-use super::model::TravNet;
+use super::model::{prepare_input, Precision, TravNet};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -19,7 +19,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Images per second of forward + backward + Adam on random tensors of `images` images.
-pub fn pure_step(size: Size, images: i64, steps: usize) -> Result<f64> {
+pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) -> Result<f64> {
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = TravNet::new(&vs.root());
@@ -33,7 +33,10 @@ pub fn pure_step(size: Size, images: i64, steps: usize) -> Result<f64> {
     let mut times = Vec::new();
     for k in 0..steps + 1 {
         let start = Instant::now();
-        let flat = net.forward_t(&x, true).view([-1]);
+        let flat = net
+            .forward_t(&prepare_input(&x, precision), true)
+            .to_kind(Kind::Float)
+            .view([-1]);
         let loss = pairwise_loss(
             LossKind::Rizz,
             &flat.index_select(0, &ia),
@@ -50,7 +53,7 @@ pub fn pure_step(size: Size, images: i64, steps: usize) -> Result<f64> {
 }
 
 /// Median batch-1 inference latency in milliseconds (eval mode, no grad).
-pub fn inference_ms(size: Size, runs: usize) -> f64 {
+pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> f64 {
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = TravNet::new(&vs.root());
@@ -62,7 +65,7 @@ pub fn inference_ms(size: Size, runs: usize) -> f64 {
     tch::no_grad(|| {
         for k in 0..runs + 2 {
             let start = Instant::now();
-            let y = net.forward_t(&x, false);
+            let y = net.forward_t(&prepare_input(&x, precision), false);
             let _ = y.double_value(&[0, 0, 0, 0]);
             if k >= 2 {
                 times.push(start.elapsed().as_secs_f64() * 1000.0);
@@ -73,7 +76,7 @@ pub fn inference_ms(size: Size, runs: usize) -> f64 {
 }
 
 /// End-to-end trainer images/s (mean teacher, augmentation, prefetch) on synthetic scenes.
-pub fn end_to_end(size: Size, scenes: u64, epochs: usize) -> Result<f64> {
+pub fn end_to_end(size: Size, scenes: u64, epochs: usize, precision: Precision) -> Result<f64> {
     let dir = tempfile::tempdir()?;
     let labels = dir.path().join("labels.json");
     let settings = crate::labels::plan::PlanSettings {
@@ -95,6 +98,7 @@ pub fn end_to_end(size: Size, scenes: u64, epochs: usize) -> Result<f64> {
     cfg.epochs = epochs;
     cfg.val_fraction = 0.0;
     cfg.rebalance = false;
+    cfg.precision = precision;
     let s = super::trainer::train(&cfg, Arc::new(AtomicBool::new(false)), &|m| {
         eprintln!("{m}")
     })?;

@@ -55,24 +55,65 @@ impl ModuleT for BatchNorm {
     }
 }
 
-fn conv(p: nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, padding: i64) -> nn::Conv2D {
+/// A convolution that remembers its stride and padding (tch keeps them private).
+#[derive(Debug)]
+struct Conv {
+    inner: nn::Conv2D,
+    stride: i64,
+    padding: i64,
+}
+
+fn conv_with(
+    p: nn::Path,
+    c_in: i64,
+    c_out: i64,
+    k: i64,
+    stride: i64,
+    padding: i64,
+    bias: bool,
+) -> Conv {
     let cfg = nn::ConvConfig {
         stride,
         padding,
-        bias: false,
+        bias,
         ..Default::default()
     };
-    nn::conv2d(p, c_in, c_out, k, cfg)
+    Conv {
+        inner: nn::conv2d(p, c_in, c_out, k, cfg),
+        stride,
+        padding,
+    }
+}
+
+fn conv(p: nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, padding: i64) -> Conv {
+    conv_with(p, c_in, c_out, k, stride, padding, false)
+}
+
+/// Applies a convolution in the input's precision: fp32 master weights are cast to the input's
+/// kind (bf16 compute) when they differ; autograd carries the gradient back to the fp32 weights.
+fn conv_fwd(c: &Conv, xs: &Tensor) -> Tensor {
+    if xs.kind() == c.inner.ws.kind() {
+        return xs.apply(&c.inner);
+    }
+    let k = xs.kind();
+    xs.conv2d(
+        &c.inner.ws.to_kind(k),
+        c.inner.bs.as_ref().map(|b| b.to_kind(k)).as_ref(),
+        [c.stride, c.stride],
+        [c.padding, c.padding],
+        [1, 1],
+        1,
+    )
 }
 
 /// torchvision's BasicBlock.
 #[derive(Debug)]
 struct BasicBlock {
-    conv1: nn::Conv2D,
+    conv1: Conv,
     bn1: BatchNorm,
-    conv2: nn::Conv2D,
+    conv2: Conv,
     bn2: BatchNorm,
-    downsample: Option<(nn::Conv2D, BatchNorm)>,
+    downsample: Option<(Conv, BatchNorm)>,
 }
 
 fn basic_block(p: nn::Path, c_in: i64, c_out: i64, stride: i64) -> BasicBlock {
@@ -94,14 +135,11 @@ fn basic_block(p: nn::Path, c_in: i64, c_out: i64, stride: i64) -> BasicBlock {
 
 impl ModuleT for BasicBlock {
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        let y = self
-            .bn1
-            .forward_t(&xs.apply(&self.conv1), train)
-            .relu()
-            .apply(&self.conv2);
+        let y = self.bn1.forward_t(&conv_fwd(&self.conv1, xs), train).relu();
+        let y = conv_fwd(&self.conv2, &y);
         let y = self.bn2.forward_t(&y, train);
         let identity = match &self.downsample {
-            Some((c, bn)) => bn.forward_t(&xs.apply(c), train),
+            Some((c, bn)) => bn.forward_t(&conv_fwd(c, xs), train),
             None => xs.shallow_clone(),
         };
         (y + identity).relu()
@@ -118,7 +156,7 @@ fn layer(p: nn::Path, c_in: i64, c_out: i64, stride: i64) -> [BasicBlock; 2] {
 /// 3x3 conv + BN + ReLU.
 #[derive(Debug)]
 struct ConvBnRelu {
-    conv: nn::Conv2D,
+    conv: Conv,
     bn: BatchNorm,
 }
 
@@ -131,7 +169,7 @@ fn conv_bn_relu(p: nn::Path, c_in: i64, c_out: i64) -> ConvBnRelu {
 
 impl ModuleT for ConvBnRelu {
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        self.bn.forward_t(&xs.apply(&self.conv), train).relu()
+        self.bn.forward_t(&conv_fwd(&self.conv, xs), train).relu()
     }
 }
 
@@ -153,12 +191,12 @@ impl UpStage {
 /// The network. Build it with `TravNet::new(&vs.root())`.
 #[derive(Debug)]
 pub struct TravNet {
-    conv1: nn::Conv2D,
+    conv1: Conv,
     bn1: BatchNorm,
     layers: [[BasicBlock; 2]; 4],
-    bottleneck: [nn::Conv2D; 2],
+    bottleneck: [Conv; 2],
     stages: [UpStage; 5],
-    head: nn::Conv2D,
+    head: Conv,
 }
 
 /// (input channels, middle channels, output channels) of the five decoder stages.
@@ -196,15 +234,16 @@ impl TravNet {
                 conv(&b / "1", 256, 256, 3, 1, 1),
             ],
             stages,
-            head: nn::conv2d(p / "head", 32, 1, 1, Default::default()),
+            head: conv_with(p / "head", 32, 1, 1, 1, 0, true),
         }
     }
 
-    /// `xs`: N x 3 x H x W, ImageNet-normalised. Returns N x 1 x H x W in [0, 1].
+    /// `xs`: N x 3 x H x W, ImageNet-normalised. Returns N x 1 x H x W in [0, 1], in the
+    /// input's kind: a bf16 input computes in bf16 (see `prepare_input`).
     pub fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         let size = xs.size();
         let out_size = [size[2], size[3]];
-        let c1 = self.bn1.forward_t(&xs.apply(&self.conv1), train).relu();
+        let c1 = self.bn1.forward_t(&conv_fwd(&self.conv1, xs), train).relu();
         let mut x = c1.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
         // Skips, deepest first: layer4, layer3, layer2, layer1, conv1.
         let mut skips = Vec::with_capacity(5);
@@ -216,8 +255,8 @@ impl TravNet {
         }
         skips.reverse();
         skips.push(c1);
-        let mut y = x.apply(&self.bottleneck[0]).relu();
-        y = y.apply(&self.bottleneck[1]).relu();
+        let mut y = conv_fwd(&self.bottleneck[0], &x).relu();
+        y = conv_fwd(&self.bottleneck[1], &y).relu();
         y = Tensor::cat(&[&y, &skips[0]], 1);
         for (i, stage) in self.stages.iter().enumerate() {
             let next = skips.get(i + 1);
@@ -230,7 +269,41 @@ impl TravNet {
                 y = Tensor::cat(&[&y, next], 1);
             }
         }
-        y.apply(&self.head).sigmoid()
+        conv_fwd(&self.head, &y).sigmoid()
+    }
+}
+
+/// Arithmetic of the forward and backward passes. Weights stay fp32 either way.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    Fp32,
+    /// bf16 compute in channels-last layout (fast with AMX), fp32 master weights and loss.
+    Bf16,
+}
+
+impl Precision {
+    /// bf16 where the CPU has AMX-BF16 (Linux /proc/cpuinfo flag `amx_bf16`), else fp32.
+    pub fn default_for_cpu() -> Precision {
+        let amx = std::fs::read_to_string("/proc/cpuinfo")
+            .map(|s| s.contains(" amx_bf16"))
+            .unwrap_or(false);
+        if amx {
+            Precision::Bf16
+        } else {
+            Precision::Fp32
+        }
+    }
+}
+
+/// Casts a float input batch for `precision`: bf16 and channels-last for Bf16.
+pub fn prepare_input(xs: &Tensor, precision: Precision) -> Tensor {
+    match precision {
+        Precision::Fp32 => xs.shallow_clone(),
+        Precision::Bf16 => xs
+            .to_kind(Kind::BFloat16)
+            .permute([0, 2, 3, 1])
+            .contiguous()
+            .permute([0, 3, 1, 2]),
     }
 }
 
@@ -273,6 +346,27 @@ mod tests {
         ] {
             assert!(names.contains_key(n), "missing {n}");
         }
+    }
+
+    #[test]
+    fn bf16_forward_and_backward_track_fp32() {
+        tch::manual_seed(2);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::new(&vs.root());
+        let x = Tensor::randn([2, 3, 32, 48], (Kind::Float, Device::Cpu));
+        let full = tch::no_grad(|| net.forward_t(&x, false));
+        let half = net.forward_t(&prepare_input(&x, Precision::Bf16), false);
+        assert_eq!(half.kind(), Kind::BFloat16);
+        let diff = (&full - half.to_kind(Kind::Float))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(diff < 0.05, "bf16 strays from fp32 by {diff}");
+        // Gradients reach the fp32 master weights.
+        half.to_kind(Kind::Float).sum(Kind::Float).backward();
+        let g = vs.variables()["conv1.weight"].grad();
+        assert_eq!(g.kind(), Kind::Float);
+        assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0);
     }
 
     #[test]

@@ -12,13 +12,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 use tch::nn::{self, OptimizerConfig};
-use tch::{Device, Reduction, Tensor};
+use tch::{Device, Kind, Reduction, Tensor};
 
 use super::checkpoint::{self, LabelFile, Normalization, Sidecar};
 use super::data::{self, Batch, ImageCache, Item, Pair, Size};
 use super::infer;
 use super::loss::{pairwise_loss, LossKind};
-use super::model::{self, TravNet};
+use super::model::{self, prepare_input, Precision, TravNet};
 use crate::labels::format::PairLabel;
 use crate::metrics::{self, HdrReport};
 
@@ -48,6 +48,7 @@ pub struct TrainConfig {
     pub device: Device,
     pub rebalance: bool,
     pub augment: bool,
+    pub precision: Precision,
     /// Show progress bars (off in tests and when stderr is not a terminal: indicatif hides them).
     pub progress: bool,
 }
@@ -81,6 +82,7 @@ impl TrainConfig {
             device: Device::Cpu,
             rebalance: true,
             augment: true,
+            precision: Precision::Fp32,
             progress: true,
         }
     }
@@ -416,7 +418,9 @@ pub fn train(
             });
             for (step, b) in rx.iter().enumerate() {
                 let (x, xt, ia, ib, t) = batch_tensors(&b, cfg.device);
-                let pred = student.forward_t(&x, true);
+                let pred = student
+                    .forward_t(&prepare_input(&x, cfg.precision), true)
+                    .to_kind(Kind::Float);
                 let flat = pred.view([-1]);
                 let p_a = flat.index_select(0, &ia);
                 let p_b = flat.index_select(0, &ib);
@@ -425,7 +429,11 @@ pub fn train(
                 let (beta, decay) = ramp(e, cfg.epochs, cfg.beta);
                 let loss = match &xt {
                     Some(xt) => {
-                        let target = tch::no_grad(|| teacher.forward_t(xt, false));
+                        let target = tch::no_grad(|| {
+                            teacher
+                                .forward_t(&prepare_input(xt, cfg.precision), false)
+                                .to_kind(Kind::Float)
+                        });
                         let mse = pred.mse_loss(&target, Reduction::Mean);
                         &rank * cfg.alpha + mse * beta
                     }
