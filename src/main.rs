@@ -46,6 +46,9 @@ enum Command {
     /// Measure trainer and inference throughput (for docs/benchmarks.md).
     #[command(hide = true)]
     BenchTrain(cli::bench_train::Args),
+    /// Test helper: append labels to a shard, printing each once it is durable.
+    #[command(name = "__append-test", hide = true)]
+    AppendTest(cli::append_test::Args),
 }
 
 fn main() -> ExitCode {
@@ -64,6 +67,7 @@ fn main() -> ExitCode {
         Command::Predict(a) => cli::predict::run(a),
         Command::Demo(a) => cli::demo::run(a),
         Command::BenchTrain(a) => cli::bench_train::run(a),
+        Command::AppendTest(a) => cli::append_test::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -2,6 +2,7 @@
 //! main.rs only dispatches.
 
 pub mod bench_train;
+pub mod append_test;
 pub mod demo;
 pub mod eval;
 pub mod export;
@@ -10,6 +11,7 @@ pub mod label;
 pub mod merge;
 pub mod plan;
 pub mod predict;
+pub mod progress;
 pub mod stats;
 pub mod synth;
 pub mod train;

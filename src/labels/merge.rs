@@ -1,0 +1,679 @@
+//! Merging labels from many shards: union, duplicate collapse, conflicts, agreement.
+//!
+//! Labels are sorted by (pair, annotator, answer, time, shown_ms, endpoints), a total order, so
+//! the output does not depend on the order of the inputs; merging a merged file again with the
+//! shards it came from gives the same bytes.
+//!
+//! - An exact duplicate is the same pair, annotator and answer (from two shards, or a shard and
+//!   a merged file); only the earliest is kept.
+//! - A conflict is a pair with two or more different ordinal answers, from different annotators
+//!   or from one annotator in different shards. "skip" answers never conflict.
+//! - Agreement is computed on the labels before conflicts are resolved: for every pair labeled
+//!   by two or more annotators, each two of them is one rating pair (an annotator who answered
+//!   the pair twice counts with their latest answer). Percent agreement and Cohen's kappa over
+//!   the three classes, the first rater being the name that sorts first.
+
+use anyhow::Result;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::cmp::Ordering;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use super::files::{load_label_files, LabelSource};
+use super::format::{Answer, Ordinal, PairId, PairKind, PairLabel};
+
+/// What to do with a pair whose annotators disagree.
+#[derive(clap::ValueEnum, Serialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ConflictPolicy {
+    /// Drop every ordinal label of the pair.
+    Drop,
+    /// Keep the labels with the answer most labels gave; on a tie drop the pair.
+    #[default]
+    Majority,
+    /// Keep every label (the trainer sees both answers).
+    KeepAll,
+}
+
+/// One conflicting pair and who answered what (sorted by annotator, then answer).
+#[derive(Serialize, Clone, Debug, PartialEq, Eq)]
+pub struct Conflict {
+    pub pair: PairId,
+    pub kind: PairKind,
+    pub answers: Vec<(String, i8)>,
+}
+
+/// Inter-annotator agreement over rating pairs (see the module doc).
+#[derive(Serialize, Clone, Debug, PartialEq, Default)]
+pub struct Agreement {
+    /// Rating pairs compared.
+    pub pairs: usize,
+    /// Of which the two answers were equal.
+    pub agree: usize,
+    /// 100 * agree / pairs; None without rating pairs.
+    pub percent: Option<f64>,
+    /// Cohen's kappa over {-1, 0, 1}; None without rating pairs or when chance agreement is 1.
+    pub kappa: Option<f64>,
+    /// Rows: first rater's t (-1, 0, 1); columns: second rater's.
+    pub confusion: [[usize; 3]; 3],
+}
+
+/// Per-annotator counts in the merged output.
+#[derive(Serialize, Clone, Debug, PartialEq, Eq, Default)]
+pub struct AnnotatorCounts {
+    pub labels: usize,
+    pub skipped: usize,
+}
+
+/// What a merge found and kept. Counts of `labels`, `skipped`, `annotators`, `by_kind` and
+/// `by_value` are of the output; `duplicates`, `conflicts` and `agreement` of the input.
+#[derive(Serialize, Clone, Debug, PartialEq, Default)]
+pub struct Summary {
+    /// Ordinal labels kept (skips excluded).
+    pub labels: usize,
+    /// "can't tell" labels kept.
+    pub skipped: usize,
+    /// Exact duplicates collapsed.
+    pub duplicates: usize,
+    /// Pairs with conflicting answers.
+    pub conflicts: usize,
+    /// Ordinal labels removed by the conflict policy.
+    pub dropped: usize,
+    pub policy: ConflictPolicy,
+    pub annotators: BTreeMap<String, AnnotatorCounts>,
+    /// Ordinal labels by pair kind ("intra", "cross").
+    pub by_kind: BTreeMap<String, usize>,
+    /// Ordinal labels by t ("-1": A more, "0": equal, "1": B more).
+    pub by_value: BTreeMap<String, usize>,
+    /// Conflicting pairs by who disagreed: "alice vs bob" (or "alice vs alice" for one
+    /// annotator in two shards).
+    pub conflicts_by_annotators: BTreeMap<String, usize>,
+    pub agreement: Agreement,
+    pub conflict_list: Vec<Conflict>,
+}
+
+/// Merge output: the labels to write (sorted) and the summary.
+#[derive(Debug, Clone)]
+pub struct Merged {
+    pub labels: Vec<PairLabel>,
+    pub summary: Summary,
+    /// Warnings from reading the sources ("file:line: what").
+    pub warnings: Vec<String>,
+}
+
+/// The total order merged files are sorted in.
+pub fn label_order(x: &PairLabel, y: &PairLabel) -> Ordering {
+    x.pair
+        .cmp(&y.pair)
+        .then_with(|| x.annotator.cmp(&y.annotator))
+        .then_with(|| x.answer.cmp(&y.answer))
+        .then_with(|| x.time.cmp(&y.time))
+        .then_with(|| x.shown_ms.cmp(&y.shown_ms))
+        .then_with(|| x.kind.cmp(&y.kind))
+        .then_with(|| x.a.cmp(&y.a))
+        .then_with(|| x.b.cmp(&y.b))
+}
+
+/// Reads the given shards, directories and labels files and merges them.
+pub fn merge_paths<P: AsRef<Path> + Sync>(paths: &[P], policy: ConflictPolicy) -> Result<Merged> {
+    Ok(merge_sources(load_label_files(paths)?, policy))
+}
+
+/// Merges already-loaded sources.
+pub fn merge_sources(sources: Vec<LabelSource>, policy: ConflictPolicy) -> Merged {
+    let mut warnings = Vec::new();
+    let mut all = Vec::with_capacity(sources.iter().map(|s| s.labels.len()).sum());
+    for s in sources {
+        warnings.extend(s.warnings);
+        all.extend(s.labels);
+    }
+    let mut merged = merge(all, policy);
+    merged.warnings = warnings;
+    merged
+}
+
+/// Merges effective labels (retractions already applied per shard).
+pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
+    // Everything below works on compact sorted keys; each label is moved once, at the end.
+    let (mut keys, annotators) = sorted_keys(&labels);
+    let before = keys.len();
+    // Sorted: duplicates (same pair, annotator, answer) are neighbours; the first is earliest.
+    keys.dedup_by(|later, earlier| {
+        (later.0, later.1, later.2) == (earlier.0, earlier.1, earlier.2)
+    });
+    let mut summary = Summary {
+        duplicates: before - keys.len(),
+        policy,
+        ..Summary::default()
+    };
+
+    let mut keep = vec![true; keys.len()];
+    let mut ratings: Vec<(usize, usize)> = Vec::new();
+    let mut start = 0;
+    while start < keys.len() {
+        let mut end = start + 1;
+        while end < keys.len() && keys[end].0 == keys[start].0 {
+            end += 1;
+        }
+        let range = start..end;
+        start = end;
+        if range.len() == 1 {
+            continue;
+        }
+        let group: Vec<&PairLabel> = keys[range.clone()]
+            .iter()
+            .map(|k| &labels[k.3 as usize])
+            .collect();
+        collect_ratings(&group, &mut ratings);
+        let mut seen = [false; 3];
+        for o in group.iter().filter_map(|l| l.answer.ordinal()) {
+            seen[class(o)] = true;
+        }
+        if seen.iter().filter(|&&x| x).count() < 2 {
+            continue;
+        }
+        record_conflict(&group, &mut summary);
+        let keep_answer = match policy {
+            ConflictPolicy::KeepAll => continue,
+            ConflictPolicy::Drop => None,
+            ConflictPolicy::Majority => majority(&group),
+        };
+        for (l, k) in group.iter().zip(&mut keep[range]) {
+            if let Answer::Ordinal(o) = l.answer {
+                if Some(o) != keep_answer {
+                    *k = false;
+                    summary.dropped += 1;
+                }
+            }
+        }
+    }
+    summary.agreement = agreement(&ratings);
+    let kept_keys: Vec<&Key> = keys
+        .iter()
+        .zip(keep)
+        .filter(|(_, k)| *k)
+        .map(|(key, _)| key)
+        .collect();
+    let kept_ranks: Vec<u32> = kept_keys.iter().map(|k| k.1).collect();
+    let mut slots: Vec<Option<PairLabel>> = labels.into_iter().map(Some).collect();
+    let kept: Vec<PairLabel> = kept_keys
+        .iter()
+        .map(|key| slots[key.3 as usize].take().expect("each index once"))
+        .collect();
+    count_output(&kept, &kept_ranks, &annotators, &mut summary);
+    Merged {
+        labels: kept,
+        summary,
+        warnings: Vec::new(),
+    }
+}
+
+// Counts per annotator (by rank, as in the keys), kind and value: arrays, no lookups.
+fn count_output(kept: &[PairLabel], ranks: &[u32], annotators: &[String], summary: &mut Summary) {
+    let mut per = vec![AnnotatorCounts::default(); annotators.len()];
+    let mut by_kind = [0usize; 2];
+    let mut by_value = [0usize; 3];
+    for (l, &r) in kept.iter().zip(ranks) {
+        let i = r as usize;
+        match l.answer {
+            Answer::Skip => per[i].skipped += 1,
+            Answer::Ordinal(o) => {
+                per[i].labels += 1;
+                by_kind[(l.kind == PairKind::Cross) as usize] += 1;
+                by_value[class(o)] += 1;
+            }
+        }
+    }
+    summary.labels = by_value.iter().sum();
+    summary.skipped = per.iter().map(|c| c.skipped).sum();
+    summary.annotators = annotators
+        .iter()
+        .zip(per)
+        .filter(|(_, c)| c.labels + c.skipped > 0)
+        .map(|(a, c)| (a.clone(), c))
+        .collect();
+    summary.by_kind = [("intra", by_kind[0]), ("cross", by_kind[1])]
+        .into_iter()
+        .map(|(k, n)| (k.to_string(), n))
+        .collect();
+    summary.by_value = [("-1", by_value[0]), ("0", by_value[1]), ("1", by_value[2])]
+        .into_iter()
+        .map(|(k, n)| (k.to_string(), n))
+        .collect();
+}
+
+/// A label's sort key: (pair, annotator rank, answer rank, index into the labels).
+type Key = (u64, u32, u8, u32);
+
+/// (pair, annotator, answer, index) per label, sorted as `label_order` sorts the labels:
+/// pair and annotator as ranks (the pair id's value, or its rank among the ids), answer as
+/// -1, 0, 1, skip = 0..4. Also the distinct annotators, sorted. Sorting these 24-byte keys rather
+/// than the ~200-byte labels saves moving every label ~20 times.
+fn sorted_keys(labels: &[PairLabel]) -> (Vec<Key>, Vec<String>) {
+    let mut names: Vec<&str> = {
+        let mut set: std::collections::HashSet<&str> = std::collections::HashSet::new();
+        let mut last: Option<&str> = None;
+        for l in labels {
+            if last != Some(l.annotator.as_str()) {
+                set.insert(&l.annotator);
+                last = Some(&l.annotator);
+            }
+        }
+        set.into_iter().collect()
+    };
+    names.sort_unstable();
+    let annotators: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+    let rank: std::collections::HashMap<&str, u32> = names
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (*a, i as u32))
+        .collect();
+    let answer_rank = |a: Answer| -> u8 {
+        match a {
+            Answer::Ordinal(o) => class(o) as u8,
+            Answer::Skip => 3,
+        }
+    };
+    // Valid pair ids are 16 lower-case hex digits, whose numeric order is their text order.
+    let hex_key = |id: &PairId| -> Option<u64> {
+        let s = id.0.as_bytes();
+        (s.len() == 16 && s.iter().all(|c| matches!(c, b'0'..=b'9' | b'a'..=b'f')))
+            .then(|| u64::from_str_radix(&id.0, 16).ok())
+            .flatten()
+    };
+    let all_hex = labels.par_iter().all(|l| hex_key(&l.pair).is_some());
+    let mut keys: Vec<Key> = labels
+        .par_iter()
+        .enumerate()
+        .map(|(i, l)| {
+            let pair = if all_hex {
+                hex_key(&l.pair).expect("checked")
+            } else {
+                0
+            };
+            (
+                pair,
+                rank[l.annotator.as_str()],
+                answer_rank(l.answer),
+                i as u32,
+            )
+        })
+        .collect();
+    let full = |x: &Key, y: &Key| {
+        (x.0, x.1, x.2)
+            .cmp(&(y.0, y.1, y.2))
+            .then_with(|| label_order(&labels[x.3 as usize], &labels[y.3 as usize]))
+    };
+    keys.par_sort_unstable_by(full);
+    if !all_hex {
+        // Ids that are not ours: the sort above compared them as text; number them in order.
+        let mut rank = 0u64;
+        for i in 1..keys.len() {
+            if labels[keys[i].3 as usize].pair != labels[keys[i - 1].3 as usize].pair {
+                rank += 1;
+            }
+            keys[i].0 = rank;
+        }
+    }
+    (keys, annotators)
+}
+
+fn class(o: Ordinal) -> usize {
+    (o.t() + 1) as usize
+}
+
+// The answer more labels gave than any other, if there is one.
+fn majority(group: &[&PairLabel]) -> Option<Ordinal> {
+    let mut counts = [0usize; 3];
+    for o in group.iter().filter_map(|l| l.answer.ordinal()) {
+        counts[class(o)] += 1;
+    }
+    let best = *counts.iter().max().expect("three classes");
+    let mut winners = counts.iter().enumerate().filter(|(_, &c)| c == best);
+    let (i, _) = winners.next().expect("a max exists");
+    if winners.next().is_some() {
+        return None;
+    }
+    Ordinal::from_t(i as i8 - 1)
+}
+
+fn record_conflict(group: &[&PairLabel], summary: &mut Summary) {
+    summary.conflicts += 1;
+    let answers: Vec<(String, i8)> = group
+        .iter()
+        .filter_map(|l| l.answer.ordinal().map(|o| (l.annotator.clone(), o.t())))
+        .collect();
+    // Every two labels with different answers name a disagreeing couple; count each couple once
+    // per pair.
+    let mut couples: Vec<String> = Vec::new();
+    for (i, (ai, ti)) in answers.iter().enumerate() {
+        for (aj, tj) in &answers[i + 1..] {
+            if ti != tj {
+                let (x, y) = if ai <= aj { (ai, aj) } else { (aj, ai) };
+                couples.push(format!("{x} vs {y}"));
+            }
+        }
+    }
+    couples.sort();
+    couples.dedup();
+    for c in couples {
+        *summary.conflicts_by_annotators.entry(c).or_default() += 1;
+    }
+    summary.conflict_list.push(Conflict {
+        pair: group[0].pair.clone(),
+        kind: group[0].kind,
+        answers,
+    });
+}
+
+// One (first rater's class, second rater's class) per two annotators of the pair.
+fn collect_ratings(group: &[&PairLabel], out: &mut Vec<(usize, usize)>) {
+    // Per annotator (the group is sorted by annotator) the answer given latest.
+    let mut per: Vec<(&str, &str, Ordinal)> = Vec::new();
+    for l in group {
+        let Some(o) = l.answer.ordinal() else {
+            continue;
+        };
+        match per.last_mut() {
+            Some(last) if last.0 == l.annotator => {
+                if l.time.as_str() >= last.1 {
+                    *last = (&l.annotator, &l.time, o);
+                }
+            }
+            _ => per.push((&l.annotator, &l.time, o)),
+        }
+    }
+    for i in 0..per.len() {
+        for j in i + 1..per.len() {
+            out.push((class(per[i].2), class(per[j].2)));
+        }
+    }
+}
+
+/// Percent agreement and Cohen's kappa of rating pairs (classes 0..3).
+pub fn agreement(ratings: &[(usize, usize)]) -> Agreement {
+    let mut confusion = [[0usize; 3]; 3];
+    for &(a, b) in ratings {
+        confusion[a][b] += 1;
+    }
+    let n = ratings.len();
+    if n == 0 {
+        return Agreement::default();
+    }
+    let agree: usize = (0..3).map(|k| confusion[k][k]).sum();
+    let nf = n as f64;
+    let po = agree as f64 / nf;
+    let pe: f64 = (0..3)
+        .map(|k| {
+            let row: usize = confusion[k].iter().sum();
+            let col: usize = (0..3).map(|r| confusion[r][k]).sum();
+            (row as f64 / nf) * (col as f64 / nf)
+        })
+        .sum();
+    let kappa = if (1.0 - pe).abs() < 1e-12 {
+        None
+    } else {
+        Some((po - pe) / (1.0 - pe))
+    };
+    Agreement {
+        pairs: n,
+        agree,
+        percent: Some(100.0 * po),
+        kappa,
+        confusion,
+    }
+}
+
+/// The summary as the table `wrizz merge` and `wrizz stats` print.
+pub fn render_summary(s: &Summary) -> String {
+    let mut out = String::new();
+    let v = |k: &str| s.by_value.get(k).copied().unwrap_or(0);
+    let k = |k: &str| s.by_kind.get(k).copied().unwrap_or(0);
+    let _ = writeln!(
+        out,
+        "labels            {:>8}   (skipped excluded)",
+        s.labels
+    );
+    let _ = writeln!(out, "  A more (t=-1)   {:>8}", v("-1"));
+    let _ = writeln!(out, "  equal  (t=0)    {:>8}", v("0"));
+    let _ = writeln!(out, "  B more (t=1)    {:>8}", v("1"));
+    let _ = writeln!(out, "  intra-image     {:>8}", k("intra"));
+    let _ = writeln!(out, "  cross-image     {:>8}", k("cross"));
+    let _ = writeln!(out, "skipped           {:>8}", s.skipped);
+    let _ = writeln!(out, "duplicates        {:>8}   (collapsed)", s.duplicates);
+    let _ = writeln!(
+        out,
+        "conflicts         {:>8}   pairs, policy {}{}",
+        s.conflicts,
+        policy_name(s.policy),
+        if s.dropped > 0 {
+            format!(", {} labels dropped", s.dropped)
+        } else {
+            String::new()
+        }
+    );
+    for (who, n) in &s.conflicts_by_annotators {
+        let _ = writeln!(out, "  {who:<24} {n:>6}");
+    }
+    let a = &s.agreement;
+    match (a.percent, a.kappa) {
+        (Some(p), kappa) => {
+            let _ = writeln!(
+                out,
+                "agreement         {p:>7.1}%   over {} rating pairs, Cohen's kappa {}",
+                a.pairs,
+                kappa.map_or("n/a".to_string(), |k| format!("{k:.3}"))
+            );
+        }
+        (None, _) => {
+            let _ = writeln!(
+                out,
+                "agreement              n/a   (no pair labeled by two annotators)"
+            );
+        }
+    }
+    let _ = writeln!(out, "annotator              labels  skipped");
+    for (who, c) in &s.annotators {
+        let _ = writeln!(out, "  {who:<20} {:>6}  {:>7}", c.labels, c.skipped);
+    }
+    out
+}
+
+pub fn policy_name(p: ConflictPolicy) -> &'static str {
+    match p {
+        ConflictPolicy::Drop => "drop",
+        ConflictPolicy::Majority => "majority",
+        ConflictPolicy::KeepAll => "keep-all",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::labels::files::{encode_labels_file, parse_labels_file};
+    use crate::labels::format::{Endpoint, Point};
+
+    fn lab(x: u32, answer: Option<i8>, who: &str, time: &str) -> PairLabel {
+        let ep = |x: u32| Endpoint {
+            image: "a.png".into(),
+            x,
+            y: 1,
+            w: 100,
+            h: 10,
+            fp: "sha256:00".into(),
+        };
+        PairLabel {
+            pair: PairId::of("a.png", Point::new(x, 1), "a.png", Point::new(99, 1)),
+            kind: PairKind::Intra,
+            a: ep(x),
+            b: ep(99),
+            answer: answer.map_or(Answer::Skip, |t| {
+                Answer::Ordinal(Ordinal::from_t(t).unwrap())
+            }),
+            annotator: who.into(),
+            time: time.into(),
+            shown_ms: 100,
+        }
+    }
+
+    const T0: &str = "2026-01-01T00:00:00.000Z";
+    const T1: &str = "2026-01-01T00:00:01.000Z";
+
+    #[test]
+    fn exact_duplicates_collapse_to_the_earliest() {
+        let m = merge(
+            vec![
+                lab(1, Some(1), "ann", T1),
+                lab(1, Some(1), "ann", T0),
+                lab(2, None, "ann", T0),
+            ],
+            ConflictPolicy::Drop,
+        );
+        assert_eq!(m.labels.len(), 2);
+        assert_eq!(m.summary.duplicates, 1);
+        assert_eq!(m.summary.conflicts, 0);
+        assert_eq!((m.summary.labels, m.summary.skipped), (1, 1));
+        assert!(m
+            .labels
+            .iter()
+            .any(|l| l.time == T0 && l.answer != Answer::Skip));
+    }
+
+    #[test]
+    fn conflicts_follow_the_policy() {
+        let input = || {
+            vec![
+                lab(1, Some(1), "ann", T0),
+                lab(1, Some(-1), "bob", T0),
+                lab(1, None, "cat", T0),
+                lab(2, Some(0), "ann", T0),
+                lab(2, Some(0), "bob", T0),
+                lab(2, Some(1), "cat", T0),
+                lab(3, Some(1), "ann", T0),
+                lab(3, Some(0), "ann", T1),
+            ]
+        };
+        let answers = |m: &Merged, x: u32| -> Vec<(String, Answer)> {
+            let id = lab(x, None, "", T0).pair;
+            m.labels
+                .iter()
+                .filter(|l| l.pair == id)
+                .map(|l| (l.annotator.clone(), l.answer))
+                .collect()
+        };
+        let o = |t: i8| Answer::Ordinal(Ordinal::from_t(t).unwrap());
+
+        let keep = merge(input(), ConflictPolicy::KeepAll);
+        assert_eq!(keep.summary.conflicts, 3);
+        assert_eq!(keep.labels.len(), 8);
+        assert_eq!(keep.summary.conflicts_by_annotators["ann vs bob"], 1);
+        assert_eq!(keep.summary.conflicts_by_annotators["ann vs cat"], 1);
+        assert_eq!(keep.summary.conflicts_by_annotators["bob vs cat"], 1);
+        assert_eq!(keep.summary.conflicts_by_annotators["ann vs ann"], 1);
+
+        let drop = merge(input(), ConflictPolicy::Drop);
+        assert_eq!(drop.summary.conflicts, 3);
+        assert_eq!(drop.summary.dropped, 7);
+        // Only cat's skip survives: skips never conflict and are not dropped.
+        assert_eq!(drop.labels.len(), 1);
+        assert_eq!(answers(&drop, 1), vec![("cat".to_string(), Answer::Skip)]);
+
+        let maj = merge(input(), ConflictPolicy::Majority);
+        assert_eq!(answers(&maj, 1), vec![("cat".to_string(), Answer::Skip)]); // 1-1 tie
+        assert_eq!(
+            answers(&maj, 2),
+            vec![("ann".to_string(), o(0)), ("bob".to_string(), o(0))]
+        );
+        assert!(answers(&maj, 3).is_empty()); // ann against ann, 1-1
+        assert_eq!(maj.summary.dropped, 5);
+    }
+
+    #[test]
+    fn kappa_matches_a_hand_computed_example() {
+        // alice rows, bob columns, classes -1, 0, 1:
+        //   [3 1 0]
+        //   [0 2 1]   po = 8/10, pe = (4*3 + 3*3 + 3*4)/100 = 0.33
+        //   [0 0 3]   kappa = (0.8 - 0.33) / 0.67 = 0.70149
+        let cells = [(-1, -1, 3), (-1, 0, 1), (0, 0, 2), (0, 1, 1), (1, 1, 3)];
+        let mut labels = Vec::new();
+        let mut x = 0;
+        for (a, b, n) in cells {
+            for _ in 0..n {
+                labels.push(lab(x, Some(a), "alice", T0));
+                labels.push(lab(x, Some(b), "bob", T0));
+                x += 1;
+            }
+        }
+        // A pair only alice labeled does not count.
+        labels.push(lab(50, Some(1), "alice", T0));
+        let m = merge(labels, ConflictPolicy::KeepAll);
+        let a = &m.summary.agreement;
+        assert_eq!((a.pairs, a.agree), (10, 8));
+        assert!((a.percent.unwrap() - 80.0).abs() < 1e-9);
+        assert!(
+            (a.kappa.unwrap() - 0.47 / 0.67).abs() < 1e-9,
+            "{:?}",
+            a.kappa
+        );
+        assert_eq!(a.confusion, [[3, 1, 0], [0, 2, 1], [0, 0, 3]]);
+        assert_eq!(m.summary.conflicts, 2);
+        assert!(agreement(&[]).kappa.is_none());
+        // All ratings in one class: chance agreement is 1, kappa undefined.
+        assert!(agreement(&[(2, 2), (2, 2)]).kappa.is_none());
+    }
+
+    #[test]
+    fn output_is_sorted_and_independent_of_input_order_and_remerge_is_a_no_op() {
+        let labels: Vec<PairLabel> = (0..40)
+            .map(|i| {
+                let t = [Some(-1), Some(0), Some(1), None][i % 4];
+                lab((i % 13) as u32, t, ["ann", "bob", "cat"][i % 3], T0)
+            })
+            .collect();
+        let mut reversed = labels.clone();
+        reversed.reverse();
+        let a = merge(labels.clone(), ConflictPolicy::Majority);
+        let b = merge(reversed, ConflictPolicy::Majority);
+        let bytes = encode_labels_file(&a.labels);
+        assert_eq!(bytes, encode_labels_file(&b.labels));
+        assert!(a
+            .labels
+            .windows(2)
+            .all(|w| label_order(&w[0], &w[1]).is_lt()));
+        // Merging the merged file with its inputs again gives the same bytes.
+        let back = parse_labels_file(Path::new("m.json"), &bytes).unwrap();
+        let mut again_in = back;
+        again_in.extend(labels);
+        let again = merge(again_in, ConflictPolicy::Majority);
+        assert_eq!(encode_labels_file(&again.labels), bytes);
+    }
+
+    #[test]
+    fn summary_counts_by_value_kind_and_annotator() {
+        let m = merge(
+            vec![
+                lab(1, Some(-1), "ann", T0),
+                lab(2, Some(-1), "ann", T0),
+                lab(3, Some(1), "bob", T0),
+                lab(4, None, "bob", T0),
+            ],
+            ConflictPolicy::Majority,
+        );
+        let s = &m.summary;
+        assert_eq!(s.by_value["-1"], 2);
+        assert_eq!(s.by_value["0"], 0);
+        assert_eq!(s.by_value["1"], 1);
+        assert_eq!(s.by_kind["intra"], 3);
+        assert_eq!(
+            s.annotators["bob"],
+            AnnotatorCounts {
+                labels: 1,
+                skipped: 1
+            }
+        );
+        let table = render_summary(s);
+        assert!(table.contains("labels") && table.contains("bob"), "{table}");
+    }
+}
