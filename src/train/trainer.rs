@@ -12,13 +12,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 use tch::nn::{self, OptimizerConfig};
-use tch::{Device, Reduction, Tensor};
+use tch::{Device, Kind, Reduction, Tensor};
 
 use super::checkpoint::{self, LabelFile, Normalization, Sidecar};
 use super::data::{self, Batch, ImageCache, Item, Pair, Size};
 use super::infer;
 use super::loss::{pairwise_loss, LossKind};
-use super::model::{self, TravNet};
+use super::model::{self, prepare_input, Precision, TravNet};
 use crate::labels::format::PairLabel;
 use crate::metrics::{self, HdrReport};
 
@@ -48,6 +48,7 @@ pub struct TrainConfig {
     pub device: Device,
     pub rebalance: bool,
     pub augment: bool,
+    pub precision: Precision,
     /// Show progress bars (off in tests and when stderr is not a terminal: indicatif hides them).
     pub progress: bool,
 }
@@ -81,6 +82,7 @@ impl TrainConfig {
             device: Device::Cpu,
             rebalance: true,
             augment: true,
+            precision: Precision::Fp32,
             progress: true,
         }
     }
@@ -95,6 +97,8 @@ pub struct TrainSummary {
     pub last_loss: Option<f64>,
     /// Mean loss of each epoch, in order.
     pub epoch_losses: Vec<f64>,
+    /// Training images per second of each epoch (the step loop, without validation).
+    pub images_per_second: Vec<f64>,
     pub best_path: PathBuf,
 }
 
@@ -183,7 +187,7 @@ fn prepare(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<Dataset> {
     let mut items = data::make_items(&train_pairs);
     let mut val_pairs: Vec<Pair> = val.iter().map(|t| t.0).collect();
     if cfg.val_labels.is_empty() && cfg.val_fraction > 0.0 && items.len() >= 2 {
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5EED_0F_7A1);
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0005_EED0_F7A1);
         items.shuffle(&mut rng);
         let n_val =
             ((items.len() as f64 * cfg.val_fraction).round() as usize).clamp(1, items.len() - 1);
@@ -322,6 +326,7 @@ pub fn train(
         best: None,
         last_loss: None,
         epoch_losses: vec![],
+        images_per_second: vec![],
         best_path: best_path.clone(),
     };
     let sidecar =
@@ -413,7 +418,9 @@ pub fn train(
             });
             for (step, b) in rx.iter().enumerate() {
                 let (x, xt, ia, ib, t) = batch_tensors(&b, cfg.device);
-                let pred = student.forward_t(&x, true);
+                let pred = student
+                    .forward_t(&prepare_input(&x, cfg.precision), true)
+                    .to_kind(Kind::Float);
                 let flat = pred.view([-1]);
                 let p_a = flat.index_select(0, &ia);
                 let p_b = flat.index_select(0, &ib);
@@ -422,7 +429,11 @@ pub fn train(
                 let (beta, decay) = ramp(e, cfg.epochs, cfg.beta);
                 let loss = match &xt {
                     Some(xt) => {
-                        let target = tch::no_grad(|| teacher.forward_t(xt, false));
+                        let target = tch::no_grad(|| {
+                            teacher
+                                .forward_t(&prepare_input(xt, cfg.precision), false)
+                                .to_kind(Kind::Float)
+                        });
                         let mse = pred.mse_loss(&target, Reduction::Mean);
                         &rank * cfg.alpha + mse * beta
                     }
@@ -452,6 +463,7 @@ pub fn train(
             Ok(())
         });
         bar.finish_and_clear();
+        let train_secs = started.elapsed().as_secs_f64();
         result?;
         let mean_loss = (steps_done > 0).then(|| loss_sum / steps_done as f64);
         summary.last_loss = mean_loss.or(summary.last_loss);
@@ -475,7 +487,8 @@ pub fn train(
             let scored = infer::evaluate(eval_net, &ds.cache, &ds.val_pairs, cfg.device)?;
             Some(metrics::report(&scored))
         };
-        let rate = images_seen as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        let rate = images_seen as f64 / train_secs.max(1e-9);
+        summary.images_per_second.push(rate);
         let hdr_text = match &metrics {
             Some(m) => format!(
                 "val HDR {} (= {}, ≠ {}) at tau 0.25 on {} pairs",
