@@ -12,17 +12,23 @@ use tch::{Device, Kind, Tensor};
 use super::data::Size;
 use super::loss::{pairwise_loss, LossKind};
 use super::model::{prepare_input, Precision, TravNet};
+use super::trainer::ema_update;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
 
-/// Images per second of forward + backward + Adam on random tensors of `images` images.
+/// Images per second of one mean-teacher step on random tensors of `images` images: student
+/// forward + teacher forward (no grad) + ranking and consistency loss + backward + Adam + EMA,
+/// the same work as the trainer's step, so the end-to-end ratio compares like with like.
 pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) -> Result<f64> {
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = TravNet::new(&vs.root());
+    let mut teacher_vs = nn::VarStore::new(Device::Cpu);
+    let teacher = TravNet::new(&teacher_vs.root());
+    teacher_vs.copy(&vs)?;
     let mut opt = nn::Adam::default().build(&vs, 1e-3)?;
     let (h, w) = (size.height as i64, size.width as i64);
     let x = Tensor::randn([images, 3, h, w], (Kind::Float, Device::Cpu));
@@ -33,18 +39,20 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
     let mut times = Vec::new();
     for k in 0..steps + 1 {
         let start = Instant::now();
-        let flat = net
-            .forward_t(&prepare_input(&x, precision), true)
-            .to_kind(Kind::Float)
-            .view([-1]);
-        let loss = pairwise_loss(
+        let input = prepare_input(&x, precision);
+        let pred = net.forward_t(&input, true).to_kind(Kind::Float);
+        let target = tch::no_grad(|| teacher.forward_t(&input, false).to_kind(Kind::Float));
+        let flat = pred.view([-1]);
+        let rank = pairwise_loss(
             LossKind::Rizz,
             &flat.index_select(0, &ia),
             &flat.index_select(0, &ib),
             &t,
             0.5,
         );
+        let loss = rank + pred.mse_loss(&target, tch::Reduction::Mean) * 10.0;
         opt.backward_step(&loss);
+        ema_update(&teacher_vs, &vs, 0.99);
         if k > 0 {
             times.push(start.elapsed().as_secs_f64());
         }
