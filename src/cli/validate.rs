@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
-use crate::labels::format::Endpoint;
+use crate::labels::format::{Endpoint, PairLabel};
 use crate::labels::plan::Plan;
 use crate::labels::{csv as wcsv, files, shard};
 
@@ -60,33 +60,30 @@ fn check_file(path: &Path) -> Checked {
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase());
     let add = |out: &mut Checked, e: &Endpoint| *out.claims.entry(claim(e)).or_default() += 1;
+    // Every label file kind ends the same way: count its labels and claim both endpoints.
+    let add_labels = |out: &mut Checked, labels: Result<Vec<PairLabel>>| match labels {
+        Ok(labels) => {
+            out.what = format!("{} labels", labels.len());
+            for l in &labels {
+                add(out, &l.a);
+                add(out, &l.b);
+            }
+        }
+        Err(e) => out.problems.push(format!("{e:#}")),
+    };
     match ext.as_deref() {
         Some(shard::SHARD_EXTENSION) => match shard::check_shard(path) {
             Ok((contents, errors)) => {
                 out.problems.extend(errors);
                 out.warnings.extend(contents.warnings.iter().cloned());
-                let labels = contents.effective_labels();
-                out.what = format!("{} labels", labels.len());
-                for l in &labels {
-                    add(&mut out, &l.a);
-                    add(&mut out, &l.b);
-                }
+                add_labels(&mut out, Ok(contents.effective_labels()));
             }
             Err(e) => out.problems.push(format!("{e:#}")),
         },
         Some("csv") => {
             let parsed = crate::labels::io::read_named(path)
                 .and_then(|b| wcsv::import_csv(path, &b, &wcsv::ImportOptions::default(), None));
-            match parsed {
-                Ok(labels) => {
-                    out.what = format!("{} labels", labels.len());
-                    for l in &labels {
-                        add(&mut out, &l.a);
-                        add(&mut out, &l.b);
-                    }
-                }
-                Err(e) => out.problems.push(format!("{e:#}")),
-            }
+            add_labels(&mut out, parsed);
         }
         _ if is_plan(path) => match Plan::load(path) {
             Ok(plan) => {
@@ -108,16 +105,7 @@ fn check_file(path: &Path) -> Checked {
             }
             Err(e) => out.problems.push(format!("{e:#}")),
         },
-        _ => match files::read_labels_file(path) {
-            Ok(labels) => {
-                out.what = format!("{} labels", labels.len());
-                for l in &labels {
-                    add(&mut out, &l.a);
-                    add(&mut out, &l.b);
-                }
-            }
-            Err(e) => out.problems.push(format!("{e:#}")),
-        },
+        _ => add_labels(&mut out, files::read_labels_file(path)),
     }
     out
 }
