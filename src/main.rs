@@ -49,6 +49,9 @@ enum Command {
     /// Test helper: append labels to a shard, printing each once it is durable.
     #[command(name = "__append-test", hide = true)]
     AppendTest(cli::append_test::Args),
+    /// The labeler's watchdog: restores the terminal if the labeler is killed (-9).
+    #[command(name = "__tty-watchdog", hide = true)]
+    TtyWatchdog,
 }
 
 fn main() -> ExitCode {
@@ -68,6 +71,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => cli::demo::run(a),
         Command::BenchTrain(a) => cli::bench_train::run(a),
         Command::AppendTest(a) => cli::append_test::run(a),
+        Command::TtyWatchdog => wrizz::tui::watchdog::run(),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -56,14 +56,20 @@ impl Tmux {
 
     /// As `start`, labeling `input` (a plan file or an image directory, relative to `dir`).
     fn start_with(&self, name: &str, dir: &Path, pid_file: &Path, input: &str) {
+        self.start_env(name, dir, pid_file, input, "")
+    }
+
+    /// As `start_with`, with extra `VAR=value` words for `env`.
+    fn start_env(&self, name: &str, dir: &Path, pid_file: &Path, input: &str, extra_env: &str) {
         // After the labeler exits: its exit status, and whether the tty is back in canonical
         // mode (raw mode off).
         let script = format!(
-            "echo $$ > '{pid}'; cd '{dir}' && env COLORTERM=truecolor TERM=xterm-256color '{bin}' label '{input}' --annotator e2e --shard-dir labels; echo WRIZZ-EXIT=$?; stty -a | tr ' ;' '\\n\\n' | grep -x -e icanon -e -icanon | sed 's/^/TTY=/'; sleep 120",
+            "echo $$ > '{pid}'; cd '{dir}' && env COLORTERM=truecolor TERM=xterm-256color {extra_env} '{bin}' label '{input}' --annotator e2e --shard-dir labels; echo WRIZZ-EXIT=$?; stty -a | tr ' ;' '\\n\\n' | grep -x -e icanon -e -icanon | sed 's/^/TTY=/'; sleep 120",
             pid = pid_file.display(),
             dir = dir.display(),
             bin = BIN,
-            input = input
+            input = input,
+            extra_env = extra_env
         );
         // `sh -c` with `exec` would lose the exit line; the binary runs as the shell's child
         // and its own pid is found with pgrep below.
@@ -116,6 +122,17 @@ impl Tmux {
         ]);
         let mut it = out.split_whitespace();
         (it.next() == Some("1"), it.next() == Some("1"))
+    }
+
+    /// Whether the pane's terminal is in canonical mode (raw mode off), read from outside.
+    fn canonical(&self, name: &str) -> bool {
+        let tty = self.cmd(&["display-message", "-p", "-t", name, "#{pane_tty}"]);
+        let out = Command::new("stty")
+            .args(["-F", tty.trim(), "-a"])
+            .output()
+            .expect("running stty");
+        let flags = String::from_utf8_lossy(&out.stdout).into_owned();
+        flags.split([' ', ';', '\n']).any(|w| w == "icanon")
     }
 
     fn keys(&self, name: &str, key: &str) {
@@ -281,7 +298,14 @@ fn label_undo_quit_then_resume_after_sigkill() {
     tmux.keys("two", "s");
     let killed = Command::new("kill").args(["-9", &pid]).status().unwrap();
     assert!(killed.success());
-    tmux.wait_text("two", "WRIZZ-EXIT=137");
+    // Nothing runs in a SIGKILLed process: the watchdog child puts the terminal back.
+    tmux.wait_text("two", "the watchdog restored it");
+    assert_eq!(
+        tmux.modes("two"),
+        (false, true),
+        "alternate screen left, cursor shown after kill -9"
+    );
+    assert!(tmux.canonical("two"), "raw mode left on after kill -9");
 
     // Session 3: everything acknowledged is there.
     tmux.start("three", dir, &pid_file);
@@ -359,6 +383,41 @@ fn sigterm_and_sighup_restore_the_terminal_and_keep_the_shard() {
     assert!(got
         .iter()
         .all(|(_, a)| *a == Answer::Ordinal(Ordinal::BMore)));
+}
+
+#[test]
+fn a_panic_restores_the_terminal_and_keeps_the_shard() {
+    let tmux = Tmux::new();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let plan = write_dataset(dir);
+    let total = plan.pairs.len();
+    let pid_file = dir.join("pid");
+    let env = "WRIZZ_TEST_PANIC_AFTER=3";
+    tmux.start_env("panic", dir, &pid_file, "plan.json", env);
+    tmux.wait_text("panic", &format!(" 0/{total} done"));
+    for (i, key) in ["a", "d"].iter().enumerate() {
+        tmux.keys("panic", key);
+        tmux.wait_text("panic", &format!(" {}/{total} done", i + 1));
+    }
+    tmux.keys("panic", "s");
+    let screen = tmux.wait_text("panic", "TTY=");
+    assert!(screen.contains("a panic on purpose"), "{screen}");
+    assert!(screen.contains("WRIZZ-EXIT=101"), "{screen}");
+    assert!(screen.contains("TTY=icanon"), "raw mode left on:\n{screen}");
+    // The panic hook restored the terminal and disarmed the watchdog, which stays quiet.
+    assert!(!screen.contains("watchdog"), "{screen}");
+    assert_eq!(tmux.modes("panic"), (false, true));
+    let shards = list_shards(&dir.join("labels")).unwrap();
+    let answers: Vec<Answer> = effective(&shards).into_iter().map(|(_, a)| a).collect();
+    assert_eq!(
+        answers.len(),
+        3,
+        "the label that preceded the panic is saved"
+    );
+    for want in [Ordinal::AMore, Ordinal::BMore, Ordinal::Equal] {
+        assert!(answers.contains(&Answer::Ordinal(want)), "{answers:?}");
+    }
 }
 
 #[test]

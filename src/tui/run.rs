@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{mpsc, Arc, Once};
+use std::sync::{mpsc, Arc, Mutex, Once};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -24,6 +24,7 @@ use crate::tui::keys::action_for;
 use crate::tui::prefetch::{Expected, Prefetcher};
 use crate::tui::render;
 use crate::tui::resume::{is_done_for, labeled_by, resume};
+use crate::tui::watchdog::Watchdog;
 
 /// Pairs decoded ahead of the one on screen.
 pub const LOOKAHEAD: usize = 4;
@@ -90,11 +91,18 @@ impl Summary {
     }
 }
 
+/// The watchdog of the session on screen, disarmed by `restore_terminal`.
+static WATCHDOG: Mutex<Option<Watchdog>> = Mutex::new(None);
+
 /// Puts the terminal back: raw mode off, alternate screen left, cursor shown. Safe to call
 /// more than once and when there is no terminal any more.
 pub fn restore_terminal() {
     let _ = terminal::disable_raw_mode();
     let _ = execute!(io::stdout(), LeaveAlternateScreen, cursor::Show);
+    let watchdog = WATCHDOG.lock().unwrap_or_else(|e| e.into_inner()).take();
+    if let Some(w) = watchdog {
+        w.disarm();
+    }
 }
 
 /// Restores the terminal when dropped, on every way out of the loop (return, `?`, panic).
@@ -193,8 +201,15 @@ pub fn run(session: Session) -> Result<Summary> {
     let threads = std::thread::available_parallelism().map_or(2, |n| n.get().clamp(1, 3));
     let mut prefetch = Prefetcher::new(expected, threads);
     let flags = signal_flags()?;
+    // Lets the end-to-end tests reach the panic path of the real binary.
+    let panic_after: Option<usize> = std::env::var("WRIZZ_TEST_PANIC_AFTER")
+        .ok()
+        .and_then(|v| v.parse().ok());
 
     install_panic_hook();
+    if let Ok(exe) = std::env::current_exe() {
+        *WATCHDOG.lock().unwrap_or_else(|e| e.into_inner()) = Watchdog::start(&exe);
+    }
     terminal::enable_raw_mode()
         .context("cannot put the terminal in raw mode (is this a terminal?)")?;
     let guard = TerminalGuard;
@@ -299,6 +314,12 @@ pub fn run(session: Session) -> Result<Summary> {
                         }
                         Effect::Quit => break 'session,
                     }
+                }
+                if panic_after.is_some_and(|n| state.records_written >= n) {
+                    panic!(
+                        "WRIZZ_TEST_PANIC_AFTER: a panic on purpose, after {} records",
+                        state.records_written
+                    );
                 }
                 dirty = true;
             }
