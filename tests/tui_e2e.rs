@@ -185,6 +185,25 @@ fn write_dataset(dir: &Path) -> Plan {
     plan
 }
 
+/// A private tmux server and a temporary directory holding a 10-image dataset and its plan.
+fn setup() -> (Tmux, tempfile::TempDir, Plan) {
+    let tmux = Tmux::new();
+    let tmp = tempfile::tempdir().unwrap();
+    let plan = write_dataset(tmp.path());
+    (tmux, tmp, plan)
+}
+
+/// The labeler exited and the terminal is as before: canonical mode (the script's `TTY=`
+/// line), main screen, cursor shown.
+fn assert_restored(tmux: &Tmux, name: &str, screen: &str) {
+    assert!(screen.contains("TTY=icanon"), "raw mode left on:\n{screen}");
+    assert_eq!(
+        tmux.modes(name),
+        (false, true),
+        "alternate screen left, cursor shown"
+    );
+}
+
 fn effective(shards: &[PathBuf]) -> Vec<(PairId, Answer)> {
     let mut out = Vec::new();
     for s in shards {
@@ -203,10 +222,8 @@ fn effective(shards: &[PathBuf]) -> Vec<(PairId, Answer)> {
 
 #[test]
 fn label_undo_quit_then_resume_after_sigkill() {
-    let tmux = Tmux::new();
-    let tmp = tempfile::tempdir().unwrap();
+    let (tmux, tmp, plan) = setup();
     let dir = tmp.path();
-    let plan = write_dataset(dir);
     let total = plan.pairs.len();
     assert!(total >= 14, "plan has {total} pairs");
     let pid_file = dir.join("pid");
@@ -337,10 +354,8 @@ fn label_undo_quit_then_resume_after_sigkill() {
 
 #[test]
 fn sigterm_and_sighup_restore_the_terminal_and_keep_the_shard() {
-    let tmux = Tmux::new();
-    let tmp = tempfile::tempdir().unwrap();
+    let (tmux, tmp, plan) = setup();
     let dir = tmp.path();
-    let plan = write_dataset(dir);
     let total = plan.pairs.len();
     let pid_file = dir.join("pid");
     for (round, signal) in ["TERM", "HUP"].iter().enumerate() {
@@ -369,12 +384,7 @@ fn sigterm_and_sighup_restore_the_terminal_and_keep_the_shard() {
             screen.contains(&format!("stopped by SIG{signal}")),
             "{screen}"
         );
-        assert!(screen.contains("TTY=icanon"), "raw mode left on:\n{screen}");
-        assert_eq!(
-            tmux.modes(&name),
-            (false, true),
-            "alternate screen left, cursor shown"
-        );
+        assert_restored(&tmux, &name, &screen);
     }
     let shards = list_shards(&dir.join("labels")).unwrap();
     assert_eq!(shards.len(), 2, "one shard per session");
@@ -387,10 +397,8 @@ fn sigterm_and_sighup_restore_the_terminal_and_keep_the_shard() {
 
 #[test]
 fn a_panic_restores_the_terminal_and_keeps_the_shard() {
-    let tmux = Tmux::new();
-    let tmp = tempfile::tempdir().unwrap();
+    let (tmux, tmp, plan) = setup();
     let dir = tmp.path();
-    let plan = write_dataset(dir);
     let total = plan.pairs.len();
     let pid_file = dir.join("pid");
     let env = "WRIZZ_TEST_PANIC_AFTER=3";
@@ -404,10 +412,9 @@ fn a_panic_restores_the_terminal_and_keeps_the_shard() {
     let screen = tmux.wait_text("panic", "TTY=");
     assert!(screen.contains("a panic on purpose"), "{screen}");
     assert!(screen.contains("WRIZZ-EXIT=101"), "{screen}");
-    assert!(screen.contains("TTY=icanon"), "raw mode left on:\n{screen}");
+    assert_restored(&tmux, "panic", &screen);
     // The panic hook restored the terminal and disarmed the watchdog, which stays quiet.
     assert!(!screen.contains("watchdog"), "{screen}");
-    assert_eq!(tmux.modes("panic"), (false, true));
     let shards = list_shards(&dir.join("labels")).unwrap();
     let answers: Vec<Answer> = effective(&shards).into_iter().map(|(_, a)| a).collect();
     assert_eq!(
@@ -422,10 +429,8 @@ fn a_panic_restores_the_terminal_and_keeps_the_shard() {
 
 #[test]
 fn a_corrupt_image_shows_a_placeholder_can_be_skipped_and_is_listed_at_quit() {
-    let tmux = Tmux::new();
-    let tmp = tempfile::tempdir().unwrap();
+    let (tmux, tmp, plan) = setup();
     let dir = tmp.path();
-    let plan = write_dataset(dir);
     let total = plan.pairs.len();
     let first = &plan.pairs[0];
     std::fs::write(dir.join(&first.a.image), b"truncated").unwrap();
