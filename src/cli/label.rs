@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 
 use crate::labels::plan::{Plan, PlanSettings};
+use crate::tui::graphics::Graphics;
 use crate::tui::run::{run as run_session, Session};
 
 /// Arguments of `wrizz label`.
@@ -31,6 +32,14 @@ pub struct Args {
     /// INPUT itself when it is a directory].
     #[arg(long)]
     pub images: Option<PathBuf>,
+
+    /// How images are drawn. auto (the default): half-blocks inside tmux/screen (graphics
+    /// there need passthrough and break on re-attach), elsewhere a terminal query of at most
+    /// 200 ms and full-resolution kitty, sixel or iTerm2 images if the terminal speaks one,
+    /// else half-blocks. halfblocks: always half-blocks (any colour terminal). kitty, sixel,
+    /// iterm2: force that protocol without detection.
+    #[arg(long, value_enum, env = "WRIZZ_GRAPHICS", default_value = "auto")]
+    pub graphics: Graphics,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -82,6 +91,7 @@ pub fn run(args: Args) -> Result<()> {
         images_root,
         shard_dir: args.shard_dir,
         annotator: args.annotator,
+        graphics: args.graphics,
     })?;
     summary.print(&mut std::io::stderr());
     Ok(())

@@ -5,6 +5,7 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::Arc;
 
 use crate::labels::format::{Answer, PairLabel, PlannedPair, Record, Retraction};
+use crate::tui::graphics::{ProtoKey, ProtoSlot, Setup};
 use crate::tui::halfblock::{ColorMode, Picture};
 use crate::tui::keys::Action;
 
@@ -96,6 +97,12 @@ pub struct State {
     pub color_mode: ColorMode,
     /// Clock::ms of the latest tick, for the rate shown on the status line.
     pub now_ms: u64,
+    /// A graphics protocol for full-resolution images; None: half-blocks.
+    pub graphics: Option<Setup>,
+    /// Encoded protocol images (made off the main thread by `graphics::Encoder`). An image
+    /// without one is drawn in half-blocks. The one impurity render inherits from
+    /// ratatui-image: a kitty image marks itself transmitted the first time it is drawn.
+    pub protocols: HashMap<ProtoKey, ProtoSlot>,
 }
 
 impl State {
@@ -130,6 +137,8 @@ impl State {
             quitting: false,
             color_mode: ColorMode::TrueColor,
             now_ms: clock.ms,
+            graphics: None,
+            protocols: HashMap::new(),
         }
     }
 

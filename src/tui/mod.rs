@@ -2,6 +2,7 @@
 //! append) -> `render::draw`, a pure function of the state.
 
 pub mod app;
+pub mod graphics;
 pub mod halfblock;
 pub mod keys;
 pub mod prefetch;

@@ -7,8 +7,11 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Block, Borders, Clear, Paragraph, Wrap};
 use ratatui::Frame;
 
-use crate::labels::format::{Answer, Endpoint, Ordinal, PairKind};
+use ratatui_image::Image;
+
+use crate::labels::format::{Answer, Endpoint, Ordinal, PairKind, PlannedPair};
 use crate::tui::app::{ImageSlot, Shown, State};
+use crate::tui::graphics::{Marker, ProtoKey, ProtoSlot};
 use crate::tui::halfblock::{self, Fit, Half};
 use crate::tui::keys::KEYS;
 
@@ -256,15 +259,74 @@ fn draw_status(state: &State, shown: Option<Shown>, frame: &mut Frame, r: Rect, 
 /// A point to mark: its endpoint, crosshair colour and letter.
 type Mark<'a> = (&'a Endpoint, Rgb<u8>, &'static str);
 
-fn draw_pair(state: &State, s: Shown, frame: &mut Frame, lay: &Layout) {
-    let (color_a, color_b) = marker_colors(s.answer);
-    let a = (&s.pair.a, color_a, "A");
-    let b = (&s.pair.b, color_b, "B");
-    let groups: Vec<(&Panel, Vec<Mark>)> = match s.pair.kind {
-        PairKind::Intra => vec![(&lay.images[0], vec![a, b])],
-        PairKind::Cross => vec![(&lay.images[0], vec![a]), (&lay.images[1], vec![b])],
+/// The image panels of `pair` in `lay`, each with the points marked on it: one panel with A and
+/// B for an intra pair, A's and B's panels for a cross pair.
+fn image_groups<'a>(
+    pair: &'a PlannedPair,
+    answer: Option<Answer>,
+    lay: &Layout,
+) -> Vec<(Panel, Vec<Mark<'a>>)> {
+    let (color_a, color_b) = marker_colors(answer);
+    let a = (&pair.a, color_a, "A");
+    let b = (&pair.b, color_b, "B");
+    match pair.kind {
+        PairKind::Intra => vec![(lay.images[0], vec![a, b])],
+        PairKind::Cross => vec![(lay.images[0], vec![a]), (lay.images[1], vec![b])],
+    }
+}
+
+fn proto_key(name: &str, picture: Rect, marks: &[Mark]) -> ProtoKey {
+    ProtoKey {
+        image: name.to_string(),
+        panel: picture,
+        markers: marks
+            .iter()
+            .map(|(ep, color, letter)| {
+                let p = ep.point();
+                Marker {
+                    x: p.x,
+                    y: p.y,
+                    color: color.0,
+                    letter: letter.chars().next().unwrap_or('A'),
+                }
+            })
+            .collect(),
+    }
+}
+
+/// The protocol images the screen needs at `area` (the pair on screen, as `draw` shows it), then
+/// those of the next `lookahead` pending pairs (with open colours), for the encoder to make
+/// ahead. Empty with half-blocks, under the help screen or when the terminal is too small.
+pub fn protocol_wants(state: &State, area: Rect, lookahead: usize) -> Vec<ProtoKey> {
+    if state.graphics.is_none() || area.width < MIN_WIDTH || area.height < MIN_HEIGHT {
+        return vec![];
+    }
+    let mut out: Vec<ProtoKey> = Vec::new();
+    let add = |pair: &PlannedPair, answer: Option<Answer>, out: &mut Vec<ProtoKey>| {
+        let lay = layout(area, pair.kind, state.loupe);
+        for (panel, marks) in image_groups(pair, answer, &lay) {
+            let key = proto_key(&marks[0].0.image, panel.picture, &marks);
+            if !out.contains(&key) {
+                out.push(key);
+            }
+        }
     };
-    for (panel, marks) in groups {
+    let shown = state.shown();
+    if let Some(s) = shown {
+        if !state.help {
+            add(s.pair, s.answer, &mut out);
+        }
+    }
+    let skip_front = usize::from(shown.is_some_and(|s| s.reviewing.is_none()));
+    for p in state.pending().skip(skip_front).take(lookahead) {
+        add(&p.pair, p.previous, &mut out);
+    }
+    out
+}
+
+fn draw_pair(state: &State, s: Shown, frame: &mut Frame, lay: &Layout) {
+    let groups = image_groups(s.pair, s.answer, lay);
+    for (panel, marks) in &groups {
         let name = &marks[0].0.image;
         let caption = match s.pair.kind {
             PairKind::Intra => name.clone(),
@@ -274,10 +336,12 @@ fn draw_pair(state: &State, s: Shown, frame: &mut Frame, lay: &Layout) {
             Paragraph::new(caption).style(Style::default().fg(Color::Gray)),
             panel.caption,
         );
-        draw_image(state, frame, panel.picture, name, &marks);
+        draw_image(state, frame, panel.picture, name, marks);
     }
     if let Some(loupes) = &lay.loupes {
-        for (panel, (ep, color, letter)) in loupes.iter().zip([a, b]) {
+        let (color_a, color_b) = marker_colors(s.answer);
+        let points = [(&s.pair.a, color_a, "A"), (&s.pair.b, color_b, "B")];
+        for (panel, (ep, color, letter)) in loupes.iter().zip(points) {
             frame.render_widget(
                 Paragraph::new(format!("{letter} zoom")).style(Style::default().fg(Color::Gray)),
                 panel.caption,
@@ -321,6 +385,14 @@ fn draw_image(state: &State, frame: &mut Frame, r: Rect, name: &str, marks: &[Ma
             return;
         }
     };
+    // Full resolution when a protocol image is ready (not under the help screen: sixel and
+    // iTerm2 pixels would cover it); half-blocks until then.
+    if state.graphics.is_some() && !state.help {
+        if let Some(ProtoSlot::Ready(p)) = state.protocols.get(&proto_key(name, r, marks)) {
+            frame.render_widget(Image::new(&p.protocol), p.rect);
+            return;
+        }
+    }
     let Some(fit) = Fit::new(pic.src.width(), pic.src.height(), r) else {
         return;
     };
@@ -440,7 +512,6 @@ fn draw_help(frame: &mut Frame, body: Rect) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::labels::format::{Endpoint, PlannedPair};
     use crate::tui::app::Clock;
     use crate::tui::halfblock::{rgb_to_ansi256, ColorMode, Picture};
     use crate::tui::keys::Action;
@@ -653,5 +724,114 @@ mod tests {
         let text = format!("{}", t.backend());
         assert!(text.contains("All 5 pairs are done"), "{text}");
         assert!(text.contains("5/5 done · 1.0 labels/min"), "{text}");
+    }
+
+    /// A state drawn through `protocol` (a ratatui-image picker built from a font size, its
+    /// protocol forced), with the protocol images encoded for a 100x30 screen.
+    fn protocol_state(protocol: ratatui_image::picker::ProtocolType) -> State {
+        #[allow(deprecated)] // the one way to a picker of a given font size without a terminal
+        let mut picker = ratatui_image::picker::Picker::from_fontsize((10, 20).into());
+        picker.set_protocol_type(protocol);
+        let mut s = state(PairKind::Intra);
+        s.color_mode = ColorMode::TrueColor;
+        s.graphics = crate::tui::graphics::Setup::from_picker(&picker);
+        assert!(s.graphics.is_some());
+        crate::tui::graphics::prepare_now(&mut s, Rect::new(0, 0, 100, 30));
+        s
+    }
+
+    #[test]
+    fn a_forced_protocol_draws_its_escape_in_the_image_area_and_keeps_the_rest() {
+        use ratatui_image::picker::ProtocolType;
+        let lay = layout(Rect::new(0, 0, 100, 30), PairKind::Intra, false);
+        let panel = lay.images[0].picture;
+        for (protocol, escape) in [
+            (ProtocolType::Kitty, "\x1b_G"),
+            (ProtocolType::Sixel, "\x1bP"),
+            (ProtocolType::Iterm2, "\x1b]1337"),
+        ] {
+            let s = protocol_state(protocol);
+            assert_eq!(
+                s.protocols.len(),
+                1,
+                "{protocol:?}: one image for an intra pair"
+            );
+            let t = render(&s, 100, 30);
+            let buf = t.backend().buffer();
+            // The escape sits in the image area's cells (the first cell of the image).
+            let cells_with = |r: Rect| {
+                (r.y..r.bottom())
+                    .flat_map(|y| (r.x..r.right()).map(move |x| (x, y)))
+                    .filter(|&p| buf[p].symbol().contains(escape))
+                    .count()
+            };
+            assert_eq!(
+                cells_with(panel),
+                1,
+                "{protocol:?}: no {escape:?} in {panel:?}"
+            );
+            assert_eq!(
+                cells_with(buf.area),
+                1,
+                "{protocol:?}: escape outside the image"
+            );
+            // No half-block image under it, and the rest of the screen as usual.
+            assert!(
+                !(panel.y..panel.bottom())
+                    .any(|y| buf[(panel.x + panel.width / 2, y)].symbol() == "▀"),
+                "{protocol:?}: half-blocks drawn too"
+            );
+            let text = format!("{}", t.backend());
+            assert!(
+                text.contains("3/5 done · - labels/min"),
+                "{protocol:?}: status line\n{text}"
+            );
+            assert!(text.contains("one.png"), "{protocol:?}: caption");
+            // Help covers the image: no protocol image under it (sixel would paint over it).
+            let mut h = protocol_state(protocol);
+            h.update(Action::ToggleHelp, &clock(0));
+            let t = render(&h, 100, 30);
+            let buf = t.backend().buffer();
+            assert!(
+                !buf.content().iter().any(|c| c.symbol().contains(escape)),
+                "{protocol:?}: image drawn under help"
+            );
+            assert!(format!("{}", t.backend()).contains("help (? closes)"));
+            // Too small: the message, no image.
+            let t = render(&s, 40, 10);
+            assert!(format!("{}", t.backend()).contains("Enlarge to at least 60 x 16"));
+        }
+    }
+
+    #[test]
+    fn protocol_images_follow_the_pair_and_its_colours() {
+        use ratatui_image::picker::ProtocolType;
+        let area = Rect::new(0, 0, 100, 30);
+        let mut s = protocol_state(ProtocolType::Kitty);
+        let wants = protocol_wants(&s, area, 4);
+        // The intra pair on screen (one image, A and B open colours), then the cross pair.
+        assert_eq!(wants.len(), 3, "{wants:?}");
+        assert_eq!(wants[0].markers.len(), 2);
+        assert_eq!(wants[0].markers[0].color, OPEN_A.0);
+        assert_eq!(wants[0].markers[1].color, OPEN_B.0);
+        assert_eq!(wants[1].image, "one.png");
+        assert_eq!(wants[2].image, "two.png");
+        // Reviewed: the paper's colours, so a different image from the open one.
+        s.update(
+            Action::Answer(Answer::Ordinal(Ordinal::AMore)),
+            &clock(1000),
+        );
+        s.update(Action::Back, &clock(2000));
+        let wants = protocol_wants(&s, area, 0);
+        assert_eq!(wants[0].markers[0].color, MORE_BLUE.0);
+        assert_eq!(wants[0].markers[1].color, LESS_RED.0);
+        // Not yet encoded: half-blocks meanwhile, with the paper's colours.
+        let t = render(&s, 100, 30);
+        let lay = layout(area, PairKind::Intra, false);
+        let pair = s.shown().unwrap().pair.clone();
+        assert_marked(&t, lay.images[0].picture, &pair.a, color(MORE_BLUE));
+        // Half-blocks only: no key wanted.
+        s.graphics = None;
+        assert!(protocol_wants(&s, area, 4).is_empty());
     }
 }

@@ -19,6 +19,7 @@ use ratatui::Terminal;
 use crate::labels::format::{now_utc, PlannedPair, Record};
 use crate::labels::shard::{read_shard_dir, ShardWriter};
 use crate::tui::app::{Clock, Effect, State};
+use crate::tui::graphics::{self, Encoder, Graphics};
 use crate::tui::halfblock::ColorMode;
 use crate::tui::keys::action_for;
 use crate::tui::prefetch::{Expected, Prefetcher};
@@ -38,6 +39,8 @@ pub struct Session {
     pub images_root: PathBuf,
     pub shard_dir: PathBuf,
     pub annotator: String,
+    /// Half-blocks or a graphics protocol (`--graphics`).
+    pub graphics: Graphics,
 }
 
 /// What happened, printed after the terminal is restored.
@@ -193,6 +196,14 @@ pub fn run(session: Session) -> Result<Summary> {
     let threads = std::thread::available_parallelism().map_or(2, |n| n.get().clamp(1, 3));
     let mut prefetch = Prefetcher::new(expected, threads);
     let flags = signal_flags()?;
+    // Before raw mode and before any event is read: auto may query the terminal (<= 200 ms).
+    let graphics::Selected {
+        choice,
+        mut late_replies,
+        ..
+    } = graphics::select(session.graphics);
+    state.graphics = choice.setup();
+    let mut encoder = state.graphics.map(|g| Encoder::new(g, threads));
 
     install_panic_hook();
     terminal::enable_raw_mode()
@@ -260,6 +271,10 @@ pub fn run(session: Session) -> Result<Summary> {
                 dirty = true;
             }
         }
+        if let Some(enc) = &mut encoder {
+            dirty |= enc.sync(&mut state, area, LOOKAHEAD);
+            enc.write_deletes(term.backend_mut())?;
+        }
         // Redraw on change, and once a second for the rate and ETA.
         if dirty || last_draw.elapsed() >= Duration::from_secs(1) {
             state.now_ms = clock().ms;
@@ -270,7 +285,8 @@ pub fn run(session: Session) -> Result<Summary> {
         let loading = state
             .wanted_images(0)
             .iter()
-            .any(|n| !state.images.contains_key(n));
+            .any(|n| !state.images.contains_key(n))
+            || encoder.as_ref().is_some_and(|e| e.busy(&state));
         let timeout = Duration::from_millis(if loading { 10 } else { 200 });
         match event::poll(timeout) {
             Ok(true) => {}
@@ -281,6 +297,9 @@ pub fn run(session: Session) -> Result<Summary> {
         }
         match event::read()? {
             Event::Key(key) => {
+                if late_replies.swallow(&key) {
+                    continue;
+                }
                 let Some(action) = action_for(key) else {
                     continue;
                 };
@@ -308,6 +327,10 @@ pub fn run(session: Session) -> Result<Summary> {
             }
             _ => {}
         }
+    }
+    if let Some(enc) = &mut encoder {
+        // Kitty keeps transmitted images until deleted; none may outlive the session.
+        let _ = enc.cleanup(term.backend_mut());
     }
     drop(term);
     drop(guard);
