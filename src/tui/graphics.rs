@@ -828,18 +828,24 @@ pub mod testpty {
     use std::fs::File;
     use std::os::fd::{FromRawFd, OwnedFd};
 
-    /// (master, slave stdin, slave stdout).
+    /// (master, slave stdin, slave stdout), with no window size.
     pub fn open() -> (File, OwnedFd, OwnedFd) {
+        open_sized(0, 0, 0, 0)
+    }
+
+    /// As `open`, the window `cols` x `rows` cells and `px_w` x `px_h` pixels.
+    pub fn open_sized(cols: u16, rows: u16, px_w: u16, px_h: u16) -> (File, OwnedFd, OwnedFd) {
         let (mut master, mut slave) = (0, 0);
-        // SAFETY: openpty writes two new descriptors into the two ints; the null pointers
-        // leave name, termios and window size at their defaults.
+        let ws: [u16; 4] = [rows, cols, px_w, px_h];
+        // SAFETY: openpty writes two new descriptors into the two ints; name and termios are
+        // left at their defaults; `ws` has the layout of `struct winsize` (four u16).
         let rc = unsafe {
             libc_openpty(
                 &mut master,
                 &mut slave,
                 std::ptr::null_mut(),
                 std::ptr::null(),
-                std::ptr::null(),
+                ws.as_ptr().cast(),
             )
         };
         assert_eq!(rc, 0, "openpty failed");
