@@ -4,7 +4,8 @@
 //! sample (688x550 PNG photos) when present.
 //!
 //! `cargo bench --no-default-features --bench tui` prints p50/p95 latency and bytes per pair
-//! (recorded in docs/benchmarks.md, "Labeler"), then criterion's medians.
+//! (recorded in docs/benchmarks.md, "Labeler"), the same with kitty and sixel images and the
+//! graphics detection time ("Labeler: graphics protocols"), then criterion's medians.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -17,11 +18,14 @@ use image::{Rgb, RgbImage};
 use ratatui::backend::CrosstermBackend;
 use ratatui::layout::Rect;
 use ratatui::{Terminal, TerminalOptions, Viewport};
+use ratatui_image::picker::ProtocolType;
+use wrizz::tui::graphics::{Marker, ProtoKey};
 
 use wrizz::images::fingerprint_file;
 use wrizz::labels::format::{now_utc, Answer, Endpoint, Ordinal, PairKind, PlannedPair};
 use wrizz::labels::shard::ShardWriter;
 use wrizz::tui::app::{Clock, Effect, State};
+use wrizz::tui::graphics::{self, Encoder, Setup};
 use wrizz::tui::halfblock::ColorMode;
 use wrizz::tui::keys::Action;
 use wrizz::tui::prefetch::{Expected, Prefetcher};
@@ -117,6 +121,7 @@ fn label_session(
     mode: ColorMode,
     loupe: bool,
     think: Duration,
+    graphics: Option<Setup>,
 ) -> Measured {
     let shards = tempfile::tempdir_in(".").unwrap();
     let mut writer = ShardWriter::create(shards.path(), "bench").unwrap();
@@ -144,6 +149,8 @@ fn label_session(
     let n = pairs.len();
     let mut state = State::new("bench", pairs, 0, &clock());
     state.color_mode = mode;
+    state.graphics = graphics;
+    let mut encoder = graphics.map(|g| Encoder::new(g, 2));
     if loupe {
         state.update(Action::ToggleLoupe, &clock());
     }
@@ -155,7 +162,7 @@ fn label_session(
         },
     )
     .unwrap();
-    let pump = |state: &mut State, prefetch: &mut Prefetcher| {
+    let mut pump = |state: &mut State, prefetch: &mut Prefetcher| {
         let wanted = state.wanted_images(LOOKAHEAD);
         prefetch.request(&wanted, &render::picture_rects(AREA, state.loupe));
         prefetch.forget_except(&wanted);
@@ -165,6 +172,16 @@ fn label_session(
                 state.set_image(&name, slot);
             }
         }
+        if let Some(enc) = &mut encoder {
+            enc.sync(state, AREA, LOOKAHEAD);
+        }
+    };
+    // With a protocol, the pair on screen waits for its encoded images (counted, as the run
+    // loop would show half-blocks meanwhile and the full image a moment later).
+    let encoded = |state: &State| {
+        render::protocol_wants(state, AREA, 0)
+            .iter()
+            .all(|k| state.protocols.contains_key(k))
     };
     // The first pair: wait for it, draw once (not measured: nothing to prefetch it behind).
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -172,6 +189,7 @@ fn label_session(
         .wanted_images(0)
         .iter()
         .any(|n| !state.images.contains_key(n))
+        || !encoded(&state)
     {
         pump(&mut state, &mut prefetch);
         std::thread::sleep(Duration::from_millis(1));
@@ -206,6 +224,10 @@ fn label_session(
             if let Some((name, slot)) = prefetch.wait(Duration::from_millis(100)) {
                 state.set_image(&name, slot);
             }
+        }
+        while !encoded(&state) {
+            pump(&mut state, &mut prefetch);
+            std::thread::sleep(Duration::from_millis(1));
         }
         term.draw(|f| render::draw(&state, f)).unwrap();
         times.push(key.elapsed().as_secs_f64() * 1e3);
@@ -257,7 +279,7 @@ fn latency_and_bytes() {
         (ColorMode::TrueColor, "truecolor"),
         (ColorMode::Indexed, "256-colour"),
     ] {
-        let m = label_session(jpeg_pairs.clone(), tmp.path(), mode, false, think);
+        let m = label_session(jpeg_pairs.clone(), tmp.path(), mode, false, think, None);
         report(&format!("1920x1080 JPEG, {label}, 160x48"), &m);
     }
     let m = label_session(
@@ -266,8 +288,20 @@ fn latency_and_bytes() {
         ColorMode::TrueColor,
         true,
         think,
+        None,
     );
     report("1920x1080 JPEG, truecolor, loupe on, 160x48", &m);
+    for setup in protocol_setups() {
+        let m = label_session(
+            jpeg_pairs.clone(),
+            tmp.path(),
+            ColorMode::TrueColor,
+            false,
+            think,
+            Some(setup),
+        );
+        report(&format!("1920x1080 JPEG, {}, 160x48", setup.name()), &m);
+    }
     match rugd_dir() {
         Some(dir) => {
             let mut names = wrizz::images::find_images(&dir).unwrap();
@@ -277,12 +311,105 @@ fn latency_and_bytes() {
                 (ColorMode::TrueColor, "truecolor"),
                 (ColorMode::Indexed, "256-colour"),
             ] {
-                let m = label_session(rugd_pairs.clone(), &dir, mode, false, think);
+                let m = label_session(rugd_pairs.clone(), &dir, mode, false, think, None);
                 report(&format!("RUGD 688x550 PNG, {label}, 160x48"), &m);
+            }
+            for setup in protocol_setups() {
+                let m = label_session(
+                    rugd_pairs.clone(),
+                    &dir,
+                    ColorMode::TrueColor,
+                    false,
+                    think,
+                    Some(setup),
+                );
+                report(&format!("RUGD 688x550 PNG, {}, 160x48", setup.name()), &m);
             }
         }
         None => println!("RUGD sample not found at ../shared/data/rugd-sample: skipping it"),
     }
+}
+
+/// Kitty and sixel at a 10x20 font (160x48 cells = 1600x960 pixels).
+fn protocol_setups() -> Vec<Setup> {
+    [ProtocolType::Kitty, ProtocolType::Sixel]
+        .into_iter()
+        .map(|protocol| Setup {
+            protocol,
+            font: (10, 20),
+            tmux_passthrough: false,
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+/// Start-up cost of `--graphics auto` outside tmux: the real query against a pty that stays
+/// silent (the worst case: the timeout) and one that answers like kitty at once.
+fn detection() {
+    let silent: Vec<f64> = (0..7)
+        .map(|_| {
+            let (_master, i, o) = graphics::testpty::open();
+            let t0 = Instant::now();
+            assert!(graphics::query_terminal(graphics::QUERY_TIMEOUT, Some((i, o))).is_none());
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    let answering: Vec<f64> = (0..7)
+        .map(|_| {
+            let (mut master, i, o) = graphics::testpty::open();
+            let term = std::thread::spawn(move || {
+                let mut got = Vec::new();
+                let mut buf = [0u8; 256];
+                while !got.windows(4).any(|w| w == b"\x1b[5n") {
+                    let n = std::io::Read::read(&mut master, &mut buf).unwrap();
+                    got.extend_from_slice(&buf[..n]);
+                }
+                master
+                    .write_all(b"\x1b_Gi=31;OK\x1b\\\x1b[?62;4c\x1b[6;20;10t\x1b[0n")
+                    .unwrap();
+                master
+            });
+            let t0 = Instant::now();
+            let d = graphics::query_terminal(graphics::QUERY_TIMEOUT, Some((i, o)));
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            assert!(d.is_some_and(|d| d.protocol == Some(ProtocolType::Kitty)));
+            drop(term.join());
+            ms
+        })
+        .collect();
+    println!(
+        "graphics detection (auto, outside tmux): silent terminal {:.1} ms (the timeout), kitty answering {:.2} ms; medians of 7",
+        median(silent),
+        median(answering)
+    );
+}
+
+/// Encoded size of one intra pair's image (bytes the terminal gets for it).
+fn encoded_bytes(setup: &Setup, pic: &wrizz::tui::halfblock::Picture, key: &ProtoKey) -> usize {
+    let p = graphics::encode(setup, pic, key, 7).unwrap();
+    let mut t = Terminal::with_options(
+        ratatui::backend::TestBackend::new(AREA.width, AREA.height),
+        TerminalOptions {
+            viewport: Viewport::Fixed(AREA),
+        },
+    )
+    .unwrap();
+    let mut n = 0;
+    t.draw(|f| {
+        f.render_widget(ratatui_image::Image::new(&p.protocol), p.rect);
+        n = f
+            .buffer_mut()
+            .content()
+            .iter()
+            .map(|c| c.symbol().len())
+            .sum();
+    })
+    .unwrap();
+    n
 }
 
 /// Criterion medians of the parts: drawing a new pair's frame, and the background work per
@@ -340,6 +467,58 @@ fn parts(c: &mut Criterion) {
             term.draw(|f| render::draw(&states[i % 2], f)).unwrap();
         })
     });
+    // Encoding one intra pair's image (the whole 159x44-cell picture, 1590x880 px at 10x20)
+    // with its two markers, on an encoder thread ahead of the key press.
+    let jpeg = match &states[0].images[&ps[0].a.image] {
+        wrizz::tui::app::ImageSlot::Ready(p) => (**p).clone(),
+        other => panic!("{other:?}"),
+    };
+    let mut sources = vec![("1920x1080 JPEG", jpeg)];
+    if let Some(dir) = rugd_dir() {
+        let names = wrizz::images::find_images(&dir).unwrap();
+        let img = image::open(dir.join(&names[0])).unwrap().into_rgb8();
+        sources.push(("RUGD 688x550 PNG", wrizz::tui::halfblock::Picture::new(img)));
+    }
+    let panel = render::picture_rects(AREA, false)[0];
+    for (what, pic) in &sources {
+        let (w, h) = pic.src.dimensions();
+        let key = ProtoKey {
+            image: "x".into(),
+            panel,
+            markers: vec![
+                Marker {
+                    x: w / 5,
+                    y: h * 3 / 4,
+                    color: render::OPEN_A.0,
+                    letter: 'A',
+                },
+                Marker {
+                    x: w * 3 / 4,
+                    y: h / 2,
+                    color: render::OPEN_B.0,
+                    letter: 'B',
+                },
+            ],
+        };
+        for setup in protocol_setups().into_iter().chain([Setup {
+            protocol: ProtocolType::Iterm2,
+            font: (10, 20),
+            tmux_passthrough: false,
+        }]) {
+            println!(
+                "{what}, {}: {} KB to the terminal per intra pair at 160x48",
+                setup.name(),
+                encoded_bytes(&setup, pic, &key) / 1024
+            );
+            c.bench_function(
+                &format!(
+                    "encode an intra pair, {what}, {}, 160x48 @ 10x20",
+                    setup.name()
+                ),
+                |b| b.iter(|| graphics::encode(&setup, pic, &key, 7).unwrap()),
+            );
+        }
+    }
 }
 
 criterion_group! {
@@ -349,6 +528,7 @@ criterion_group! {
 }
 
 fn main() {
+    detection();
     latency_and_bytes();
     benches();
     Criterion::default().configure_from_args().final_summary();
