@@ -300,7 +300,10 @@ fn latency_and_bytes() {
             think,
             Some(setup),
         );
-        report(&format!("1920x1080 JPEG, {}, 160x48", setup.name()), &m);
+        report(
+            &format!("1920x1080 JPEG, {}, 160x48", setup_name(&setup)),
+            &m,
+        );
     }
     match rugd_dir() {
         Some(dir) => {
@@ -323,23 +326,39 @@ fn latency_and_bytes() {
                     think,
                     Some(setup),
                 );
-                report(&format!("RUGD 688x550 PNG, {}, 160x48", setup.name()), &m);
+                report(
+                    &format!("RUGD 688x550 PNG, {}, 160x48", setup_name(&setup)),
+                    &m,
+                );
             }
         }
         None => println!("RUGD sample not found at ../shared/data/rugd-sample: skipping it"),
     }
 }
 
-/// Kitty and sixel at a 10x20 font (160x48 cells = 1600x960 pixels).
+/// Kitty (raw and zlib) and sixel at a 10x20 font (160x48 cells = 1600x960 pixels).
 fn protocol_setups() -> Vec<Setup> {
-    [ProtocolType::Kitty, ProtocolType::Sixel]
-        .into_iter()
-        .map(|protocol| Setup {
-            protocol,
-            font: (10, 20),
-            tmux_passthrough: false,
-        })
-        .collect()
+    [
+        (ProtocolType::Kitty, false),
+        (ProtocolType::Kitty, true),
+        (ProtocolType::Sixel, false),
+    ]
+    .into_iter()
+    .map(|(protocol, kitty_compression)| Setup {
+        protocol,
+        font: (10, 20),
+        tmux_passthrough: false,
+        kitty_compression,
+    })
+    .collect()
+}
+
+fn setup_name(s: &Setup) -> String {
+    if s.kitty_compression {
+        format!("{} (zlib)", s.name())
+    } else {
+        s.name().to_string()
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -504,16 +523,17 @@ fn parts(c: &mut Criterion) {
             protocol: ProtocolType::Iterm2,
             font: (10, 20),
             tmux_passthrough: false,
+            kitty_compression: false,
         }]) {
             println!(
                 "{what}, {}: {} KB to the terminal per intra pair at 160x48",
-                setup.name(),
+                setup_name(&setup),
                 encoded_bytes(&setup, pic, &key) / 1024
             );
             c.bench_function(
                 &format!(
                     "encode an intra pair, {what}, {}, 160x48 @ 10x20",
-                    setup.name()
+                    setup_name(&setup)
                 ),
                 |b| b.iter(|| graphics::encode(&setup, pic, &key, 7).unwrap()),
             );

@@ -101,8 +101,9 @@ impl Session {
                 all.extend_from_slice(&buf[..n]);
                 if answer == Answer::Kitty && !answered && contains(&all, b"\x1b[5n") {
                     answered = true;
-                    let _ =
-                        answerer.write_all(b"\x1b_Gi=31;OK\x1b\\\x1b[?62;4c\x1b[6;20;10t\x1b[0n");
+                    let _ = answerer.write_all(
+                        b"\x1b_Gi=31;OK\x1b\\\x1b_Gi=32;OK\x1b\\\x1b[?62;4c\x1b[6;20;10t\x1b[0n",
+                    );
                 }
             }
         });
@@ -230,6 +231,11 @@ fn auto_uses_the_protocol_the_terminal_answers() {
     let s = Session::start(tmp.path(), &[], &[], Answer::Kitty);
     s.wait_for("the query", |o| contains(o, b"\x1b_Gi=31,s=1,v=1,a=q"));
     s.wait_for("a kitty transmission", |o| contains(o, b",a=T,U=1"));
+    // The terminal said it inflates zlib (the `o=z` probe): images go compressed.
+    assert!(
+        contains(&s.output(), b",a=T,U=1,f=32,o=z,"),
+        "not compressed"
+    );
     let out = s.quit();
     assert!(contains(&out, b"\x1b_Ga=d,d=I,i="), "no delete at quit");
 }

@@ -92,6 +92,8 @@ impl TermEnv {
 pub struct Detected {
     pub protocol: Option<ProtocolType>,
     pub font: Option<(u16, u16)>,
+    /// The terminal inflates zlib-compressed kitty images (`o=z`).
+    pub kitty_compression: bool,
 }
 
 /// How images are drawn for this session.
@@ -125,6 +127,9 @@ pub struct Setup {
     pub font: (u16, u16),
     /// Wrap escapes in tmux passthrough (only when a protocol is forced inside tmux).
     pub tmux_passthrough: bool,
+    /// Send kitty images zlib-compressed (fewer bytes for photos, the cost is on the encoder
+    /// threads); only where the terminal said it can inflate them.
+    pub kitty_compression: bool,
 }
 
 impl Setup {
@@ -136,6 +141,9 @@ impl Setup {
             protocol,
             font: (fs.width, fs.height),
             tmux_passthrough: picker.tmux_detected(),
+            kitty_compression: picker
+                .capabilities()
+                .contains(&Capability::KittyCompression),
         })
     }
 
@@ -191,6 +199,7 @@ pub fn choose(
                 protocol,
                 font,
                 tmux_passthrough: in_tmux,
+                kitty_compression: false,
             },
             why: "forced by --graphics",
         };
@@ -212,12 +221,14 @@ pub fn choose(
         Some(Detected {
             protocol: Some(protocol),
             font: Some(font),
+            kitty_compression,
         }) if protocol != ProtocolType::Halfblocks && font.0 > 0 && font.1 > 0 => {
             Choice::Protocol {
                 setup: Setup {
                     protocol,
                     font,
                     tmux_passthrough: false,
+                    kitty_compression: kitty_compression && protocol == ProtocolType::Kitty,
                 },
                 why: "detected",
             }
@@ -248,6 +259,7 @@ pub fn query_terminal(
 ) -> Option<Detected> {
     let options = QueryStdioOptions {
         timeout_ms: timeout.as_millis().min(i32::MAX as u128) as i32,
+        kitty_compression: true,
         stdio,
         ..QueryStdioOptions::default()
     };
@@ -266,6 +278,9 @@ pub fn query_terminal(
     answered.then(|| Detected {
         protocol: Some(picker.protocol_type()).filter(|p| *p != ProtocolType::Halfblocks),
         font,
+        kitty_compression: picker
+            .capabilities()
+            .contains(&Capability::KittyCompression),
     })
 }
 
@@ -620,7 +635,10 @@ pub fn encode(
     let err = |e: ratatui_image::errors::Errors| format!("{} encoding failed: {e}", setup.name());
     let (protocol, kitty_id) = match setup.protocol {
         ProtocolType::Kitty => (
-            Protocol::Kitty(Kitty::new(img, size, kitty_id, tmux, false, false).map_err(err)?),
+            Protocol::Kitty(
+                Kitty::new(img, size, kitty_id, tmux, setup.kitty_compression, false)
+                    .map_err(err)?,
+            ),
             Some(kitty_id),
         ),
         ProtocolType::Sixel => (
@@ -885,6 +903,7 @@ mod tests {
     const KITTY_10X20: Detected = Detected {
         protocol: Some(ProtocolType::Kitty),
         font: Some((10, 20)),
+        kitty_compression: false,
     };
 
     /// `choose` with a query that records whether it was asked.
@@ -951,14 +970,17 @@ mod tests {
             Detected {
                 protocol: None,
                 font: Some((9, 18)),
+                kitty_compression: false,
             },
             Detected {
                 protocol: Some(ProtocolType::Sixel),
                 font: None,
+                kitty_compression: false,
             },
             Detected {
                 protocol: Some(ProtocolType::Sixel),
                 font: Some((0, 18)),
+                kitty_compression: false,
             },
         ] {
             let (c, _) = run(Graphics::Auto, &e, None, Some(d));
@@ -967,6 +989,7 @@ mod tests {
         let sixel = Detected {
             protocol: Some(ProtocolType::Sixel),
             font: Some((9, 18)),
+            kitty_compression: false,
         };
         let (c, _) = run(Graphics::Auto, &e, None, Some(sixel));
         assert_eq!(c.setup().map(|s| s.protocol), Some(ProtocolType::Sixel));
@@ -1019,7 +1042,7 @@ mod tests {
                 got.extend_from_slice(&buf[..n]);
             }
             master
-                .write_all(b"\x1b_Gi=31;OK\x1b\\\x1b[?62;4c\x1b[6;20;10t\x1b[0n")
+                .write_all(b"\x1b_Gi=31;OK\x1b\\\x1b_Gi=32;OK\x1b\\\x1b[?62;4c\x1b[6;20;10t\x1b[0n")
                 .unwrap();
             (master, got)
         });
@@ -1029,7 +1052,18 @@ mod tests {
             query.windows(3).any(|w| w == b"\x1b_G"),
             "no kitty query sent"
         );
-        assert_eq!(d, Some(KITTY_10X20));
+        assert!(
+            query.windows(3).any(|w| w == b"o=z"),
+            "no compression probe"
+        );
+        let want = Detected {
+            kitty_compression: true,
+            ..KITTY_10X20
+        };
+        assert_eq!(d, Some(want));
+        // A terminal that inflates zlib gets compressed kitty images.
+        let c = choose(Graphics::Auto, &TermEnv::default(), None, || d);
+        assert!(c.setup().unwrap().kitty_compression);
     }
 
     fn key(code: KeyCode, alt: bool) -> KeyEvent {
