@@ -16,7 +16,7 @@ use std::collections::{HashMap, HashSet};
 use std::io::Write;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crossterm::event::{KeyCode, KeyEvent, KeyModifiers};
 use image::{DynamicImage, Rgb, RgbImage};
@@ -289,12 +289,10 @@ pub fn query_terminal(
 pub struct Selected {
     pub choice: Choice,
     pub late_replies: LateReplies,
-    pub took: Duration,
 }
 
 /// Picks the graphics mode for this session. Call before raw mode and before reading events.
 pub fn select(requested: Graphics) -> Selected {
-    let t0 = Instant::now();
     let env = TermEnv::from_env();
     let wf = window_font();
     let mut unanswered = false;
@@ -306,7 +304,6 @@ pub fn select(requested: Graphics) -> Selected {
     Selected {
         choice,
         late_replies: LateReplies::new(unanswered),
-        took: t0.elapsed(),
     }
 }
 
@@ -891,6 +888,7 @@ mod tests {
     use crossterm::event::KeyEventKind;
     use std::io::Read;
     use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::Instant;
 
     fn env(tmux: bool, term: &str) -> TermEnv {
         TermEnv {
@@ -1166,7 +1164,7 @@ mod tests {
         }
         // 'A' sits up-right of its point: its box is above and right of A.
         let (ax, ay) = fit.point_to_pixel(Point::new(a.x, a.y));
-        let step = ((g.arm / 10) as u32 / 2).max(1) + 1;
+        let step = (g.arm / 10 / 2).max(1) + 1;
         assert_eq!(
             *canvas.get_pixel(ax + step * 10 - 4, ay - step * 20),
             Rgb(a.color)

@@ -296,7 +296,8 @@ fn proto_key(name: &str, picture: Rect, marks: &[Mark]) -> ProtoKey {
 
 /// The protocol images the screen needs at `area` (the pair on screen, as `draw` shows it), then
 /// those of the next `lookahead` pending pairs (with open colours), for the encoder to make
-/// ahead. Empty with half-blocks, under the help screen or when the terminal is too small.
+/// ahead. Empty with half-blocks or when the terminal is too small. The help screen hides the
+/// pictures but keeps them wanted, so closing it costs no new encode.
 pub fn protocol_wants(state: &State, area: Rect, lookahead: usize) -> Vec<ProtoKey> {
     if state.graphics.is_none() || area.width < MIN_WIDTH || area.height < MIN_HEIGHT {
         return vec![];
@@ -313,9 +314,7 @@ pub fn protocol_wants(state: &State, area: Rect, lookahead: usize) -> Vec<ProtoK
     };
     let shown = state.shown();
     if let Some(s) = shown {
-        if !state.help {
-            add(s.pair, s.answer, &mut out);
-        }
+        add(s.pair, s.answer, &mut out);
     }
     let skip_front = usize::from(shown.is_some_and(|s| s.reviewing.is_none()));
     for p in state.pending().skip(skip_front).take(lookahead) {
@@ -830,7 +829,11 @@ mod tests {
         let lay = layout(area, PairKind::Intra, false);
         let pair = s.shown().unwrap().pair.clone();
         assert_marked(&t, lay.images[0].picture, &pair.a, color(MORE_BLUE));
-        // Half-blocks only: no key wanted.
+        // Help hides the picture but keeps it wanted (no re-encode when it closes).
+        s.update(Action::ToggleHelp, &clock(3000));
+        assert_eq!(protocol_wants(&s, area, 0), wants);
+        // Too small: nothing wanted; half-blocks only: no key wanted.
+        assert!(protocol_wants(&s, Rect::new(0, 0, 40, 10), 4).is_empty());
         s.graphics = None;
         assert!(protocol_wants(&s, area, 4).is_empty());
     }
