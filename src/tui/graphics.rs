@@ -48,9 +48,9 @@ pub enum Graphics {
     Auto,
     /// Always half-blocks (two pixels per cell, works everywhere).
     Halfblocks,
-    /// Force the kitty graphics protocol (kitty, WezTerm, Ghostty, Konsole...).
+    /// Force the kitty graphics protocol with Unicode placeholders (kitty, Ghostty).
     Kitty,
-    /// Force sixel (xterm -ti vt340, foot, mlterm, WezTerm, Windows Terminal...).
+    /// Force sixel (foot, WezTerm, mlterm, xterm -ti vt340, Windows Terminal...).
     Sixel,
     /// Force iTerm2's inline images (iTerm2, WezTerm, mintty...).
     Iterm2,
