@@ -170,19 +170,10 @@ fn forced(g: Graphics) -> Option<ProtocolType> {
     }
 }
 
-/// Whether `choose` will call its query for this request and environment.
-pub fn needs_query(requested: Graphics, env: &TermEnv, window_font: Option<(u16, u16)>) -> bool {
-    match requested {
-        Graphics::Halfblocks => false,
-        Graphics::Auto => !env.is_multiplexer(),
-        // A forced protocol needs only the font size; the window-size ioctl may know it.
-        _ => window_font.is_none(),
-    }
-}
-
 /// The choice, as a pure function. `window_font` is the cell size from the window-size ioctl
 /// (None if the terminal leaves its pixel fields at zero); `query` asks the terminal (bounded;
-/// None: no answer in time, or no terminal) and is called only when [`needs_query`] says so.
+/// None: no answer in time, or no terminal) and is called only where it matters: auto outside
+/// tmux/screen, or a forced protocol whose cell size the ioctl did not give.
 pub fn choose(
     requested: Graphics,
     env: &TermEnv,
@@ -943,14 +934,12 @@ mod tests {
                 !asked,
                 "{e:?}: the terminal was queried under a multiplexer"
             );
-            assert!(!needs_query(Graphics::Auto, &e, None));
         }
     }
 
     #[test]
     fn auto_outside_tmux_follows_the_query() {
         let e = env(false, "xterm-kitty");
-        assert!(needs_query(Graphics::Auto, &e, Some((10, 20))));
         let (c, asked) = run(Graphics::Auto, &e, None, Some(KITTY_10X20));
         assert!(asked);
         let setup = c.setup().expect("kitty detected");
