@@ -799,6 +799,19 @@ mod tests {
             // Too small: the message, no image.
             let t = render(&s, 40, 10);
             assert!(format!("{}", t.backend()).contains("Enlarge to at least 60 x 16"));
+            // A bad image keeps its placeholder with a protocol on.
+            let mut bad = protocol_state(protocol);
+            bad.set_image("one.png", ImageSlot::Failed("one.png: corrupt".into()));
+            let t = render(&bad, 100, 30);
+            assert!(format!("{}", t.backend()).contains("press x to skip this pair"));
+            assert!(
+                !t.backend()
+                    .buffer()
+                    .content()
+                    .iter()
+                    .any(|c| c.symbol().contains(escape)),
+                "{protocol:?}: a stale image over the placeholder"
+            );
         }
     }
 
