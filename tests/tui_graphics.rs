@@ -190,7 +190,8 @@ fn forced_kitty_transmits_full_resolution_and_deletes_its_images_at_quit() {
     let mut s = Session::start(tmp.path(), &["--graphics", "kitty"], &[], Answer::Silent);
     s.wait_for("a kitty transmission", |o| contains(o, b",a=T,U=1,f=32"));
     let out = String::from_utf8_lossy(&s.output()).to_string();
-    // Full resolution: the image is sent at cells x 10x20 pixels, not at cell resolution.
+    // Full resolution: several pixels per cell (10x20 here, 8x16 as the 48x32 sources are
+    // smaller than the panel and kitty enlarges them itself), not one pixel per cell.
     let at = out.find(",a=T,U=1,f=32,").unwrap();
     let params = &out[at..at + 60];
     let field = |k: &str| -> u32 {
@@ -198,8 +199,8 @@ fn forced_kitty_transmits_full_resolution_and_deletes_its_images_at_quit() {
         params[i..].split(',').next().unwrap().parse().unwrap()
     };
     let (px_w, cells_w) = (field("s="), field("c="));
-    assert_eq!(px_w, cells_w * 10, "{params}");
-    assert!(px_w > 200, "{params}");
+    assert_eq!(px_w % cells_w, 0, "{params}");
+    assert!([8, 10].contains(&(px_w / cells_w)), "{params}");
     // A label goes through as usual and the next pair's image is transmitted too.
     s.key("d");
     let t0 = Instant::now();

@@ -608,6 +608,33 @@ pub fn canvas_for(pic: &Picture, key: &ProtoKey, font: (u16, u16)) -> Option<(Rg
     Some((canvas, fit))
 }
 
+/// The pixels per cell to draw a kitty canvas at. Kitty scales an image to the cells it is
+/// given, so a source smaller than the panel need not be enlarged before sending: the canvas is
+/// drawn at a smaller cell size of exactly the same aspect (`font` times k/gcd), no smaller than
+/// the source's own resolution nor than 8 pixels wide (the A/B letters need that).
+pub fn kitty_font(font: (u16, u16), src_w: u32, src_h: u32, panel: Rect) -> (u16, u16) {
+    let Some(full) = PixelFit::new(src_w, src_h, panel, font) else {
+        return font;
+    };
+    let need = (src_w as f64 / full.img_w as f64).max(src_h as f64 / full.img_h as f64);
+    if need >= 1.0 {
+        return font;
+    }
+    let (fw, fh) = (font.0 as u32, font.1 as u32);
+    let gcd = {
+        let (mut a, mut b) = (fw, fh);
+        while b != 0 {
+            (a, b) = (b, a % b);
+        }
+        a.max(1)
+    };
+    let step_w = fw / gcd;
+    let k_source = (gcd as f64 * need).ceil() as u32;
+    let k_letters = 8u32.min(fw).div_ceil(step_w);
+    let k = k_source.max(k_letters).clamp(1, gcd);
+    ((step_w * k) as u16, (fh / gcd * k) as u16)
+}
+
 /// Encodes `key`'s canvas for `setup`'s protocol. `kitty_id` names a kitty image (non-zero).
 pub fn encode(
     setup: &Setup,
@@ -615,8 +642,12 @@ pub fn encode(
     key: &ProtoKey,
     kitty_id: u32,
 ) -> Result<ProtoImage, String> {
+    let font = match setup.protocol {
+        ProtocolType::Kitty => kitty_font(setup.font, pic.src.width(), pic.src.height(), key.panel),
+        _ => setup.font,
+    };
     let (canvas, fit) =
-        canvas_for(pic, key, setup.font).ok_or_else(|| "the panel is empty".to_string())?;
+        canvas_for(pic, key, font).ok_or_else(|| "the panel is empty".to_string())?;
     let size = Size::new(fit.rect.width, fit.rect.height);
     let img = DynamicImage::ImageRgb8(canvas);
     let tmux = setup.tmux_passthrough;
@@ -1158,6 +1189,36 @@ mod tests {
             *canvas.get_pixel(ax + step * 10 - 4, ay - step * 20),
             Rgb(a.color)
         );
+    }
+
+    #[test]
+    fn kitty_canvases_are_not_enlarged_past_the_source() {
+        let panel = Rect::new(0, 1, 159, 44);
+        // RUGD-sized 688x550 into 1590x880 px at 10x20 would be 1100x880: 7x14 cells suffice
+        // for the source, 8x16 keeps letters legible.
+        assert_eq!(kitty_font((10, 20), 688, 550, panel), (8, 16));
+        // A source larger than the panel: full resolution.
+        assert_eq!(kitty_font((10, 20), 1920, 1080, panel), (10, 20));
+        // A big HiDPI font: 3129 px wide at 20x40, the source needs 0.61 of it: 13x26.
+        assert_eq!(kitty_font((20, 40), 1920, 1080, panel), (13, 26));
+        // No common step (9x17): left as it is.
+        assert_eq!(kitty_font((9, 17), 688, 550, panel), (9, 17));
+        // The encoded image keeps the cell rectangle of the full-resolution fit.
+        let pic = Picture::new(RgbImage::from_pixel(688, 550, Rgb([9, 9, 9])));
+        let key = ProtoKey {
+            image: "x".into(),
+            panel,
+            markers: vec![],
+        };
+        let setup = Setup {
+            protocol: ProtocolType::Kitty,
+            font: (10, 20),
+            tmux_passthrough: false,
+            kitty_compression: false,
+        };
+        let full = PixelFit::new(688, 550, panel, (10, 20)).unwrap();
+        let p = encode(&setup, &pic, &key, 5).unwrap();
+        assert_eq!(p.rect, full.rect);
     }
 
     #[test]
