@@ -873,16 +873,21 @@ pub mod testpty {
     /// As `open`, the window `cols` x `rows` cells and `px_w` x `px_h` pixels.
     pub fn open_sized(cols: u16, rows: u16, px_w: u16, px_h: u16) -> (File, OwnedFd, OwnedFd) {
         let (mut master, mut slave) = (0, 0);
-        let ws: [u16; 4] = [rows, cols, px_w, px_h];
+        let ws = libc::winsize {
+            ws_row: rows,
+            ws_col: cols,
+            ws_xpixel: px_w,
+            ws_ypixel: px_h,
+        };
         // SAFETY: openpty writes two new descriptors into the two ints; name and termios are
-        // left at their defaults; `ws` has the layout of `struct winsize` (four u16).
+        // left at their defaults.
         let rc = unsafe {
-            libc_openpty(
+            libc::openpty(
                 &mut master,
                 &mut slave,
                 std::ptr::null_mut(),
                 std::ptr::null(),
-                ws.as_ptr().cast(),
+                &ws,
             )
         };
         assert_eq!(rc, 0, "openpty failed");
@@ -890,17 +895,6 @@ pub mod testpty {
         let (master, slave) = unsafe { (File::from_raw_fd(master), OwnedFd::from_raw_fd(slave)) };
         let slave_out = slave.try_clone().expect("dup the pty slave");
         (master, slave, slave_out)
-    }
-
-    extern "C" {
-        #[link_name = "openpty"]
-        fn libc_openpty(
-            amaster: *mut i32,
-            aslave: *mut i32,
-            name: *mut std::ffi::c_char,
-            termp: *const std::ffi::c_void,
-            winp: *const std::ffi::c_void,
-        ) -> i32;
     }
 }
 
