@@ -74,7 +74,7 @@ fn train_then_eval_then_predict() {
         "best.json",
         "last.safetensors",
         "last.json",
-        "last.student.safetensors",
+        "last.resume.safetensors",
     ] {
         assert!(run.join(f).is_file(), "missing {f}");
     }
@@ -230,7 +230,131 @@ fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
     assert!(rest.iter().any(|l| l.contains("interrupted")), "{rest:?}");
     let side = sidecar(&run.join("last.json"));
     assert_eq!(side["interrupted"], true);
-    assert!(run.join("last.student.safetensors").is_file());
+    assert_eq!(side["resume"]["file"], "last.resume.safetensors");
+    assert!(run.join("last.resume.safetensors").is_file());
+}
+
+fn tensors(p: &Path) -> std::collections::HashMap<String, tch::Tensor> {
+    tch::Tensor::read_safetensors(p)
+        .unwrap()
+        .into_iter()
+        .collect()
+}
+
+fn max_diff(a: &Path, b: &Path) -> f64 {
+    let (a, b) = (tensors(a), tensors(b));
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .map(|(n, t)| {
+            (t.to_kind(tch::Kind::Double) - b[n].to_kind(tch::Kind::Double))
+                .abs()
+                .max()
+                .double_value(&[])
+        })
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn resume_after_ctrl_c_ends_where_a_straight_run_does() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run_args = |flag: &'static str, run: &Path| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "train",
+            "--images",
+            s(&images),
+            "--labels",
+            s(&labels),
+            flag,
+            s(run),
+            "--epochs",
+            "3",
+        ]
+        .iter()
+        .map(|a| a.to_string())
+        .collect();
+        v.extend(TINY.iter().map(|a| a.to_string()));
+        v
+    };
+    let straight = dir.path().join("straight");
+    let args = run_args("--out", &straight);
+    let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
+    ok(&wrizz(&args));
+
+    // Ctrl-C once epoch 1 is reported: it lands while epoch 1 is saved or in epoch 2.
+    let run = dir.path().join("run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(run_args("--out", &run))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    for line in lines.by_ref() {
+        if line.unwrap().starts_with("epoch 1/3") {
+            break;
+        }
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
+    assert!(child.wait().unwrap().success(), "{rest:?}");
+    assert_eq!(
+        sidecar(&run.join("last.json"))["interrupted"],
+        true,
+        "{rest:?}"
+    );
+
+    let args = run_args("--resume", &run);
+    let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
+    let stdout = ok(&wrizz(&args));
+    assert!(
+        stdout.contains("resuming") && stdout.contains("epoch 3/3"),
+        "{stdout}"
+    );
+    for f in [
+        "last.safetensors",
+        "last.resume.safetensors",
+        "best.safetensors",
+    ] {
+        let d = max_diff(&straight.join(f), &run.join(f));
+        assert!(d <= 1e-6, "{f} differs from the straight run's by {d}");
+    }
+    assert_eq!(
+        sidecar(&straight.join("last.json"))["train_loss"],
+        sidecar(&run.join("last.json"))["train_loss"]
+    );
+
+    // Resuming with other flags fails before training, naming each difference.
+    let out = wrizz(&[
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--resume",
+        s(&run),
+        "--epochs",
+        "3",
+        "--loss",
+        "diw",
+        "--size",
+        "48x64",
+        "--batch",
+        "2",
+        "--seed",
+        "1",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--loss diw (the run: rizz)") && err.contains("--size 48x64 (the run: 32x48)"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -36,7 +36,7 @@ pub enum LossArg {
 /// Arguments of `wrizz train`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  wrizz train --images data/images --labels labels/ --out runs/first\n\nWrites RUN_DIR/best.safetensors (best validation HDR) and RUN_DIR/last.safetensors, each with a .json sidecar. Ctrl-C writes a checkpoint and stops; continue with --resume RUN_DIR."
+    after_help = "Example:\n  wrizz train --images data/images --labels labels/ --out runs/first\n\nWrites RUN_DIR/best.safetensors (best validation HDR) and RUN_DIR/last.safetensors, each with a .json sidecar. Ctrl-C writes a checkpoint and stops; continue with --resume RUN_DIR (with the same flags)."
 )]
 pub struct Args {
     /// Directory the label files' image paths are relative to.
@@ -45,16 +45,19 @@ pub struct Args {
     /// Label shards, directories of shards, or merged label files.
     #[arg(long, value_name = "FILES", num_args = 1.., required = true)]
     pub labels: Vec<PathBuf>,
-    /// Validation labels; without them a fraction of the training image pairs is held out.
+    /// Validation labels; without them a fraction of the training images is held out.
     #[arg(long, value_name = "FILES", num_args = 1..)]
     pub val_labels: Vec<PathBuf>,
-    /// Fraction of image pairs held out for validation when no --val-labels are given.
+    /// Fraction of the labeled images held out for validation when no --val-labels are given:
+    /// validation gets the labels among held-out images, training those touching none (cross
+    /// labels between the two sets are left out of both).
     #[arg(long, default_value_t = 0.1)]
     pub val_fraction: f64,
     /// Run directory for checkpoints (created if missing).
     #[arg(long, value_name = "RUN_DIR", required_unless_present = "resume")]
     pub out: Option<PathBuf>,
-    /// Continue the run in RUN_DIR from its last checkpoint (pass the same other flags).
+    /// Continue the run in RUN_DIR exactly where it stopped: weights, Adam state, epoch and
+    /// step (pass the same other flags; --epochs may change).
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "out")]
     pub resume: Option<PathBuf>,
     /// Initialise the encoder from torchvision ResNet-18 weights or a wrizz checkpoint

@@ -5,11 +5,17 @@
 //! `last.safetensors` + `last.json` (end of the latest epoch, or where Ctrl-C stopped it) and,
 //! with mean teacher, `last.student.safetensors` for `--resume`. The model in `best`/`last` is
 //! the one that was evaluated: the teacher under mean teacher, the student otherwise.
+//! `last.resume.safetensors` holds everything `--resume` needs to continue exactly: the student,
+//! the teacher, Adam's moments and step counts, and where the run stands (`Position`); the
+//! `resume` section of `last.json` names it and records the flags that shaped the run.
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tch::{nn, Device, Tensor};
+
+use super::adam::Adam;
 
 use super::data::{Size, MEAN, STD};
 use super::loss::LossKind;
@@ -18,6 +24,8 @@ use crate::metrics::HdrReport;
 
 pub const SIDECAR_KIND: &str = "wrizz-checkpoint";
 pub const SIDECAR_SCHEMA: u32 = 1;
+/// The resume file in a run directory.
+pub const RESUME_FILE: &str = "last.resume.safetensors";
 
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Normalization {
@@ -67,6 +75,156 @@ pub struct Sidecar {
     #[serde(default)]
     pub interrupted: bool,
     pub time: String,
+    /// In `last.json` of a training run: the resume file and the run's settings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resume: Option<ResumeInfo>,
+}
+
+/// The `resume` section of `last.json`.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct ResumeInfo {
+    /// File in the run directory with the student, teacher, optimizer state and position.
+    pub file: String,
+    pub optimizer: OptimizerInfo,
+    /// Steps done in the interrupted epoch (0 when `epoch` completed).
+    pub steps_done: usize,
+    pub settings: RunSettings,
+}
+
+/// Adam as the trainer runs it.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct OptimizerInfo {
+    pub kind: String,
+    /// Base learning rate; StepLR multiplies it by `lr_gamma` every `lr_step` epochs.
+    pub lr: f64,
+    pub lr_step: usize,
+    pub lr_gamma: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+    /// Updates so far.
+    pub step: i64,
+}
+
+/// The flags that shape a run besides those the sidecar already has (size, loss, variant, seed);
+/// a resume must repeat them.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct RunSettings {
+    pub batch: usize,
+    pub margin: f64,
+    pub alpha: f64,
+    pub beta: f64,
+    pub val_fraction: f64,
+    pub rebalance: bool,
+    pub augment: bool,
+    /// "fp32" or "bf16" (a note on resume, not an error: it changes rounding, not the run).
+    pub precision: String,
+}
+
+/// Where a run stands: the epoch in progress (0-based) and the steps done in it, the loss summed
+/// over those steps, and the best validation HDR so far (infinite when none).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Position {
+    pub epoch: usize,
+    pub steps_done: usize,
+    pub loss_sum: f64,
+    pub best_hdr: f64,
+}
+
+const STUDENT: &str = "student/";
+const TEACHER: &str = "teacher/";
+const POSITION: &str = "position";
+const LOSS_SUM: &str = "loss_sum";
+const BEST_HDR: &str = "best_hdr";
+
+/// Writes the resume file atomically: student and teacher variables, optimizer state, position.
+pub fn save_resume(
+    path: &Path,
+    student: &nn::VarStore,
+    teacher: Option<&nn::VarStore>,
+    adam: &Adam,
+    pos: &Position,
+) -> Result<()> {
+    let mut tensors: Vec<(String, Tensor)> = Vec::new();
+    let mut add_vars = |prefix: &str, vs: &nn::VarStore| {
+        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        for (n, t) in vars {
+            tensors.push((format!("{prefix}{n}"), t.detach()));
+        }
+    };
+    add_vars(STUDENT, student);
+    if let Some(t) = teacher {
+        add_vars(TEACHER, t);
+    }
+    tensors.extend(adam.state());
+    tensors.push((
+        POSITION.into(),
+        Tensor::from_slice(&[pos.epoch as i64, pos.steps_done as i64]),
+    ));
+    tensors.push((LOSS_SUM.into(), Tensor::from_slice(&[pos.loss_sum])));
+    tensors.push((BEST_HDR.into(), Tensor::from_slice(&[pos.best_hdr])));
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let stem = path.file_stem().unwrap_or_default().to_string_lossy();
+    let tmp = dir.join(format!(".{stem}.tmp.safetensors"));
+    Tensor::write_safetensors(&tensors, &tmp)
+        .with_context(|| format!("writing resume state {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("replacing {}", path.display()))?;
+    crate::labels::io::sync_dir(dir);
+    Ok(())
+}
+
+/// Restores a resume file into the student (and teacher) and the optimizer; returns the position.
+pub fn load_resume(
+    path: &Path,
+    student: &nn::VarStore,
+    teacher: Option<&nn::VarStore>,
+    adam: &mut Adam,
+) -> Result<Position> {
+    let tensors: HashMap<String, Tensor> = Tensor::read_safetensors(path)
+        .with_context(|| format!("reading resume state {}", path.display()))?
+        .into_iter()
+        .collect();
+    let restore = |prefix: &str, vs: &nn::VarStore| -> Result<()> {
+        for (name, mut dst) in vs.variables() {
+            let key = format!("{prefix}{name}");
+            let Some(src) = tensors.get(&key) else {
+                bail!(
+                    "{}: no tensor {key} (not a resume file of this model)",
+                    path.display()
+                );
+            };
+            if src.size() != dst.size() {
+                bail!(
+                    "{}: {key} has shape {:?}, the model {:?}",
+                    path.display(),
+                    src.size(),
+                    dst.size()
+                );
+            }
+            tch::no_grad(|| dst.copy_(src));
+        }
+        Ok(())
+    };
+    restore(STUDENT, student)?;
+    if let Some(t) = teacher {
+        restore(TEACHER, t)?;
+    }
+    adam.load_state(&tensors)
+        .with_context(|| format!("restoring Adam from {}", path.display()))?;
+    let get = |key: &str| {
+        tensors
+            .get(key)
+            .with_context(|| format!("{}: no tensor {key}", path.display()))
+    };
+    let position = get(POSITION)?;
+    Ok(Position {
+        epoch: position.int64_value(&[0]) as usize,
+        steps_done: position.int64_value(&[1]) as usize,
+        loss_sum: get(LOSS_SUM)?.double_value(&[0]),
+        best_hdr: get(BEST_HDR)?.double_value(&[0]),
+    })
 }
 
 /// Hashes label files for the sidecar; directories hash each file inside, in order.
@@ -261,6 +419,7 @@ mod tests {
             metrics: None,
             interrupted: false,
             time: crate::labels::format::now_utc(),
+            resume: None,
         }
     }
 

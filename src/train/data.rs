@@ -6,6 +6,7 @@
 
 use anyhow::{bail, Result};
 use image::RgbImage;
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -167,6 +168,57 @@ pub fn check_sizes(cache: &ImageCache, stated: &[StatedPair]) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Validation held out by image: a seeded choice of images, validation = the labels with both
+/// endpoints among them, training = the labels touching none of them. Cross labels between the
+/// two sets are left out of both, so no image is seen in training and scored in validation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImageSplit {
+    pub train: Vec<Pair>,
+    pub val: Vec<Pair>,
+    /// The held-out images (cache indices, ascending).
+    pub val_images: Vec<usize>,
+    /// Images the labels mention.
+    pub images: usize,
+    /// Cross labels with one endpoint in each set, left out.
+    pub straddling: usize,
+}
+
+/// Holds out round(fraction x images) images, at least one and at most all but one, chosen by
+/// `seed` among the images the pairs mention (by name, so label file order does not matter).
+/// With fewer than two images or a fraction of 0 nothing is held out.
+pub fn split_by_image(pairs: &[Pair], names: &[String], fraction: f64, seed: u64) -> ImageSplit {
+    let mut images: Vec<usize> = pairs.iter().flat_map(|p| [p.a_image, p.b_image]).collect();
+    images.sort_by(|&a, &b| names[a].cmp(&names[b]));
+    images.dedup();
+    let n = images.len();
+    let k = if n < 2 || fraction <= 0.0 {
+        0
+    } else {
+        ((n as f64 * fraction).round() as usize).clamp(1, n - 1)
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    images.shuffle(&mut rng);
+    let mut val_images: Vec<usize> = images[..k].to_vec();
+    val_images.sort_unstable();
+    let held = |i: usize| val_images.binary_search(&i).is_ok();
+    let mut split = ImageSplit {
+        train: Vec::new(),
+        val: Vec::new(),
+        val_images: Vec::new(),
+        images: n,
+        straddling: 0,
+    };
+    for p in pairs {
+        match (held(p.a_image), held(p.b_image)) {
+            (true, true) => split.val.push(*p),
+            (false, false) => split.train.push(*p),
+            _ => split.straddling += 1,
+        }
+    }
+    split.val_images = val_images;
+    split
 }
 
 /// A training item: two images and the pairs among them (intra pairs of either, cross pairs
@@ -706,6 +758,59 @@ mod tests {
         assert_eq!(items[2].images, [4, 4]);
         // 5 equalities vs 1 inequality: the item with the inequality appears 4 times (the cap).
         assert_eq!(rebalance_repeats(&items), vec![4, 1, 1]);
+    }
+
+    #[test]
+    fn split_holds_out_images_and_counts_straddling_labels() {
+        let names: Vec<String> = (0..10).map(|i| format!("img{i}.png")).collect();
+        let p = |a: usize, b: usize| Pair {
+            a_image: a,
+            a: (0, 0),
+            b_image: b,
+            b: (1, 1),
+            t: 1,
+        };
+        // Intra pairs on every image, cross pairs between neighbours and a few far ones.
+        let mut pairs: Vec<Pair> = (0..10).map(|i| p(i, i)).collect();
+        pairs.extend((0..9).map(|i| p(i, i + 1)));
+        pairs.extend([p(0, 5), p(2, 7), p(3, 9)]);
+        for seed in 0..20 {
+            let s = split_by_image(&pairs, &names, 0.3, seed);
+            assert_eq!(s.images, 10);
+            assert_eq!(s.val_images.len(), 3, "round(0.3 x 10)");
+            let held = |i: usize| s.val_images.contains(&i);
+            assert!(s.val.iter().all(|q| held(q.a_image) && held(q.b_image)));
+            assert!(s.train.iter().all(|q| !held(q.a_image) && !held(q.b_image)));
+            let straddling = pairs
+                .iter()
+                .filter(|q| held(q.a_image) != held(q.b_image))
+                .count();
+            assert!(straddling > 0, "seed {seed}");
+            assert_eq!(s.straddling, straddling);
+            assert_eq!(s.train.len() + s.val.len() + s.straddling, pairs.len());
+            // Each held-out image keeps its intra pair in validation.
+            assert!(s.val.len() >= 3);
+        }
+        // Deterministic per seed, different across seeds, independent of pair order.
+        let a = split_by_image(&pairs, &names, 0.3, 4);
+        let mut reversed = pairs.clone();
+        reversed.reverse();
+        assert_eq!(
+            split_by_image(&reversed, &names, 0.3, 4).val_images,
+            a.val_images
+        );
+        assert!((0..20).any(|s| split_by_image(&pairs, &names, 0.3, s).val_images != a.val_images));
+        // Small sets: at least one image held out, at least one kept; nothing with fraction 0.
+        let two = [p(0, 0), p(1, 1), p(0, 1)];
+        let s = split_by_image(&two, &names, 0.01, 0);
+        assert_eq!(
+            (s.val_images.len(), s.val.len(), s.train.len(), s.straddling),
+            (1, 1, 1, 1)
+        );
+        let s = split_by_image(&two, &names, 0.99, 0);
+        assert_eq!(s.val_images.len(), 1);
+        let s = split_by_image(&two, &names, 0.0, 0);
+        assert_eq!((s.val_images.len(), s.train.len()), (0, 3));
     }
 
     #[test]

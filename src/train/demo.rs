@@ -135,6 +135,7 @@ pub fn save_untrained(path: &Path, size: Size, seed: u64) -> Result<()> {
         metrics: None,
         interrupted: false,
         time: crate::labels::format::now_utc(),
+        resume: None,
     };
     checkpoint::save(&vs, path, &side)
 }

@@ -2,8 +2,10 @@
 //!
 //! `model` is the network, `loss` the pairwise losses, `data` turns label files and images into
 //! augmented batches, `checkpoint` saves and loads runs, `trainer` runs the loop, `infer` predicts
-//! maps and scores labels.
+//! maps and scores labels. `adam` is the optimizer, in plain tensor ops so that `--resume` can
+//! save and restore its state.
 
+pub mod adam;
 pub mod bench;
 pub mod checkpoint;
 pub mod data;

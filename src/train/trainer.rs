@@ -11,10 +11,13 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Reduction, Tensor};
 
-use super::checkpoint::{self, LabelFile, Normalization, Sidecar};
+use super::adam::{self, Adam};
+use super::checkpoint::{
+    self, LabelFile, Normalization, OptimizerInfo, Position, ResumeInfo, RunSettings, Sidecar,
+};
 use super::data::{self, Batch, ImageCache, Item, Pair, Size};
 use super::infer;
 use super::loss::{pairwise_loss, LossKind};
@@ -51,6 +54,9 @@ pub struct TrainConfig {
     pub precision: Precision,
     /// Show progress bars (off in tests and when stderr is not a terminal: indicatif hides them).
     pub progress: bool,
+    /// Act as if Ctrl-C came after this many steps of this invocation (tests stop a run at an
+    /// exact step with it).
+    pub stop_after_steps: Option<usize>,
 }
 
 impl TrainConfig {
@@ -84,6 +90,7 @@ impl TrainConfig {
             augment: true,
             precision: Precision::Fp32,
             progress: true,
+            stop_after_steps: None,
         }
     }
 }
@@ -183,24 +190,29 @@ fn prepare(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<Dataset> {
     let cache = ImageCache::load(&cfg.images, names, cfg.size)?;
     data::check_sizes(&cache, &train)?;
     data::check_sizes(&cache, &val)?;
-    let train_pairs: Vec<Pair> = train.iter().map(|t| t.0).collect();
-    let mut items = data::make_items(&train_pairs);
+    let mut train_pairs: Vec<Pair> = train.iter().map(|t| t.0).collect();
     let mut val_pairs: Vec<Pair> = val.iter().map(|t| t.0).collect();
-    if cfg.val_labels.is_empty() && cfg.val_fraction > 0.0 && items.len() >= 2 {
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0005_EED0_F7A1);
-        items.shuffle(&mut rng);
-        let n_val =
-            ((items.len() as f64 * cfg.val_fraction).round() as usize).clamp(1, items.len() - 1);
-        for it in items.drain(..n_val) {
-            val_pairs.extend(it.pairs);
+    if cfg.val_labels.is_empty() && cfg.val_fraction > 0.0 {
+        let split = data::split_by_image(
+            &train_pairs,
+            &cache.names,
+            cfg.val_fraction,
+            derive_seed(cfg.seed, &[SEED_SPLIT]),
+        );
+        for line in split_summary(&split, cfg.val_fraction) {
+            say(line);
         }
-        say(format!(
-            "held out {n_val} of {} image pairs ({} labels) for validation (--val-fraction {})",
-            n_val + items.len(),
-            val_pairs.len(),
-            cfg.val_fraction
-        ));
+        if !split.val_images.is_empty() && split.train.is_empty() {
+            bail!(
+                "holding out {} of {} images for validation leaves no training labels (every label touches a held-out image): lower --val-fraction, or pass --val-labels",
+                split.val_images.len(),
+                split.images
+            );
+        }
+        train_pairs = split.train;
+        val_pairs = split.val;
     }
+    let items = data::make_items(&train_pairs);
     Ok(Dataset {
         cache,
         train_items: items,
@@ -208,6 +220,31 @@ fn prepare(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<Dataset> {
         label_files: checkpoint::hash_label_files(&cfg.labels)?,
         val_files: checkpoint::hash_label_files(&cfg.val_labels)?,
     })
+}
+
+/// The start-up lines about a `--val-fraction` split: what was held out, what was left out, and
+/// a warning with what to do when validation came out empty.
+pub fn split_summary(split: &data::ImageSplit, fraction: f64) -> Vec<String> {
+    if split.val_images.is_empty() {
+        return vec![format!(
+            "warning: {} labeled image(s): too few to hold any out for validation (--val-fraction {fraction}); training without validation, `best` is the latest epoch. Label more images or pass --val-labels",
+            split.images
+        )];
+    }
+    let mut lines = vec![format!(
+        "held out {} of {} images ({} labels) for validation (--val-fraction {fraction}); {} cross labels between held-out and training images left out of both",
+        split.val_images.len(),
+        split.images,
+        split.val.len(),
+        split.straddling
+    )];
+    if split.val.is_empty() {
+        lines.push(format!(
+            "warning: the {} held-out image(s) have no labels among themselves (intra pairs, or cross pairs between them), so there is nothing to validate on; training without validation, `best` is the latest epoch. Raise --val-fraction, plan intra pairs, or pass --val-labels",
+            split.val_images.len()
+        ));
+    }
+    lines
 }
 
 fn batch_tensors(b: &Batch, device: Device) -> (Tensor, Option<Tensor>, Tensor, Tensor, Tensor) {
@@ -228,6 +265,148 @@ fn batch_tensors(b: &Batch, device: Device) -> (Tensor, Option<Tensor>, Tensor, 
     (x, xt, ia, ib, t)
 }
 
+/// Purposes of seeds derived from the run's seed (`derive_seed`).
+const SEED_SPLIT: u64 = 1;
+const SEED_SHUFFLE: u64 = 2;
+const SEED_BATCH: u64 = 3;
+const SEED_TORCH: u64 = 4;
+
+/// A seed for one purpose and position (epoch, batch) derived from the run's seed by splitmix64
+/// mixing, so every epoch's shuffle and every batch's augmentation depend on (seed, epoch, batch)
+/// alone and a resumed run draws exactly what an uninterrupted one would.
+pub fn derive_seed(seed: u64, path: &[u64]) -> u64 {
+    fn mix(mut z: u64) -> u64 {
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    path.iter().fold(mix(seed), |z, &v| mix(z ^ mix(v)))
+}
+
+fn precision_name(p: Precision) -> &'static str {
+    match p {
+        Precision::Fp32 => "fp32",
+        Precision::Bf16 => "bf16",
+    }
+}
+
+fn settings(cfg: &TrainConfig) -> RunSettings {
+    RunSettings {
+        batch: cfg.batch,
+        margin: cfg.margin,
+        alpha: cfg.alpha,
+        beta: cfg.beta,
+        val_fraction: cfg.val_fraction,
+        rebalance: cfg.rebalance,
+        augment: cfg.augment,
+        precision: precision_name(cfg.precision).into(),
+    }
+}
+
+fn variant(mean_teacher: bool) -> &'static str {
+    if mean_teacher {
+        "mean-teacher"
+    } else {
+        "init"
+    }
+}
+
+/// The flags of `cfg` that differ from the run `side` describes, each as "--flag now (the run:
+/// then)". Epochs may differ (a run can be extended); precision changes rounding only and is
+/// left to `resume_notes`.
+pub fn resume_mismatches(side: &Sidecar, cfg: &TrainConfig) -> Vec<String> {
+    let out = std::cell::RefCell::new(Vec::new());
+    let differ = |flag: &str, now: String, then: String| {
+        if now != then {
+            out.borrow_mut()
+                .push(format!("{flag} {now} (the run: {then})"));
+        }
+    };
+    differ("--size", cfg.size.to_string(), side.size.to_string());
+    let loss_name = |l: LossKind| {
+        clap::ValueEnum::to_possible_value(&l)
+            .map(|v| v.get_name().to_string())
+            .unwrap_or_default()
+    };
+    differ("--loss", loss_name(cfg.loss), loss_name(side.loss));
+    if variant(cfg.mean_teacher) != side.variant {
+        out.borrow_mut().push(if cfg.mean_teacher {
+            format!(
+                "mean teacher on (the run: {}; add --no-mean-teacher)",
+                side.variant
+            )
+        } else {
+            "--no-mean-teacher (the run used a mean teacher)".to_string()
+        });
+    }
+    differ("--seed", cfg.seed.to_string(), side.seed.to_string());
+    let Some(info) = &side.resume else {
+        return out.into_inner();
+    };
+    let (s, o) = (&info.settings, &info.optimizer);
+    differ("--batch", cfg.batch.to_string(), s.batch.to_string());
+    differ("--margin", cfg.margin.to_string(), s.margin.to_string());
+    differ("--alpha", cfg.alpha.to_string(), s.alpha.to_string());
+    differ("--beta", cfg.beta.to_string(), s.beta.to_string());
+    differ("--lr", cfg.lr.to_string(), o.lr.to_string());
+    differ("--lr-step", cfg.lr_step.to_string(), o.lr_step.to_string());
+    differ(
+        "--lr-gamma",
+        cfg.lr_gamma.to_string(),
+        o.lr_gamma.to_string(),
+    );
+    if cfg.val_labels.is_empty() && side.val_labels.is_empty() {
+        differ(
+            "--val-fraction",
+            cfg.val_fraction.to_string(),
+            s.val_fraction.to_string(),
+        );
+    }
+    let on_off = |b: bool| if b { "on" } else { "off" }.to_string();
+    differ(
+        "rebalancing (--no-rebalance)",
+        on_off(cfg.rebalance),
+        on_off(s.rebalance),
+    );
+    differ(
+        "augmentation (--no-augment)",
+        on_off(cfg.augment),
+        on_off(s.augment),
+    );
+    out.into_inner()
+}
+
+/// Differences a resume accepts, to say so: more or fewer epochs, another precision, changed
+/// label files.
+fn resume_notes(side: &Sidecar, cfg: &TrainConfig, ds: &Dataset) -> Vec<String> {
+    let mut notes = Vec::new();
+    if side.epochs != cfg.epochs {
+        notes.push(format!(
+            "note: --epochs {} (the run: {}): the mean-teacher ramp and the end follow the new count",
+            cfg.epochs, side.epochs
+        ));
+    }
+    if let Some(info) = &side.resume {
+        if info.settings.precision != precision_name(cfg.precision) {
+            notes.push(format!(
+                "note: --precision {} (the run: {}): the continuation rounds differently",
+                precision_name(cfg.precision),
+                info.settings.precision
+            ));
+        }
+    }
+    let hashes = |v: &[LabelFile]| v.iter().map(|f| f.sha256.clone()).collect::<Vec<_>>();
+    if hashes(&side.labels) != hashes(&ds.label_files)
+        || hashes(&side.val_labels) != hashes(&ds.val_files)
+    {
+        notes.push(
+            "warning: the label files differ from the ones the run trained on (their sha256 in last.json): the continuation uses the new labels".into(),
+        );
+    }
+    notes
+}
+
 /// Trains per `cfg`. `stop` is raised by Ctrl-C: the run writes `last` and returns.
 pub fn train(
     cfg: &TrainConfig,
@@ -237,48 +416,79 @@ pub fn train(
     if cfg.epochs == 0 || cfg.batch == 0 {
         bail!("--epochs and --batch must be at least 1");
     }
-    tch::manual_seed(cfg.seed as i64);
-    let ds = prepare(cfg, say)?;
-    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
-
-    let mut student_vs = nn::VarStore::new(cfg.device);
-    let student = TravNet::new(&student_vs.root());
-    let teacher_vs = nn::VarStore::new(cfg.device);
-    let teacher = TravNet::new(&teacher_vs.root());
-    let mut first_epoch = 0;
-    let mut best_hdr = f64::INFINITY;
+    if !(0.0..1.0).contains(&cfg.val_fraction) {
+        bail!(
+            "--val-fraction {} must be at least 0 and below 1",
+            cfg.val_fraction
+        );
+    }
     let last = cfg.out.join("last.safetensors");
-    let last_student = cfg.out.join("last.student.safetensors");
+    let resume_file = cfg.out.join(checkpoint::RESUME_FILE);
     let best_path = cfg.out.join("best.safetensors");
-    if cfg.resume {
+    // Check the flags before the slow part (decoding every image).
+    let resumed = if cfg.resume {
         let side = checkpoint::read_sidecar(&last).with_context(|| {
             format!(
                 "--resume {}: no last checkpoint to resume from",
                 cfg.out.display()
             )
         })?;
-        let student_file = if cfg.mean_teacher {
-            &last_student
-        } else {
-            &last
-        };
-        student_vs
-            .load(student_file)
-            .with_context(|| format!("resuming from {}", student_file.display()))?;
-        first_epoch = if side.interrupted {
-            side.epoch.saturating_sub(1)
-        } else {
-            side.epoch
-        };
-        if let Ok(b) = checkpoint::read_sidecar(&best_path) {
-            best_hdr = b
-                .metrics
-                .and_then(|m| m.table_i.all)
-                .unwrap_or(f64::INFINITY);
+        let diffs = resume_mismatches(&side, cfg);
+        if !diffs.is_empty() {
+            bail!(
+                "--resume {}: these flags differ from the run's (see {}): {}. Pass the run's own flags to continue it, or start a new run with --out",
+                cfg.out.display(),
+                checkpoint::sidecar_path(&last).display(),
+                diffs.join("; ")
+            );
+        }
+        Some(side)
+    } else {
+        None
+    };
+    tch::manual_seed(cfg.seed as i64);
+    let ds = prepare(cfg, say)?;
+    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
+
+    let mut student_vs = nn::VarStore::new(cfg.device);
+    let student = TravNet::new(&student_vs.root());
+    let mut teacher_vs = nn::VarStore::new(cfg.device);
+    let teacher = TravNet::new(&teacher_vs.root());
+    let mut adam = Adam::new(&student_vs, cfg.lr);
+    let mut start = Position {
+        epoch: 0,
+        steps_done: 0,
+        loss_sum: 0.0,
+        best_hdr: f64::INFINITY,
+    };
+    if let Some(side) = &resumed {
+        for note in resume_notes(side, cfg, &ds) {
+            say(note);
+        }
+        let teacher_part = cfg.mean_teacher.then_some(&teacher_vs);
+        match &side.resume {
+            Some(info) => {
+                start = checkpoint::load_resume(
+                    &cfg.out.join(&info.file),
+                    &student_vs,
+                    teacher_part,
+                    &mut adam,
+                )?;
+            }
+            None => {
+                start = legacy_resume(cfg, side, &mut student_vs, &mut teacher_vs)?;
+                say(format!(
+                    "note: {} was written by an older wrizz without optimizer state: Adam restarts from zero and an interrupted epoch runs again",
+                    cfg.out.display()
+                ));
+            }
         }
         say(format!(
-            "resuming {} after epoch {first_epoch}",
-            cfg.out.display()
+            "resuming {} at epoch {}, step {} (Adam step {})",
+            cfg.out.display(),
+            start.epoch + 1,
+            start.steps_done,
+            adam.step_count()
         ));
     } else if let Some(init) = &cfg.init {
         let r = checkpoint::init_encoder(&mut student_vs, init)?;
@@ -289,15 +499,9 @@ pub fn train(
             r.ignored.len()
         ));
     }
-    let mut teacher_vs = teacher_vs;
-    if cfg.resume && cfg.mean_teacher {
-        teacher_vs
-            .load(&last)
-            .with_context(|| format!("resuming teacher from {}", last.display()))?;
-    } else {
+    if resumed.is_none() {
         teacher_vs.copy(&student_vs)?;
     }
-    let mut opt = nn::Adam::default().build(&student_vs, cfg.lr)?;
 
     let repeats = if cfg.rebalance {
         data::rebalance_repeats(&ds.train_items)
@@ -321,7 +525,7 @@ pub fn train(
     ));
 
     let mut summary = TrainSummary {
-        epochs_done: first_epoch,
+        epochs_done: start.epoch,
         interrupted: false,
         best: None,
         last_loss: None,
@@ -329,53 +533,95 @@ pub fn train(
         images_per_second: vec![],
         best_path: best_path.clone(),
     };
-    let sidecar =
-        |epoch: usize, loss: Option<f64>, metrics: Option<HdrReport>, interrupted: bool| Sidecar {
-            schema: checkpoint::SIDECAR_SCHEMA,
-            kind: checkpoint::SIDECAR_KIND.into(),
-            architecture: model::ARCHITECTURE.into(),
-            size: cfg.size,
-            normalization: Normalization::default(),
-            variant: if cfg.mean_teacher {
-                "mean-teacher"
-            } else {
-                "init"
-            }
-            .into(),
-            loss: cfg.loss,
-            labels: ds.label_files.clone(),
-            val_labels: ds.val_files.clone(),
-            epoch,
-            epochs: cfg.epochs,
-            seed: cfg.seed,
-            train_loss: loss,
-            metrics,
-            interrupted,
-            time: crate::labels::format::now_utc(),
-        };
+    let sidecar = |epoch: usize,
+                   loss: Option<f64>,
+                   metrics: Option<HdrReport>,
+                   interrupted: bool,
+                   resume: Option<ResumeInfo>| Sidecar {
+        schema: checkpoint::SIDECAR_SCHEMA,
+        kind: checkpoint::SIDECAR_KIND.into(),
+        architecture: model::ARCHITECTURE.into(),
+        size: cfg.size,
+        normalization: Normalization::default(),
+        variant: variant(cfg.mean_teacher).into(),
+        loss: cfg.loss,
+        labels: ds.label_files.clone(),
+        val_labels: ds.val_files.clone(),
+        epoch,
+        epochs: cfg.epochs,
+        seed: cfg.seed,
+        train_loss: loss,
+        metrics,
+        interrupted,
+        time: crate::labels::format::now_utc(),
+        resume,
+    };
     let eval_vs = if cfg.mean_teacher {
         &teacher_vs
     } else {
         &student_vs
     };
     let eval_net = if cfg.mean_teacher { &teacher } else { &student };
-    let save_last = |epoch: usize,
+    // The resume file first, then the evaluated model and its sidecar: the resume file alone
+    // holds everything a continuation needs, so it is consistent however a crash cuts this off.
+    let save_last = |adam: &Adam,
+                     pos: Position,
                      loss: Option<f64>,
                      metrics: Option<HdrReport>,
                      interrupted: bool|
      -> Result<()> {
-        if cfg.mean_teacher {
-            checkpoint::save_weights(&student_vs, &last_student)?;
-        }
-        checkpoint::save(eval_vs, &last, &sidecar(epoch, loss, metrics, interrupted))
+        checkpoint::save_resume(
+            &resume_file,
+            &student_vs,
+            cfg.mean_teacher.then_some(&teacher_vs),
+            adam,
+            &pos,
+        )?;
+        let info = ResumeInfo {
+            file: checkpoint::RESUME_FILE.into(),
+            optimizer: OptimizerInfo {
+                kind: "adam".into(),
+                lr: cfg.lr,
+                lr_step: cfg.lr_step,
+                lr_gamma: cfg.lr_gamma,
+                beta1: adam::BETA1,
+                beta2: adam::BETA2,
+                eps: adam::EPS,
+                weight_decay: 0.0,
+                step: adam.step_count(),
+            },
+            steps_done: pos.steps_done,
+            settings: settings(cfg),
+        };
+        let epoch = if interrupted {
+            pos.epoch + 1
+        } else {
+            pos.epoch
+        };
+        checkpoint::save(
+            eval_vs,
+            &last,
+            &sidecar(epoch, loss, metrics, interrupted, Some(info)),
+        )
     };
 
-    for epoch in first_epoch..cfg.epochs {
+    let mut best_hdr = start.best_hdr;
+    let mut session_steps = 0usize;
+    for epoch in start.epoch..cfg.epochs {
+        // A resumed epoch skips the steps it had done and carries their loss.
+        let (skip, carried_loss) = if epoch == start.epoch {
+            (start.steps_done.min(steps_per_epoch), start.loss_sum)
+        } else {
+            (0, 0.0)
+        };
         let lr = cfg.lr * cfg.lr_gamma.powi((epoch / cfg.lr_step.max(1)) as i32);
-        opt.set_lr(lr);
+        adam.lr = lr;
+        // Nothing in a step draws from torch's generator today; seeding it per epoch keeps a
+        // resumed run on the same draws should something (dropout) start to.
+        tch::manual_seed(derive_seed(cfg.seed, &[SEED_TORCH, epoch as u64]) as i64);
         let mut order = epoch_items.clone();
         let mut rng =
-            ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(1000).wrapping_add(epoch as u64));
+            ChaCha8Rng::seed_from_u64(derive_seed(cfg.seed, &[SEED_SHUFFLE, epoch as u64]));
         order.shuffle(&mut rng);
         let bar = if cfg.progress {
             ProgressBar::new(steps_per_epoch as u64)
@@ -390,10 +636,11 @@ pub fn train(
             .progress_chars("=> "),
         );
         bar.set_prefix(format!("{}/{}", epoch + 1, cfg.epochs));
+        bar.set_position(skip as u64);
         let started = Instant::now();
         let mut images_seen = 0usize;
-        let mut loss_sum = 0.0;
-        let mut steps_done = 0usize;
+        let mut loss_sum = carried_loss;
+        let mut steps_done = skip;
         // A producer thread augments the next batches while this one trains on the current.
         let result: Result<()> = std::thread::scope(|scope| {
             let (tx, rx) = std::sync::mpsc::sync_channel::<Batch>(2);
@@ -402,21 +649,20 @@ pub fn train(
             let order = &order;
             let stop_p = stop.clone();
             scope.spawn(move || {
-                for (k, chunk) in order.chunks(cfg.batch).enumerate() {
+                for (k, chunk) in order.chunks(cfg.batch).enumerate().skip(skip) {
                     if stop_p.load(Ordering::Relaxed) {
                         break;
                     }
                     let refs: Vec<&Item> = chunk.iter().map(|&i| &items[i]).collect();
-                    let seed = cfg.seed
-                        ^ ((epoch as u64) << 32)
-                        ^ (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                    let seed = derive_seed(cfg.seed, &[SEED_BATCH, epoch as u64, k as u64]);
                     let b = data::make_batch(cache, &refs, cfg.augment, cfg.mean_teacher, seed);
                     if tx.send(b).is_err() {
                         break;
                     }
                 }
             });
-            for (step, b) in rx.iter().enumerate() {
+            for b in rx.iter() {
+                let step = steps_done;
                 let (x, xt, ia, ib, t) = batch_tensors(&b, cfg.device);
                 let pred = student
                     .forward_t(&prepare_input(&x, cfg.precision), true)
@@ -443,7 +689,7 @@ pub fn train(
                 if !value.is_finite() {
                     return Err(non_finite_loss(value, epoch + 1, step + 1, &cfg.out));
                 }
-                opt.backward_step(&loss);
+                adam.backward_step(&loss);
                 if cfg.mean_teacher {
                     ema_update(&teacher_vs, &student_vs, decay);
                 }
@@ -456,6 +702,10 @@ pub fn train(
                     loss_sum / steps_done as f64
                 ));
                 bar.inc(1);
+                session_steps += 1;
+                if cfg.stop_after_steps.is_some_and(|n| session_steps >= n) {
+                    stop.store(true, Ordering::Relaxed);
+                }
                 if stop.load(Ordering::Relaxed) {
                     break;
                 }
@@ -467,19 +717,25 @@ pub fn train(
         result?;
         let mean_loss = (steps_done > 0).then(|| loss_sum / steps_done as f64);
         summary.last_loss = mean_loss.or(summary.last_loss);
-        if let Some(l) = mean_loss {
-            summary.epoch_losses.push(l);
-        }
-        if stop.load(Ordering::Relaxed) {
-            save_last(epoch + 1, mean_loss, None, true)?;
+        if stop.load(Ordering::Relaxed) && steps_done < steps_per_epoch {
+            let pos = Position {
+                epoch,
+                steps_done,
+                loss_sum,
+                best_hdr,
+            };
+            save_last(&adam, pos, mean_loss, None, true)?;
             say(format!(
-                "interrupted in epoch {}: checkpoint written to {} (continue with --resume {})",
+                "interrupted in epoch {} after step {steps_done} of {steps_per_epoch}: checkpoint written to {} (continue with --resume {})",
                 epoch + 1,
                 last.display(),
                 cfg.out.display()
             ));
             summary.interrupted = true;
             return Ok(summary);
+        }
+        if let Some(l) = mean_loss {
+            summary.epoch_losses.push(l);
         }
         let metrics = if ds.val_pairs.is_empty() {
             None
@@ -488,7 +744,9 @@ pub fn train(
             Some(metrics::report(&scored))
         };
         let rate = images_seen as f64 / train_secs.max(1e-9);
-        summary.images_per_second.push(rate);
+        if images_seen > 0 {
+            summary.images_per_second.push(rate);
+        }
         let hdr_text = match &metrics {
             Some(m) => format!(
                 "val HDR {} (= {}, ≠ {}) at tau 0.25 on {} pairs",
@@ -505,7 +763,6 @@ pub fn train(
             cfg.epochs,
             mean_loss.unwrap_or(f64::NAN)
         ));
-        save_last(epoch + 1, mean_loss, metrics.clone(), false)?;
         let hdr_now = metrics
             .as_ref()
             .and_then(|m| m.table_i.all)
@@ -516,13 +773,60 @@ pub fn train(
             checkpoint::save(
                 eval_vs,
                 &best_path,
-                &sidecar(epoch + 1, mean_loss, metrics.clone(), false),
+                &sidecar(epoch + 1, mean_loss, metrics.clone(), false, None),
             )?;
-            summary.best = metrics;
+            summary.best = metrics.clone();
         }
+        let pos = Position {
+            epoch: epoch + 1,
+            steps_done: 0,
+            loss_sum: 0.0,
+            best_hdr,
+        };
+        save_last(&adam, pos, mean_loss, metrics, false)?;
         summary.epochs_done = epoch + 1;
     }
     Ok(summary)
+}
+
+/// Resumes a run directory written before the resume file existed: the student from
+/// `last.student.safetensors` (or `last` for INIT), the teacher from `last`, the best HDR from
+/// `best.json`; an interrupted epoch starts over.
+fn legacy_resume(
+    cfg: &TrainConfig,
+    side: &Sidecar,
+    student_vs: &mut nn::VarStore,
+    teacher_vs: &mut nn::VarStore,
+) -> Result<Position> {
+    let last = cfg.out.join("last.safetensors");
+    let student_file = if cfg.mean_teacher {
+        cfg.out.join("last.student.safetensors")
+    } else {
+        last.clone()
+    };
+    student_vs
+        .load(&student_file)
+        .with_context(|| format!("resuming from {}", student_file.display()))?;
+    if cfg.mean_teacher {
+        teacher_vs
+            .load(&last)
+            .with_context(|| format!("resuming teacher from {}", last.display()))?;
+    }
+    let best_hdr = checkpoint::read_sidecar(&cfg.out.join("best.safetensors"))
+        .ok()
+        .and_then(|b| b.metrics)
+        .and_then(|m| m.table_i.all)
+        .unwrap_or(f64::INFINITY);
+    Ok(Position {
+        epoch: if side.interrupted {
+            side.epoch.saturating_sub(1)
+        } else {
+            side.epoch
+        },
+        steps_done: 0,
+        loss_sum: 0.0,
+        best_hdr,
+    })
 }
 
 fn pct(r: Option<f64>) -> String {
@@ -621,6 +925,278 @@ mod tests {
         assert!(
             after < before - 0.05,
             "HDR {before} -> {after}, losses {losses:?}"
+        );
+    }
+
+    /// Six 48x32 scenes with simulated labels, and a 2-epoch mean-teacher config at 32x48.
+    fn tiny_run(dir: &Path) -> TrainConfig {
+        use crate::labels::plan::PlanSettings;
+        let labels = dir.join("labels.json");
+        let settings = PlanSettings {
+            seed: 2,
+            intra_per_image: 6,
+            cross_per_image_pair: 3,
+            ..Default::default()
+        };
+        let (images, _) = super::super::demo::make_labeled_set(
+            &dir.join("set"),
+            &labels,
+            6,
+            (48, 32),
+            2,
+            settings,
+        )
+        .unwrap();
+        let mut cfg = TrainConfig::new(images, vec![labels], dir.join("run"));
+        cfg.size = Size {
+            height: 32,
+            width: 48,
+        };
+        cfg.epochs = 2;
+        cfg.batch = 2;
+        cfg.seed = 1;
+        cfg.progress = false;
+        cfg
+    }
+
+    fn tensors(path: &Path) -> HashMap<String, Tensor> {
+        Tensor::read_safetensors(path)
+            .unwrap()
+            .into_iter()
+            .collect()
+    }
+
+    /// The largest difference between same-named tensors (the names must match), with the name.
+    fn max_diff(a: &HashMap<String, Tensor>, b: &HashMap<String, Tensor>) -> (f64, String) {
+        let mut names: Vec<&String> = a.keys().collect();
+        names.sort();
+        let mut b_names: Vec<&String> = b.keys().collect();
+        b_names.sort();
+        assert_eq!(names, b_names);
+        names
+            .into_iter()
+            .map(|n| {
+                let d = (a[n].to_kind(Kind::Double) - b[n].to_kind(Kind::Double))
+                    .abs()
+                    .max()
+                    .double_value(&[]);
+                (d, n.clone())
+            })
+            .fold((0.0, String::new()), |m, x| if x.0 > m.0 { x } else { m })
+    }
+
+    fn only(t: &HashMap<String, Tensor>, prefix: &str) -> HashMap<String, Tensor> {
+        t.iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .map(|(n, t)| (n.clone(), t.shallow_clone()))
+            .collect()
+    }
+
+    fn copy_dir(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+
+    #[test]
+    fn stopped_and_resumed_runs_end_where_a_straight_run_does() {
+        let dir = tempfile::tempdir().unwrap();
+        // Every run starts from one saved initialisation: a run stopped before its first step.
+        // (Initialisation draws from torch's global generator, which the tests running in
+        // parallel in this process share.)
+        let mut init = tiny_run(dir.path());
+        init.out = dir.path().join("init");
+        let s = train(&init, Arc::new(AtomicBool::new(true)), &|_| {}).unwrap();
+        assert!(s.interrupted && s.epoch_losses.is_empty());
+        let mut straight = init.clone();
+        straight.out = dir.path().join("straight");
+        straight.resume = true;
+        copy_dir(&init.out, &straight.out);
+        let s0 = train(&straight, Arc::new(AtomicBool::new(false)), &|_| {}).unwrap();
+        assert_eq!(s0.epochs_done, 2);
+        let want = tensors(&straight.out.join(checkpoint::RESUME_FILE));
+        let want_last = tensors(&straight.out.join("last.safetensors"));
+        let steps_per_epoch = want["adam.step/head.weight"].int64_value(&[0]) as usize / 2;
+        assert!(steps_per_epoch >= 2, "{steps_per_epoch} steps per epoch");
+
+        // Stop after epoch 1 (as Ctrl-C while it validates) and in the middle of epoch 1.
+        for (label, stop_after) in [
+            ("after epoch 1", steps_per_epoch),
+            ("mid-epoch", steps_per_epoch / 2),
+        ] {
+            let mut cfg = straight.clone();
+            cfg.out = dir.path().join(format!("run-{}", stop_after));
+            copy_dir(&init.out, &cfg.out);
+            cfg.stop_after_steps = Some(stop_after);
+            let s = train(&cfg, Arc::new(AtomicBool::new(false)), &|_| {}).unwrap();
+            assert!(s.interrupted, "{label}");
+            let side = checkpoint::read_sidecar(&cfg.out.join("last.safetensors")).unwrap();
+            assert!(side.interrupted, "{label}");
+            let info = side
+                .resume
+                .clone()
+                .expect("last.json names the resume file");
+            assert_eq!(info.file, checkpoint::RESUME_FILE);
+            assert_eq!(info.optimizer.step, stop_after as i64, "{label}");
+            // A copy of the stopped run whose optimizer state is dropped, to show the check bites.
+            let dropped = dir.path().join(format!("dropped-{}", stop_after));
+            copy_dir(&cfg.out, &dropped);
+
+            cfg.stop_after_steps = None;
+            cfg.resume = true;
+            let lines = std::sync::Mutex::new(Vec::new());
+            let s = train(&cfg, Arc::new(AtomicBool::new(false)), &|m| {
+                lines.lock().unwrap().push(m)
+            })
+            .unwrap();
+            assert_eq!(s.epochs_done, 2, "{label}");
+            let lines = lines.into_inner().unwrap();
+            assert!(
+                lines.iter().any(|l| l.starts_with("resuming")),
+                "{label}: {lines:?}"
+            );
+            let got = tensors(&cfg.out.join(checkpoint::RESUME_FILE));
+            for part in ["student/", "teacher/", "adam."] {
+                let (d, name) = max_diff(&only(&want, part), &only(&got, part));
+                assert!(d <= 1e-6, "{label}: {name} differs by {d}");
+            }
+            let (d, name) = max_diff(&want_last, &tensors(&cfg.out.join("last.safetensors")));
+            assert!(d <= 1e-6, "{label}: last.safetensors {name} differs by {d}");
+            // An epoch resumed mid-way reports the loss over all of its steps.
+            assert!(
+                !s.epoch_losses.is_empty() && s0.epoch_losses.ends_with(&s.epoch_losses),
+                "{label}: {:?} vs {:?}",
+                s.epoch_losses,
+                s0.epoch_losses
+            );
+
+            if label == "mid-epoch" {
+                continue;
+            }
+            // The same resume with Adam's moments and steps zeroed ends elsewhere.
+            let file = dropped.join(checkpoint::RESUME_FILE);
+            let zeroed: Vec<(String, Tensor)> = tensors(&file)
+                .into_iter()
+                .map(|(n, t)| {
+                    let t = if adam::is_state_tensor(&n) {
+                        t.zeros_like()
+                    } else {
+                        t
+                    };
+                    (n, t)
+                })
+                .collect();
+            Tensor::write_safetensors(&zeroed, &file).unwrap();
+            cfg.out = dropped;
+            train(&cfg, Arc::new(AtomicBool::new(false)), &|_| {}).unwrap();
+            let got = tensors(&cfg.out.join(checkpoint::RESUME_FILE));
+            let (d, _) = max_diff(&only(&want, "student/"), &only(&got, "student/"));
+            assert!(
+                d > 1e-4,
+                "{label}: dropping Adam's state changed the student by {d} only"
+            );
+        }
+    }
+
+    #[test]
+    fn resume_with_other_flags_says_what_differs() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_run(dir.path());
+        cfg.epochs = 1;
+        cfg.mean_teacher = false;
+        train(&cfg, Arc::new(AtomicBool::new(false)), &|_| {}).unwrap();
+        let side = checkpoint::read_sidecar(&cfg.out.join("last.safetensors")).unwrap();
+        assert!(resume_mismatches(&side, &cfg).is_empty());
+        let mut other = cfg.clone();
+        other.resume = true;
+        other.epochs = 3;
+        other.size = Size {
+            height: 64,
+            width: 96,
+        };
+        other.loss = LossKind::Diw;
+        other.mean_teacher = true;
+        other.batch = 4;
+        other.augment = false;
+        let err = format!(
+            "{:#}",
+            train(&other, Arc::new(AtomicBool::new(false)), &|_| {}).unwrap_err()
+        );
+        for part in [
+            "--size 64x96 (the run: 32x48)",
+            "--loss diw (the run: rizz)",
+            "mean teacher on (the run: init; add --no-mean-teacher)",
+            "--batch 4 (the run: 2)",
+            "augmentation (--no-augment) off (the run: on)",
+            "--out",
+        ] {
+            assert!(err.contains(part), "missing {part:?} in: {err}");
+        }
+        assert!(!err.contains("--epochs"), "{err}");
+        // More epochs alone is a continuation.
+        let mut longer = cfg.clone();
+        longer.resume = true;
+        longer.epochs = 2;
+        let lines = std::sync::Mutex::new(Vec::new());
+        let s = train(&longer, Arc::new(AtomicBool::new(false)), &|m| {
+            lines.lock().unwrap().push(m)
+        })
+        .unwrap();
+        assert_eq!((s.epochs_done, s.epoch_losses.len()), (2, 1));
+        let lines = lines.into_inner().unwrap();
+        assert!(
+            lines.iter().any(|l| l.contains("--epochs 2 (the run: 1)")),
+            "{lines:?}"
+        );
+    }
+
+    #[test]
+    fn derived_seeds_differ_by_purpose_and_position() {
+        let seeds = [
+            derive_seed(0, &[SEED_SHUFFLE, 1000]),
+            derive_seed(1, &[SEED_SHUFFLE, 0]),
+            derive_seed(0, &[SEED_BATCH, 1000]),
+            derive_seed(0, &[SEED_BATCH, 1, 0]),
+            derive_seed(0, &[SEED_BATCH, 0, 1]),
+        ];
+        for i in 0..seeds.len() {
+            for j in i + 1..seeds.len() {
+                assert_ne!(seeds[i], seeds[j], "{i} {j}");
+            }
+        }
+        assert_eq!(derive_seed(7, &[SEED_SPLIT]), derive_seed(7, &[SEED_SPLIT]));
+    }
+
+    #[test]
+    fn split_summary_reports_dropped_labels_and_warns_when_empty() {
+        let split = data::ImageSplit {
+            train: vec![],
+            val: vec![],
+            val_images: vec![3],
+            images: 6,
+            straddling: 9,
+        };
+        let lines = split_summary(&split, 0.1);
+        assert!(
+            lines[0].contains("held out 1 of 6 images (0 labels)"),
+            "{lines:?}"
+        );
+        assert!(lines[0].contains("9 cross labels"), "{lines:?}");
+        assert!(
+            lines[1].starts_with("warning:") && lines[1].contains("--val-labels"),
+            "{lines:?}"
+        );
+        let none = data::ImageSplit {
+            val_images: vec![],
+            images: 1,
+            ..split
+        };
+        let lines = split_summary(&none, 0.1);
+        assert!(
+            lines.len() == 1 && lines[0].starts_with("warning:"),
+            "{lines:?}"
         );
     }
 
