@@ -31,6 +31,8 @@ pub struct Adam {
     exp_avg_sq: Vec<Tensor>,
     /// Updates each parameter has had (a parameter without a gradient is skipped, as in torch).
     steps: Vec<i64>,
+    /// Room for the largest parameter: the update's temporaries live here.
+    scratch: Tensor,
 }
 
 impl Adam {
@@ -44,7 +46,19 @@ impl Adam {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         let (names, params): (Vec<String>, Vec<Tensor>) = vars.into_iter().unzip();
         let zeros = || params.iter().map(Tensor::zeros_like).collect::<Vec<_>>();
+        let largest = params.iter().max_by_key(|p| p.numel());
+        let scratch = match largest {
+            Some(p) => p.new_zeros([p.numel() as i64], (p.kind(), p.device())),
+            None => Tensor::zeros([0], (tch::Kind::Float, tch::Device::Cpu)),
+        };
+        assert!(
+            params
+                .iter()
+                .all(|p| (p.kind(), p.device()) == (scratch.kind(), scratch.device())),
+            "Adam needs every trainable variable of one kind on one device"
+        );
         Adam {
+            scratch,
             lr,
             exp_avg: zeros(),
             exp_avg_sq: zeros(),
@@ -52,6 +66,11 @@ impl Adam {
             names,
             params,
         }
+    }
+
+    /// The parameters, in the order `step` takes their gradients.
+    pub fn params(&self) -> &[Tensor] {
+        &self.params
     }
 
     /// Number of parameter tensors updated.
@@ -75,7 +94,8 @@ impl Adam {
         self.step(&grads);
     }
 
-    /// One update with `grads` (one per parameter, in `new`'s order; undefined ones are skipped).
+    /// One update with `grads` (one per parameter, in `params` order; undefined ones are
+    /// skipped). Works in place and in one scratch buffer: no allocation per parameter.
     pub fn step(&mut self, grads: &[Tensor]) {
         assert_eq!(grads.len(), self.params.len(), "one gradient per parameter");
         tch::no_grad(|| {
@@ -87,16 +107,19 @@ impl Adam {
                 let t = self.steps[i] as f64;
                 let bias1 = 1.0 - BETA1.powf(t);
                 let bias2 = 1.0 - BETA2.powf(t);
-                let m = &mut self.exp_avg[i];
-                let _ = m.g_mul_scalar_(BETA1);
-                *m += g * (1.0 - BETA1);
-                let v = &mut self.exp_avg_sq[i];
-                let _ = v.g_mul_scalar_(BETA2);
-                let _ = v.addcmul_(g, &(g * (1.0 - BETA2)));
-                let mut denom = v.sqrt() / bias2.sqrt();
-                denom += EPS;
-                let step = &self.exp_avg[i] * (-self.lr / bias1);
-                let _ = self.params[i].addcdiv_(&step, &denom);
+                let p = &mut self.params[i];
+                let mut buf = self.scratch.narrow(0, 0, p.numel() as i64).view_as(p);
+                // v = b2 v + (1 - b2) g², m = b1 m + (1 - b1) g
+                let _ = g.mul_out(&buf, g);
+                let _ = self.exp_avg_sq[i].lerp_(&buf, 1.0 - BETA2);
+                let _ = self.exp_avg[i].lerp_(g, 1.0 - BETA1);
+                // buf = -(sqrt(v) / sqrt(1 - b2^t) + eps) (1 - b1^t) / lr, so p += m / buf is
+                // p -= lr / (1 - b1^t) m / (sqrt(v) / sqrt(1 - b2^t) + eps).
+                let _ = self.exp_avg_sq[i].sqrt_out(&buf);
+                let _ = buf.g_div_scalar_(bias2.sqrt());
+                let _ = buf.g_add_scalar_(EPS);
+                let _ = buf.g_mul_scalar_(-bias1 / self.lr);
+                let _ = p.addcdiv_(&self.exp_avg[i], &buf);
             }
         });
     }

@@ -316,22 +316,58 @@ fn variant(mean_teacher: bool) -> &'static str {
 /// then)". Epochs may differ (a run can be extended); precision changes rounding only and is
 /// left to `resume_notes`.
 pub fn resume_mismatches(side: &Sidecar, cfg: &TrainConfig) -> Vec<String> {
-    let out = std::cell::RefCell::new(Vec::new());
-    let differ = |flag: &str, now: String, then: String| {
-        if now != then {
-            out.borrow_mut()
-                .push(format!("{flag} {now} (the run: {then})"));
-        }
-    };
-    differ("--size", cfg.size.to_string(), side.size.to_string());
     let loss_name = |l: LossKind| {
         clap::ValueEnum::to_possible_value(&l)
             .map(|v| v.get_name().to_string())
             .unwrap_or_default()
     };
-    differ("--loss", loss_name(cfg.loss), loss_name(side.loss));
+    let on_off = |b: bool| if b { "on" } else { "off" }.to_string();
+    // (flag, now, the run's)
+    let mut compared = vec![
+        ("--size", cfg.size.to_string(), side.size.to_string()),
+        ("--loss", loss_name(cfg.loss), loss_name(side.loss)),
+        ("--seed", cfg.seed.to_string(), side.seed.to_string()),
+    ];
+    if let Some(info) = &side.resume {
+        let (s, o) = (&info.settings, &info.optimizer);
+        compared.extend([
+            ("--batch", cfg.batch.to_string(), s.batch.to_string()),
+            ("--margin", cfg.margin.to_string(), s.margin.to_string()),
+            ("--alpha", cfg.alpha.to_string(), s.alpha.to_string()),
+            ("--beta", cfg.beta.to_string(), s.beta.to_string()),
+            ("--lr", cfg.lr.to_string(), o.lr.to_string()),
+            ("--lr-step", cfg.lr_step.to_string(), o.lr_step.to_string()),
+            (
+                "--lr-gamma",
+                cfg.lr_gamma.to_string(),
+                o.lr_gamma.to_string(),
+            ),
+            (
+                "rebalancing (--no-rebalance)",
+                on_off(cfg.rebalance),
+                on_off(s.rebalance),
+            ),
+            (
+                "augmentation (--no-augment)",
+                on_off(cfg.augment),
+                on_off(s.augment),
+            ),
+        ]);
+        if cfg.val_labels.is_empty() && side.val_labels.is_empty() {
+            compared.push((
+                "--val-fraction",
+                cfg.val_fraction.to_string(),
+                s.val_fraction.to_string(),
+            ));
+        }
+    }
+    let mut out: Vec<String> = compared
+        .into_iter()
+        .filter(|(_, now, then)| now != then)
+        .map(|(flag, now, then)| format!("{flag} {now} (the run: {then})"))
+        .collect();
     if variant(cfg.mean_teacher) != side.variant {
-        out.borrow_mut().push(if cfg.mean_teacher {
+        out.push(if cfg.mean_teacher {
             format!(
                 "mean teacher on (the run: {}; add --no-mean-teacher)",
                 side.variant
@@ -340,41 +376,7 @@ pub fn resume_mismatches(side: &Sidecar, cfg: &TrainConfig) -> Vec<String> {
             "--no-mean-teacher (the run used a mean teacher)".to_string()
         });
     }
-    differ("--seed", cfg.seed.to_string(), side.seed.to_string());
-    let Some(info) = &side.resume else {
-        return out.into_inner();
-    };
-    let (s, o) = (&info.settings, &info.optimizer);
-    differ("--batch", cfg.batch.to_string(), s.batch.to_string());
-    differ("--margin", cfg.margin.to_string(), s.margin.to_string());
-    differ("--alpha", cfg.alpha.to_string(), s.alpha.to_string());
-    differ("--beta", cfg.beta.to_string(), s.beta.to_string());
-    differ("--lr", cfg.lr.to_string(), o.lr.to_string());
-    differ("--lr-step", cfg.lr_step.to_string(), o.lr_step.to_string());
-    differ(
-        "--lr-gamma",
-        cfg.lr_gamma.to_string(),
-        o.lr_gamma.to_string(),
-    );
-    if cfg.val_labels.is_empty() && side.val_labels.is_empty() {
-        differ(
-            "--val-fraction",
-            cfg.val_fraction.to_string(),
-            s.val_fraction.to_string(),
-        );
-    }
-    let on_off = |b: bool| if b { "on" } else { "off" }.to_string();
-    differ(
-        "rebalancing (--no-rebalance)",
-        on_off(cfg.rebalance),
-        on_off(s.rebalance),
-    );
-    differ(
-        "augmentation (--no-augment)",
-        on_off(cfg.augment),
-        on_off(s.augment),
-    );
-    out.into_inner()
+    out
 }
 
 /// Differences a resume accepts, to say so: more or fewer epochs, another precision, changed
@@ -1060,6 +1062,7 @@ mod tests {
             let got = tensors(&cfg.out.join(checkpoint::RESUME_FILE));
             for part in ["student/", "teacher/", "adam."] {
                 let (d, name) = max_diff(&only(&want, part), &only(&got, part));
+                eprintln!("{label}: largest {part} difference {d} ({name})");
                 assert!(d <= 1e-6, "{label}: {name} differs by {d}");
             }
             let (d, name) = max_diff(&want_last, &tensors(&cfg.out.join("last.safetensors")));
