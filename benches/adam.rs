@@ -1,6 +1,6 @@
 //! Adam on TravNet's 15.7M parameters: libtorch's (tch `nn::Adam`, what the trainer used before
 //! `--resume` kept optimizer state) against wrizz's own (`src/train/adam.rs`, plain tensor ops
-//! over the ~60 parameter tensors). Two measurements: the update alone on fixed gradients, and a
+//! over the 94 parameter tensors). Two measurements: the update alone on fixed gradients, and a
 //! whole student step (forward, backward, update) on 16 images at 64x112.
 //! Results: docs/benchmarks.md, "Optimizer".
 
