@@ -74,6 +74,7 @@ fn train_then_eval_then_predict() {
         "best.json",
         "last.safetensors",
         "last.json",
+        "last.student.safetensors",
         "last.resume.safetensors",
     ] {
         assert!(run.join(f).is_file(), "missing {f}");

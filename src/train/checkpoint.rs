@@ -3,7 +3,7 @@
 //!
 //! A run directory holds `best.safetensors` + `best.json` (best validation HDR so far),
 //! `last.safetensors` + `last.json` (end of the latest epoch, or where Ctrl-C stopped it) and,
-//! with mean teacher, `last.student.safetensors` for `--resume`. The model in `best`/`last` is
+//! with mean teacher, `last.student.safetensors` (the student). The model in `best`/`last` is
 //! the one that was evaluated: the teacher under mean teacher, the student otherwise.
 //! `last.resume.safetensors` holds everything `--resume` needs to continue exactly: the student,
 //! the teacher, Adam's moments and step counts, and where the run stands (`Position`); the

@@ -579,6 +579,10 @@ pub fn train(
             adam,
             &pos,
         )?;
+        // The student alone too, for scoring it (e.g. bench-train's precision comparison).
+        if cfg.mean_teacher {
+            checkpoint::save_weights(&student_vs, &cfg.out.join("last.student.safetensors"))?;
+        }
         let info = ResumeInfo {
             file: checkpoint::RESUME_FILE.into(),
             optimizer: OptimizerInfo {
