@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use super::train::DeviceArg;
+use super::train::{DeviceArg, PrecisionArg};
 
 /// Arguments of `wrizz eval`.
 #[derive(clap::Args, Debug)]
@@ -24,6 +24,10 @@ pub struct Args {
     pub json: bool,
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     pub device: DeviceArg,
+    /// Inference arithmetic (BatchNorm is folded into the convolutions either way): bf16
+    /// runs in channels-last layout, several times faster on AMX CPUs, maps within about 0.01.
+    #[arg(long, value_enum, default_value_t = PrecisionArg::Fp32)]
+    pub precision: PrecisionArg,
 }
 
 #[cfg(not(feature = "train"))]
@@ -31,11 +35,25 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
     anyhow::bail!(super::train::NO_TRAIN_FEATURE)
 }
 
+/// The inference precision a `--precision` flag names (`wrizz eval` and `wrizz predict`).
+#[cfg(feature = "train")]
+pub fn precision(p: PrecisionArg) -> crate::train::model::Precision {
+    match p {
+        PrecisionArg::Fp32 => crate::train::model::Precision::Fp32,
+        PrecisionArg::Bf16 => crate::train::model::Precision::Bf16,
+    }
+}
+
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
     let device = super::train::device(args.device)?;
-    let reports =
-        crate::train::infer::eval_checkpoints(&args.model, &args.images, &args.labels, device)?;
+    let reports = crate::train::infer::eval_checkpoints_in(
+        &args.model,
+        &args.images,
+        &args.labels,
+        device,
+        precision(args.precision),
+    )?;
     if args.json {
         let models: Vec<serde_json::Value> = reports
             .iter()

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use super::train::DeviceArg;
+use super::train::{DeviceArg, PrecisionArg};
 
 /// Arguments of `wrizz predict`.
 #[derive(clap::Args, Debug)]
@@ -24,6 +24,10 @@ pub struct Args {
     pub show: bool,
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     pub device: DeviceArg,
+    /// Inference arithmetic (BatchNorm is folded into the convolutions either way): bf16
+    /// runs in channels-last layout, several times faster on AMX CPUs, maps within about 0.01.
+    #[arg(long, value_enum, default_value_t = PrecisionArg::Fp32)]
+    pub precision: PrecisionArg,
 }
 
 #[cfg(not(feature = "train"))]
@@ -50,7 +54,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         anyhow::bail!("no images found in the given paths");
     }
     let model = crate::train::checkpoint::load(&args.model, device)?;
-    let written = crate::train::predict::predict_images(&model, &files, &args.out, device)?;
+    let written = crate::train::predict::predict_images(
+        &model,
+        &files,
+        &args.out,
+        device,
+        super::eval::precision(args.precision),
+    )?;
     for w in &written {
         println!(
             "{} -> {}, {}",

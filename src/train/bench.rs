@@ -1,6 +1,7 @@
 //! Throughput measurements behind the hidden `wrizz bench-train` (figures go to
 //! docs/benchmarks.md): the pure training step on ready-made tensors, the end-to-end trainer
-//! (data, augmentation, mean teacher), and batch-1 inference latency.
+//! (data, augmentation, mean teacher), and batch-1 inference latency with and without BatchNorm
+//! folding.
 
 use anyhow::Result;
 use std::sync::atomic::AtomicBool;
@@ -10,6 +11,7 @@ use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 use super::data::Size;
+use super::fold::{FoldedNet, Infer};
 use super::loss::{pairwise_loss, LossKind};
 use super::model::{prepare_input, Precision, TravNet};
 use super::trainer::ema_update;
@@ -60,27 +62,35 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
     Ok(images as f64 / median(times))
 }
 
-/// Median batch-1 inference latency in milliseconds (eval mode, no grad).
-pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> f64 {
+/// Median batch-1 inference latencies in milliseconds, (plain eval-mode net, BatchNorm-folded
+/// net), both without grad. The two alternate run by run, so load from other processes hits
+/// both alike and their ratio stays meaningful on a shared machine.
+pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> (f64, f64) {
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = TravNet::new(&vs.root());
+    let folded = FoldedNet::new(&net, precision);
     let x = Tensor::randn(
         [1, 3, size.height as i64, size.width as i64],
         (Kind::Float, Device::Cpu),
     );
-    let mut times = Vec::new();
+    let time = |f: &dyn Fn() -> Tensor| {
+        let start = Instant::now();
+        let _ = f().double_value(&[0, 0, 0, 0]);
+        start.elapsed().as_secs_f64() * 1000.0
+    };
+    let (mut plain, mut fast) = (Vec::new(), Vec::new());
     tch::no_grad(|| {
         for k in 0..runs + 2 {
-            let start = Instant::now();
-            let y = net.forward_t(&prepare_input(&x, precision), false);
-            let _ = y.double_value(&[0, 0, 0, 0]);
+            let a = time(&|| net.forward_t(&prepare_input(&x, precision), false));
+            let b = time(&|| folded.infer(&x));
             if k >= 2 {
-                times.push(start.elapsed().as_secs_f64() * 1000.0);
+                plain.push(a);
+                fast.push(b);
             }
         }
     });
-    median(times)
+    (median(plain), median(fast))
 }
 
 /// End-to-end trainer images/s (mean teacher, augmentation, prefetch) on synthetic scenes.

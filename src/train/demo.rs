@@ -11,7 +11,7 @@ use tch::{nn, Device};
 
 use super::checkpoint::{self, Normalization, Sidecar};
 use super::data::Size;
-use super::model::{self, TravNet};
+use super::model::{self, Precision, TravNet};
 use super::trainer::{self, TrainConfig};
 use crate::labels::format::{Answer, Ordinal, PairLabel};
 use crate::labels::plan::{Plan, PlanSettings};
@@ -240,8 +240,13 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
     let shown: Vec<PathBuf> = (0..cfg.test_scenes.min(4))
         .map(|i| test_images.join(crate::synth::scene_name(i)))
         .collect();
-    let written =
-        super::predict::predict_images(&model, &shown, &out.join("heatmaps"), Device::Cpu)?;
+    let written = super::predict::predict_images(
+        &model,
+        &shown,
+        &out.join("heatmaps"),
+        Device::Cpu,
+        Precision::Fp32,
+    )?;
     Ok(DemoResult {
         table,
         untrained: reports[0].1.clone(),

@@ -4,7 +4,8 @@ use anyhow::Result;
 use tch::{Device, Kind, Tensor};
 
 use super::data::{self, ImageCache, Pair, Size};
-use super::model::TravNet;
+use super::fold::{FoldedNet, Infer};
+use super::model::Precision;
 use crate::metrics::ScoredPair;
 
 /// Stacks normalised images into an N x 3 x H x W tensor.
@@ -22,7 +23,7 @@ pub fn stack(images: &[Vec<f32>], size: Size, device: Device) -> Tensor {
 
 /// Maps of `indices` of the cache (eval mode, no grad), each H*W values in [0, 1], row-major.
 pub fn predict_cached(
-    net: &TravNet,
+    net: &impl Infer,
     cache: &ImageCache,
     indices: &[usize],
     device: Device,
@@ -35,7 +36,8 @@ pub fn predict_cached(
             .map(|&i| data::normalise(&cache.images[i], None))
             .collect();
         let x = stack(&inputs, cache.size, device);
-        let y = tch::no_grad(|| net.forward_t(&x, false))
+        let y = net
+            .infer(&x)
             .to_device(Device::Cpu)
             .to_kind(Kind::Float)
             .flatten(1, -1);
@@ -72,7 +74,7 @@ pub fn score_pairs(
 
 /// Predicts every image the pairs mention and scores them.
 pub fn evaluate(
-    net: &TravNet,
+    net: &impl Infer,
     cache: &ImageCache,
     pairs: &[Pair],
     device: Device,
@@ -89,11 +91,23 @@ pub fn evaluate(
 }
 
 /// HDR of each checkpoint on the labels, in the order given; names are the paths as given.
+/// Each model runs with BatchNorm folded, in fp32.
 pub fn eval_checkpoints(
     models: &[std::path::PathBuf],
     images: &std::path::Path,
     labels: &[std::path::PathBuf],
     device: Device,
+) -> Result<Vec<(String, crate::metrics::HdrReport)>> {
+    eval_checkpoints_in(models, images, labels, device, Precision::Fp32)
+}
+
+/// `eval_checkpoints` with BatchNorm folded in `precision`.
+pub fn eval_checkpoints_in(
+    models: &[std::path::PathBuf],
+    images: &std::path::Path,
+    labels: &[std::path::PathBuf],
+    device: Device,
+    precision: Precision,
 ) -> Result<Vec<(String, crate::metrics::HdrReport)>> {
     let labels = data::load_label_files(labels)?;
     let mut names = Vec::new();
@@ -117,7 +131,8 @@ pub fn eval_checkpoints(
                 caches.last().expect("just pushed")
             }
         };
-        let scored = evaluate(&loaded.net, cache, &pairs, device)?;
+        let folded = FoldedNet::new(&loaded.net, precision);
+        let scored = evaluate(&folded, cache, &pairs, device)?;
         out.push((m.display().to_string(), crate::metrics::report(&scored)));
     }
     Ok(out)

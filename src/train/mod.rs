@@ -6,8 +6,10 @@
 
 pub mod bench;
 pub mod checkpoint;
+pub mod compare;
 pub mod data;
 pub mod demo;
+pub mod fold;
 pub mod infer;
 pub mod loss;
 pub mod model;

@@ -25,13 +25,20 @@ pub const ARCHITECTURE: &str = "travnet-resnet18-unet";
 /// BatchNorm with torchvision's three buffers (`running_mean`, `running_var`,
 /// `num_batches_tracked`), so state dicts match name for name.
 #[derive(Debug)]
-struct BatchNorm {
-    inner: nn::BatchNorm,
+pub(super) struct BatchNorm {
+    pub(super) inner: nn::BatchNorm,
     num_batches_tracked: Tensor,
 }
 
-fn batch_norm(p: nn::Path, channels: i64) -> BatchNorm {
-    let inner = nn::batch_norm2d(&p, channels, Default::default());
+/// BatchNorm's epsilon (torchvision's, and tch's default); folding for inference needs it.
+pub(super) const BN_EPS: f64 = 1e-5;
+
+pub(super) fn batch_norm(p: nn::Path, channels: i64) -> BatchNorm {
+    let cfg = nn::BatchNormConfig {
+        eps: BN_EPS,
+        ..Default::default()
+    };
+    let inner = nn::batch_norm2d(&p, channels, cfg);
     let num_batches_tracked = p.add(
         "num_batches_tracked",
         Tensor::zeros([], (Kind::Int64, p.device())),
@@ -57,13 +64,13 @@ impl ModuleT for BatchNorm {
 
 /// A convolution that remembers its stride and padding (tch keeps them private).
 #[derive(Debug)]
-struct Conv {
-    inner: nn::Conv2D,
-    stride: i64,
-    padding: i64,
+pub(super) struct Conv {
+    pub(super) inner: nn::Conv2D,
+    pub(super) stride: i64,
+    pub(super) padding: i64,
 }
 
-fn conv_with(
+pub(super) fn conv_with(
     p: nn::Path,
     c_in: i64,
     c_out: i64,
@@ -91,7 +98,7 @@ fn conv(p: nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, padding: i64) -
 
 /// Applies a convolution in the input's precision: fp32 master weights are cast to the input's
 /// kind (bf16 compute) when they differ; autograd carries the gradient back to the fp32 weights.
-fn conv_fwd(c: &Conv, xs: &Tensor) -> Tensor {
+pub(super) fn conv_fwd(c: &Conv, xs: &Tensor) -> Tensor {
     if xs.kind() == c.inner.ws.kind() {
         return xs.apply(&c.inner);
     }
@@ -108,12 +115,12 @@ fn conv_fwd(c: &Conv, xs: &Tensor) -> Tensor {
 
 /// torchvision's BasicBlock.
 #[derive(Debug)]
-struct BasicBlock {
-    conv1: Conv,
-    bn1: BatchNorm,
-    conv2: Conv,
-    bn2: BatchNorm,
-    downsample: Option<(Conv, BatchNorm)>,
+pub(super) struct BasicBlock {
+    pub(super) conv1: Conv,
+    pub(super) bn1: BatchNorm,
+    pub(super) conv2: Conv,
+    pub(super) bn2: BatchNorm,
+    pub(super) downsample: Option<(Conv, BatchNorm)>,
 }
 
 fn basic_block(p: nn::Path, c_in: i64, c_out: i64, stride: i64) -> BasicBlock {
@@ -155,9 +162,9 @@ fn layer(p: nn::Path, c_in: i64, c_out: i64, stride: i64) -> [BasicBlock; 2] {
 
 /// 3x3 conv + BN + ReLU.
 #[derive(Debug)]
-struct ConvBnRelu {
-    conv: Conv,
-    bn: BatchNorm,
+pub(super) struct ConvBnRelu {
+    pub(super) conv: Conv,
+    pub(super) bn: BatchNorm,
 }
 
 fn conv_bn_relu(p: nn::Path, c_in: i64, c_out: i64) -> ConvBnRelu {
@@ -175,9 +182,9 @@ impl ModuleT for ConvBnRelu {
 
 /// One decoder stage: conv, upsample to `size`, conv.
 #[derive(Debug)]
-struct UpStage {
-    before: ConvBnRelu,
-    after: ConvBnRelu,
+pub(super) struct UpStage {
+    pub(super) before: ConvBnRelu,
+    pub(super) after: ConvBnRelu,
 }
 
 impl UpStage {
@@ -191,12 +198,12 @@ impl UpStage {
 /// The network. Build it with `TravNet::new(&vs.root())`.
 #[derive(Debug)]
 pub struct TravNet {
-    conv1: Conv,
-    bn1: BatchNorm,
-    layers: [[BasicBlock; 2]; 4],
-    bottleneck: [Conv; 2],
-    stages: [UpStage; 5],
-    head: Conv,
+    pub(super) conv1: Conv,
+    pub(super) bn1: BatchNorm,
+    pub(super) layers: [[BasicBlock; 2]; 4],
+    pub(super) bottleneck: [Conv; 2],
+    pub(super) stages: [UpStage; 5],
+    pub(super) head: Conv,
 }
 
 /// (input channels, middle channels, output channels) of the five decoder stages.

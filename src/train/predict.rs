@@ -7,7 +7,9 @@ use tch::Device;
 
 use super::checkpoint::Loaded;
 use super::data::ImageCache;
+use super::fold::FoldedNet;
 use super::infer;
+use super::model::Precision;
 
 /// Colour for traversability v in [0, 1]: dark blue (impassable) through cyan, green and yellow
 /// to red (most traversable), like the paper's figures.
@@ -63,20 +65,23 @@ pub struct Written {
 
 /// For each image: `<stem>.heatmap.png`, `<stem>.overlay.png` (both at the image's size) and
 /// `<stem>.trav.png` (8-bit grayscale, v / 255 = predicted traversability) in `out_dir`.
+/// The model runs with BatchNorm folded, in `precision`.
 pub fn predict_images(
     model: &Loaded,
     images: &[PathBuf],
     out_dir: &Path,
     device: Device,
+    precision: Precision,
 ) -> Result<Vec<Written>> {
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let size = model.sidecar.size;
+    let net = FoldedNet::new(&model.net, precision);
     let mut written = Vec::new();
     for chunk in images.chunks(8) {
         let names: Vec<String> = chunk.iter().map(|p| p.display().to_string()).collect();
         let cache = ImageCache::load_paths(chunk, names, size)?;
         let idx: Vec<usize> = (0..chunk.len()).collect();
-        let maps = infer::predict_cached(&model.net, &cache, &idx, device, 8);
+        let maps = infer::predict_cached(&net, &cache, &idx, device, 8);
         for (k, src) in chunk.iter().enumerate() {
             let photo = crate::images::load_rgb(src)?;
             let (w, h) = photo.dimensions();

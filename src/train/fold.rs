@@ -1,0 +1,312 @@
+//! Inference network with BatchNorm folded into the convolutions.
+//!
+//! In eval mode a BatchNorm is a per-channel affine map, so conv + BN is one convolution with
+//! weight `w * s` and bias `beta + (b - mean) * s`, where `s = gamma / sqrt(var + eps)` (b = 0 for
+//! a bias-free conv). `FoldedNet` holds only those folded tensors, detached from any VarStore,
+//! in fp32 or bf16 (then weights and activations are channels-last), and always runs without
+//! gradients. Its output equals `TravNet::forward_t(x, false)` up to rounding.
+
+use tch::{Kind, Tensor};
+
+use super::model::{prepare_input, BatchNorm, Conv, Precision, TravNet, BN_EPS};
+
+/// Something that maps an N x 3 x H x W fp32 batch (ImageNet-normalised) to N x 1 x H x W fp32
+/// traversability in eval mode without gradients: the plain `TravNet` or a `FoldedNet`.
+pub trait Infer {
+    fn infer(&self, xs: &Tensor) -> Tensor;
+}
+
+impl Infer for TravNet {
+    fn infer(&self, xs: &Tensor) -> Tensor {
+        tch::no_grad(|| self.forward_t(xs, false).to_kind(Kind::Float))
+    }
+}
+
+/// A convolution with its BatchNorm (if any) folded in.
+#[derive(Debug)]
+struct FoldedConv {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    stride: i64,
+    padding: i64,
+}
+
+impl FoldedConv {
+    fn new(conv: &Conv, bn: Option<&BatchNorm>, precision: Precision) -> FoldedConv {
+        // Fold in f64 so the only rounding is the final cast.
+        let w = conv.inner.ws.detach().to_kind(Kind::Double);
+        let b = conv
+            .inner
+            .bs
+            .as_ref()
+            .map(|b| b.detach().to_kind(Kind::Double));
+        let (weight, bias) = match bn {
+            None => (w, b),
+            Some(bn) => {
+                let bn = &bn.inner;
+                let d = |t: &Tensor| t.detach().to_kind(Kind::Double);
+                let gamma = bn
+                    .ws
+                    .as_ref()
+                    .map_or_else(|| d(&bn.running_var).ones_like(), d);
+                let beta = bn
+                    .bs
+                    .as_ref()
+                    .map_or_else(|| d(&bn.running_mean).zeros_like(), d);
+                let scale = gamma / (d(&bn.running_var) + BN_EPS).sqrt();
+                let shift = match b {
+                    Some(b) => b - d(&bn.running_mean),
+                    None => -d(&bn.running_mean),
+                };
+                let bias = beta + shift * &scale;
+                (w * scale.view([-1, 1, 1, 1]), Some(bias))
+            }
+        };
+        let (weight, bias) = match precision {
+            Precision::Fp32 => (
+                weight.to_kind(Kind::Float),
+                bias.map(|b| b.to_kind(Kind::Float)),
+            ),
+            // Channels-last weights, like the input, so oneDNN needs no reorder per call.
+            Precision::Bf16 => (
+                prepare_input(&weight.to_kind(Kind::Float), Precision::Bf16),
+                bias.map(|b| b.to_kind(Kind::BFloat16)),
+            ),
+        };
+        FoldedConv {
+            weight,
+            bias,
+            stride: conv.stride,
+            padding: conv.padding,
+        }
+    }
+
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        xs.conv2d(
+            &self.weight,
+            self.bias.as_ref(),
+            [self.stride, self.stride],
+            [self.padding, self.padding],
+            [1, 1],
+            1,
+        )
+    }
+}
+
+#[derive(Debug)]
+struct FoldedBlock {
+    conv1: FoldedConv,
+    conv2: FoldedConv,
+    downsample: Option<FoldedConv>,
+}
+
+impl FoldedBlock {
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        let y = self.conv1.forward(xs).relu_();
+        let mut y = self.conv2.forward(&y);
+        match &self.downsample {
+            Some(d) => y += d.forward(xs),
+            None => y += xs,
+        }
+        y.relu_()
+    }
+}
+
+/// TravNet for inference: BatchNorm folded, no gradients, fp32 or bf16 channels-last.
+#[derive(Debug)]
+pub struct FoldedNet {
+    precision: Precision,
+    conv1: FoldedConv,
+    layers: Vec<[FoldedBlock; 2]>,
+    bottleneck: [FoldedConv; 2],
+    /// Per decoder stage: the conv before and the conv after upsampling.
+    stages: Vec<(FoldedConv, FoldedConv)>,
+    head: FoldedConv,
+}
+
+impl FoldedNet {
+    /// Folds a (trained) network's current weights and BatchNorm running statistics. Later
+    /// changes to `net` do not reach the folded copy.
+    pub fn new(net: &TravNet, precision: Precision) -> FoldedNet {
+        tch::no_grad(|| {
+            let fold = |c: &Conv, bn: Option<&BatchNorm>| FoldedConv::new(c, bn, precision);
+            FoldedNet {
+                precision,
+                conv1: fold(&net.conv1, Some(&net.bn1)),
+                layers: net
+                    .layers
+                    .iter()
+                    .map(|blocks| {
+                        blocks.each_ref().map(|b| FoldedBlock {
+                            conv1: fold(&b.conv1, Some(&b.bn1)),
+                            conv2: fold(&b.conv2, Some(&b.bn2)),
+                            downsample: b.downsample.as_ref().map(|(c, bn)| fold(c, Some(bn))),
+                        })
+                    })
+                    .collect(),
+                bottleneck: net.bottleneck.each_ref().map(|c| fold(c, None)),
+                stages: net
+                    .stages
+                    .iter()
+                    .map(|s| {
+                        (
+                            fold(&s.before.conv, Some(&s.before.bn)),
+                            fold(&s.after.conv, Some(&s.after.bn)),
+                        )
+                    })
+                    .collect(),
+                head: fold(&net.head, None),
+            }
+        })
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// The same wiring as `TravNet::forward_t` (skips, upsampling, concatenation); a unit test
+    /// holds the two outputs together.
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        let size = xs.size();
+        let out_size = [size[2], size[3]];
+        let c1 = self.conv1.forward(xs).relu_();
+        let mut x = c1.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
+        let mut skips = Vec::with_capacity(5);
+        for blocks in &self.layers {
+            for block in blocks {
+                x = block.forward(&x);
+            }
+            skips.push(x.shallow_clone());
+        }
+        skips.reverse();
+        skips.push(c1);
+        let mut y = self.bottleneck[0].forward(&x).relu_();
+        y = self.bottleneck[1].forward(&y).relu_();
+        y = Tensor::cat(&[&y, &skips[0]], 1);
+        for (i, (before, after)) in self.stages.iter().enumerate() {
+            let next = skips.get(i + 1);
+            let target = next.map_or(out_size, |n| {
+                let s = n.size();
+                [s[2], s[3]]
+            });
+            y = before.forward(&y).relu_();
+            y = y.upsample_nearest2d(target, None, None);
+            y = after.forward(&y).relu_();
+            if let Some(next) = next {
+                y = Tensor::cat(&[&y, next], 1);
+            }
+        }
+        self.head.forward(&y).sigmoid()
+    }
+}
+
+impl Infer for FoldedNet {
+    fn infer(&self, xs: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            self.forward(&prepare_input(xs, self.precision))
+                .to_kind(Kind::Float)
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::model::{batch_norm, conv_fwd, conv_with};
+    use tch::nn::ModuleT;
+    use tch::{nn, Device};
+
+    /// Gives every BatchNorm non-trivial statistics and affine parameters, so a fold that
+    /// dropped or misplaced any of them would change the output.
+    fn randomise_batch_norms(vs: &nn::VarStore) {
+        tch::no_grad(|| {
+            for (name, mut t) in vs.variables() {
+                let bn = name.contains("bn") || name.contains("downsample.1.");
+                if name.ends_with("running_mean") {
+                    let _ = t.uniform_(-0.3, 0.3);
+                } else if name.ends_with("running_var") {
+                    let _ = t.uniform_(0.5, 2.0);
+                } else if bn && name.ends_with(".bias") {
+                    let _ = t.uniform_(-0.2, 0.2);
+                } else if bn && name.ends_with(".weight") {
+                    let _ = t.uniform_(0.5, 1.5);
+                }
+            }
+        });
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn folded_fp32_matches_the_unfolded_eval_net() {
+        tch::manual_seed(11);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::new(&vs.root());
+        // Folded before the statistics change: must come out different, or the test is blind.
+        let stale = FoldedNet::new(&net, Precision::Fp32);
+        randomise_batch_norms(&vs);
+        let folded = FoldedNet::new(&net, Precision::Fp32);
+        let x = Tensor::randn([1, 3, 64, 96], (Kind::Float, Device::Cpu));
+        let want = net.infer(&x);
+        let got = folded.infer(&x);
+        assert_eq!(got.size(), vec![1, 1, 64, 96]);
+        assert_eq!(got.kind(), Kind::Float);
+        let spread = want.std(true).double_value(&[]);
+        assert!(
+            spread > 1e-3,
+            "output is saturated (std {spread}), the test would be blind"
+        );
+        let diff = max_diff(&want, &got);
+        assert!(diff < 1e-4, "folded fp32 differs by {diff}");
+        let stale_diff = max_diff(&want, &stale.infer(&x));
+        assert!(
+            stale_diff > 1e-2,
+            "BatchNorm statistics barely matter here ({stale_diff}), the test would be blind"
+        );
+    }
+
+    #[test]
+    fn folded_bf16_tracks_the_unfolded_fp32_net() {
+        tch::manual_seed(12);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::new(&vs.root());
+        randomise_batch_norms(&vs);
+        let folded = FoldedNet::new(&net, Precision::Bf16);
+        let x = Tensor::randn([2, 3, 64, 96], (Kind::Float, Device::Cpu));
+        let want = net.infer(&x);
+        let got = folded.infer(&x);
+        assert_eq!(got.kind(), Kind::Float);
+        assert_eq!(got.size(), vec![2, 1, 64, 96]);
+        let diff = max_diff(&want, &got);
+        assert!(diff < 0.05, "folded bf16 strays from fp32 by {diff}");
+    }
+
+    #[test]
+    fn a_biased_conv_and_its_batch_norm_fold_into_one_conv() {
+        // TravNet's convs before BatchNorm are bias-free; the fold must still handle a bias.
+        tch::manual_seed(13);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let conv = conv_with(&vs.root() / "c", 3, 5, 3, 2, 1, true);
+        let bn = batch_norm(&vs.root() / "bn", 5);
+        tch::no_grad(|| {
+            let _ = conv
+                .inner
+                .bs
+                .as_ref()
+                .expect("biased")
+                .shallow_clone()
+                .uniform_(-1.0, 1.0);
+        });
+        randomise_batch_norms(&vs);
+        let x = Tensor::randn([2, 3, 17, 23], (Kind::Float, Device::Cpu));
+        let want = tch::no_grad(|| bn.forward_t(&conv_fwd(&conv, &x), false));
+        let folded = FoldedConv::new(&conv, Some(&bn), Precision::Fp32);
+        let got = tch::no_grad(|| folded.forward(&x));
+        assert_eq!(got.size(), want.size());
+        let diff = max_diff(&want, &got);
+        // A fold that ignored the conv bias would be off by |b| * scale, up to about 1.
+        assert!(diff < 1e-5, "folded conv differs by {diff}");
+    }
+}
