@@ -40,6 +40,9 @@ pub struct Args {
     /// --compare-precision: also train fp32 with seed + 1, for the seed-to-seed spread.
     #[arg(long)]
     pub noise_floor: bool,
+    /// --compare-precision: train the student alone (INIT) instead of with a mean teacher.
+    #[arg(long)]
+    pub no_mean_teacher: bool,
     /// --compare-precision: keep scenes, labels and runs here (default: a temporary directory).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -114,10 +117,16 @@ fn compare_precision(args: &Args, size: crate::train::data::Size) -> anyhow::Res
     cfg.batch = args.batch;
     cfg.seed = args.seed;
     cfg.noise_floor = args.noise_floor;
+    cfg.mean_teacher = !args.no_mean_teacher;
     cfg.progress = true;
     println!(
-        "comparing fp32 and bf16 training at {size}: {} training scenes, {} held-out scenes, {} epochs, batch {}, seed {}, mean teacher",
-        cfg.train_scenes, cfg.val_scenes, cfg.epochs, cfg.batch, cfg.seed
+        "comparing fp32 and bf16 training at {size}: {} training scenes, {} held-out scenes, {} epochs, batch {}, seed {}, {}",
+        cfg.train_scenes,
+        cfg.val_scenes,
+        cfg.epochs,
+        cfg.batch,
+        cfg.seed,
+        if cfg.mean_teacher { "mean teacher" } else { "student only (INIT)" }
     );
     let started = std::time::Instant::now();
     let stop = super::train::stop_flag()?;

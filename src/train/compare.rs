@@ -1,5 +1,5 @@
 //! The bf16-vs-fp32 check behind `wrizz bench-train --compare-precision`: train the same
-//! mean-teacher run (same synthetic scenes, simulated labels, seed and flags) once in fp32 and
+//! run (mean teacher unless turned off) (same synthetic scenes, simulated labels, seed and flags) once in fp32 and
 //! once in bf16, then score both on many labels of held-out scenes. Optionally a second fp32 run
 //! with another seed shows how far two fp32 runs land apart (the noise floor of the comparison).
 
@@ -30,6 +30,7 @@ pub struct CompareConfig {
     pub seed: u64,
     /// Also train fp32 with `seed + 1`, for the seed-to-seed spread.
     pub noise_floor: bool,
+    pub mean_teacher: bool,
     pub progress: bool,
 }
 
@@ -47,6 +48,7 @@ impl CompareConfig {
             batch: 4,
             seed: 0,
             noise_floor: false,
+            mean_teacher: true,
             progress: false,
         }
     }
@@ -63,8 +65,8 @@ pub struct RunResult {
     pub name: String,
     pub precision: Precision,
     pub seed: u64,
-    /// The saved model (the teacher).
-    pub teacher: HdrReport,
+    /// The mean teacher (the saved model), when the run has one.
+    pub teacher: Option<HdrReport>,
     pub student: HdrReport,
     pub train_seconds: f64,
     pub images_per_second: f64,
@@ -166,7 +168,7 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
         tc.epochs = cfg.epochs;
         tc.batch = cfg.batch;
         tc.lr_step = (cfg.epochs * 2 / 3).max(1);
-        tc.mean_teacher = true;
+        tc.mean_teacher = cfg.mean_teacher;
         tc.seed = seed;
         tc.precision = precision;
         tc.progress = cfg.progress;
@@ -184,16 +186,23 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
             v.sort_by(f64::total_cmp);
             v[v.len() / 2]
         };
-        let teacher = score_weights(&run_dir.join("last.safetensors"), &val_cache, &val_pairs)?;
-        let student = score_weights(
-            &run_dir.join("last.student.safetensors"),
-            &val_cache,
-            &val_pairs,
-        )?;
+        let last = run_dir.join("last.safetensors");
+        let (teacher, student) = if cfg.mean_teacher {
+            let student = run_dir.join("last.student.safetensors");
+            (
+                Some(score_weights(&last, &val_cache, &val_pairs)?),
+                score_weights(&student, &val_cache, &val_pairs)?,
+            )
+        } else {
+            (None, score_weights(&last, &val_cache, &val_pairs)?)
+        };
+        let at = |r: &HdrReport| r.table_i.all.unwrap_or(f64::NAN);
         say(format!(
-            "  {name}: {train_seconds:.0} s, {images_per_second:.1} img/s, held-out HDR at tau 0.25: teacher {:.4}, student {:.4}",
-            teacher.table_i.all.unwrap_or(f64::NAN),
-            student.table_i.all.unwrap_or(f64::NAN)
+            "  {name}: {train_seconds:.0} s, {images_per_second:.1} img/s, held-out HDR at tau 0.25: {}student {:.4}",
+            teacher
+                .as_ref()
+                .map_or(String::new(), |t| format!("teacher {:.4}, ", at(t))),
+            at(&student)
         ));
         runs.push(RunResult {
             name,
@@ -241,13 +250,15 @@ pub fn format_comparison(c: &Comparison) -> String {
         }
         out.push('\n');
     };
-    for role in ["teacher", "student"] {
-        let pick = |r: &RunResult| {
-            if role == "teacher" {
-                table_ii(&r.teacher)
-            } else {
-                table_ii(&r.student)
-            }
+    let roles: &[&str] = if c.runs[0].teacher.is_some() {
+        &["teacher", "student"]
+    } else {
+        &["student"]
+    };
+    for &role in roles {
+        let pick = |r: &RunResult| match (role, &r.teacher) {
+            ("teacher", Some(t)) => table_ii(t),
+            _ => table_ii(&r.student),
         };
         for r in &c.runs {
             row(&mut out, format!("{} {role}", r.name), &pick(r), false);
@@ -264,4 +275,54 @@ pub fn format_comparison(c: &Comparison) -> String {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::ScoredPair;
+
+    /// A report whose HDR at every tau is `bad` / 4 (four unequal pairs, `bad` ranked wrong).
+    fn report_with(bad: usize) -> HdrReport {
+        let pairs: Vec<ScoredPair> = (0..4)
+            .map(|i| ScoredPair {
+                p_a: 0.0,
+                p_b: if i < bad { -1.0 } else { 1.0 },
+                t: 1,
+            })
+            .collect();
+        crate::metrics::report(&pairs)
+    }
+
+    #[test]
+    fn the_table_gives_each_run_and_its_difference_from_fp32() {
+        let run = |name: &str, precision, teacher: usize, student: usize| RunResult {
+            name: name.into(),
+            precision,
+            seed: 0,
+            teacher: Some(report_with(teacher)),
+            student: report_with(student),
+            train_seconds: 1.0,
+            images_per_second: 1.0,
+        };
+        let c = Comparison {
+            train_labels: 10,
+            val_labels: 4,
+            runs: vec![
+                run("fp32", Precision::Fp32, 1, 2),
+                run("bf16", Precision::Bf16, 2, 2),
+            ],
+        };
+        let text = format_comparison(&c);
+        assert!(text.contains("fraction of 4 labels"), "{text}");
+        let line = |prefix: &str| {
+            text.lines()
+                .find(|l| l.starts_with(prefix))
+                .unwrap_or_else(|| panic!("no row {prefix:?} in\n{text}"))
+                .to_string()
+        };
+        assert!(line("fp32 teacher").ends_with("0.2500    0.2500    0.2500"));
+        assert!(line("bf16 - fp32 teacher").ends_with("+0.2500   +0.2500   +0.2500"));
+        assert!(line("bf16 - fp32 student").ends_with("+0.0000   +0.0000   +0.0000"));
+    }
 }
