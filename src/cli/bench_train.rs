@@ -18,8 +18,9 @@ pub struct Args {
     /// Synthetic scenes for the end-to-end measurement (0 skips it).
     #[arg(long, default_value_t = 32)]
     pub scenes: u64,
-    /// Instead of throughput: train the same mean-teacher run in fp32 and in bf16 on synthetic
-    /// scenes and compare their HDR on held-out scenes.
+    /// Instead of throughput: train the same run (mean teacher unless --no-mean-teacher) in fp32
+    /// and in bf16 on synthetic scenes and compare their HDR on held-out scenes. On a loaded
+    /// machine set OMP_NUM_THREADS=1.
     #[arg(long)]
     pub compare_precision: bool,
     /// --compare-precision: training scenes.
