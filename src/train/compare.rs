@@ -236,11 +236,11 @@ pub fn format_comparison(c: &Comparison) -> String {
         .map(|t| format!("tau={t}"))
         .collect();
     let mut out = format!(
-        "held-out HDR (fraction of {} labels, lower is better)\n{:<24}{:>10}{:>10}{:>10}\n",
+        "held-out HDR (fraction of {} labels, lower is better)\n{:<30}{:>10}{:>10}{:>10}\n",
         c.val_labels, "model", taus[0], taus[1], taus[2]
     );
     let row = |out: &mut String, name: String, v: &[f64], signed: bool| {
-        out.push_str(&format!("{name:<24}"));
+        out.push_str(&format!("{name:<30}"));
         for x in v {
             if signed {
                 out.push_str(&format!("{x:>+10.4}"));
