@@ -8,8 +8,10 @@
 pub mod adam;
 pub mod bench;
 pub mod checkpoint;
+pub mod compare;
 pub mod data;
 pub mod demo;
+pub mod fold;
 pub mod infer;
 pub mod loss;
 pub mod model;
