@@ -7,7 +7,7 @@ use anyhow::Result;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Instant;
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use super::data::Size;
@@ -31,7 +31,8 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
     let mut teacher_vs = nn::VarStore::new(Device::Cpu);
     let teacher = TravNet::new(&teacher_vs.root());
     teacher_vs.copy(&vs)?;
-    let mut opt = nn::Adam::default().build(&vs, 1e-3)?;
+    // The trainer's own optimizer (resumable state), so pure and end to end do the same work.
+    let mut opt = super::adam::Adam::new(&vs, 1e-3);
     let (h, w) = (size.height as i64, size.width as i64);
     let x = Tensor::randn([images, 3, h, w], (Kind::Float, Device::Cpu));
     let n = images * h * w;
