@@ -2,32 +2,10 @@
 //! in bf16 give the same scores and maps, up to bf16 rounding.
 #![cfg(feature = "train")]
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
+use common::{ok, s, wrizz};
 use wrizz::labels::plan::PlanSettings;
-
-fn wrizz(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args(args)
-        .output()
-        .expect("the wrizz binary runs")
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed: {}\nstdout:\n{}\nstderr:\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 #[test]
 fn eval_and_predict_agree_across_precisions() {
@@ -49,7 +27,7 @@ fn eval_and_predict_agree_across_precisions() {
     )
     .unwrap();
     let run = dir.path().join("run");
-    ok(&wrizz(&[
+    ok(&[
         "train",
         "--images",
         s(&images),
@@ -65,10 +43,10 @@ fn eval_and_predict_agree_across_precisions() {
         "2",
         "--precision",
         "fp32",
-    ]));
+    ]);
 
     let hdr = |precision: &str| -> Vec<f64> {
-        let json = ok(&wrizz(&[
+        let json = ok(&[
             "eval",
             "--model",
             s(&run),
@@ -79,7 +57,7 @@ fn eval_and_predict_agree_across_precisions() {
             "--json",
             "--precision",
             precision,
-        ]));
+        ]);
         let v: serde_json::Value = serde_json::from_str(&json).unwrap();
         let r = &v["models"][0]["hdr"];
         assert_eq!(r["table_i"]["pairs"], set.len() as u64);
@@ -100,7 +78,7 @@ fn eval_and_predict_agree_across_precisions() {
     let img = images.join("scene_0001.png");
     let map = |precision: &str| -> image::GrayImage {
         let out = dir.path().join(format!("pred-{precision}"));
-        ok(&wrizz(&[
+        ok(&[
             "predict",
             "--model",
             s(&run),
@@ -109,7 +87,7 @@ fn eval_and_predict_agree_across_precisions() {
             s(&out),
             "--precision",
             precision,
-        ]));
+        ]);
         image::open(out.join("scene_0001.trav.png"))
             .unwrap()
             .to_luma8()

@@ -1,28 +1,14 @@
 //! `wrizz train`, `eval` and `predict` through the real binary on tiny synthetic data.
 #![cfg(feature = "train")]
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
+
+use common::{ok, s, wrizz};
 
 use wrizz::labels::plan::PlanSettings;
-
-fn wrizz(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args(args)
-        .output()
-        .expect("the wrizz binary runs")
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed: {}\nstdout:\n{}\nstderr:\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
 
 /// Six 48x32 scenes with simulated labels.
 fn dataset(dir: &Path) -> (PathBuf, PathBuf) {
@@ -37,10 +23,6 @@ fn dataset(dir: &Path) -> (PathBuf, PathBuf) {
         wrizz::train::demo::make_labeled_set(&dir.join("set"), &labels, 6, (48, 32), 2, settings)
             .unwrap();
     (images, labels)
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
 }
 
 fn sidecar(p: &Path) -> serde_json::Value {
@@ -66,7 +48,7 @@ fn train_then_eval_then_predict() {
         "2",
     ];
     args.extend_from_slice(TINY);
-    let stdout = ok(&wrizz(&args));
+    let stdout = ok(&args);
     assert!(stdout.contains("epoch 2/2"), "{stdout}");
     assert!(stdout.contains("val HDR"), "{stdout}");
     for f in [
@@ -98,7 +80,7 @@ fn train_then_eval_then_predict() {
         "3",
     ];
     args.extend_from_slice(TINY);
-    let stdout = ok(&wrizz(&args));
+    let stdout = ok(&args);
     assert!(
         stdout.contains("resuming") && stdout.contains("epoch 3/3"),
         "{stdout}"
@@ -108,7 +90,7 @@ fn train_then_eval_then_predict() {
 
     // Eval: JSON with every non-skipped label scored, and the text tables.
     let n_labels = wrizz::labels::files::load_labels(&[&labels]).unwrap().len() as u64;
-    let json = ok(&wrizz(&[
+    let json = ok(&[
         "eval",
         "--model",
         s(&run),
@@ -118,13 +100,13 @@ fn train_then_eval_then_predict() {
         "--labels",
         s(&labels),
         "--json",
-    ]));
+    ]);
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["models"].as_array().unwrap().len(), 2);
     assert_eq!(v["models"][0]["hdr"]["table_i"]["pairs"], n_labels);
     let hdr = v["models"][0]["hdr"]["table_i"]["all"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&hdr));
-    let text = ok(&wrizz(&[
+    let text = ok(&[
         "eval",
         "--model",
         s(&run),
@@ -132,7 +114,7 @@ fn train_then_eval_then_predict() {
         s(&images),
         "--labels",
         s(&labels),
-    ]));
+    ]);
     assert!(
         text.contains("Table I") && text.contains("Table II") && text.contains("HDR≠"),
         "{text}"
@@ -141,14 +123,7 @@ fn train_then_eval_then_predict() {
     // Predict: heatmap and overlay at the image's own size.
     let out = dir.path().join("pred");
     let img = images.join("scene_0000.png");
-    let stdout = ok(&wrizz(&[
-        "predict",
-        "--model",
-        s(&run),
-        s(&img),
-        "-o",
-        s(&out),
-    ]));
+    let stdout = ok(&["predict", "--model", s(&run), s(&img), "-o", s(&out)]);
     assert!(stdout.contains("scene_0000.heatmap.png"), "{stdout}");
     for f in [
         "scene_0000.heatmap.png",
@@ -180,7 +155,7 @@ fn same_seed_gives_the_same_run() {
             "--no-mean-teacher",
         ];
         args.extend_from_slice(TINY);
-        ok(&wrizz(&args));
+        ok(&args);
         losses.push(
             sidecar(&run.join("last.json"))["train_loss"]
                 .as_f64()
@@ -281,7 +256,7 @@ fn resume_after_ctrl_c_ends_where_a_straight_run_does() {
     let straight = dir.path().join("straight");
     let args = run_args("--out", &straight);
     let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
-    ok(&wrizz(&args));
+    ok(&args);
 
     // Ctrl-C once epoch 1 is reported: it lands while epoch 1 is saved or in epoch 2.
     let run = dir.path().join("run");
@@ -312,7 +287,7 @@ fn resume_after_ctrl_c_ends_where_a_straight_run_does() {
 
     let args = run_args("--resume", &run);
     let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
-    let stdout = ok(&wrizz(&args));
+    let stdout = ok(&args);
     assert!(
         stdout.contains("resuming") && stdout.contains("epoch 3/3"),
         "{stdout}"
