@@ -167,11 +167,10 @@ fn same_seed_gives_the_same_run() {
 
 #[test]
 fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
-    use std::io::{BufRead, BufReader};
     let dir = tempfile::tempdir().unwrap();
     let (images, labels) = dataset(dir.path());
     let run = dir.path().join("run");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+    let child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
         .args([
             "train",
             "--images",
@@ -188,10 +187,25 @@ fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
+    let (status, rest) = interrupt_after(child, "epoch 1/500");
+    assert!(status.success(), "exit {status}; output {rest:?}");
+    assert!(rest.iter().any(|l| l.contains("interrupted")), "{rest:?}");
+    let side = sidecar(&run.join("last.json"));
+    assert_eq!(side["interrupted"], true);
+    assert_eq!(side["resume"]["file"], "last.resume.safetensors");
+    assert!(run.join("last.resume.safetensors").is_file());
+}
+
+/// Sends SIGINT to a training run once a stdout line starts with `line`; its exit status and
+/// the lines after that one.
+fn interrupt_after(
+    mut child: std::process::Child,
+    line: &str,
+) -> (std::process::ExitStatus, Vec<String>) {
+    use std::io::{BufRead, BufReader};
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    // Wait for the first finished epoch, then interrupt.
-    for line in lines.by_ref() {
-        if line.unwrap().starts_with("epoch 1/500") {
+    for l in lines.by_ref() {
+        if l.unwrap().starts_with(line) {
             break;
         }
     }
@@ -201,13 +215,7 @@ fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
         .unwrap();
     assert!(kill.success());
     let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
-    let status = child.wait().unwrap();
-    assert!(status.success(), "exit {status}; output {rest:?}");
-    assert!(rest.iter().any(|l| l.contains("interrupted")), "{rest:?}");
-    let side = sidecar(&run.join("last.json"));
-    assert_eq!(side["interrupted"], true);
-    assert_eq!(side["resume"]["file"], "last.resume.safetensors");
-    assert!(run.join("last.resume.safetensors").is_file());
+    (child.wait().unwrap(), rest)
 }
 
 fn tensors(p: &Path) -> std::collections::HashMap<String, tch::Tensor> {
@@ -232,7 +240,6 @@ fn max_diff(a: &Path, b: &Path) -> f64 {
 
 #[test]
 fn resume_after_ctrl_c_ends_where_a_straight_run_does() {
-    use std::io::{BufRead, BufReader};
     let dir = tempfile::tempdir().unwrap();
     let (images, labels) = dataset(dir.path());
     let run_args = |flag: &'static str, run: &Path| -> Vec<String> {
@@ -260,25 +267,14 @@ fn resume_after_ctrl_c_ends_where_a_straight_run_does() {
 
     // Ctrl-C once epoch 1 is reported: it lands while epoch 1 is saved or in epoch 2.
     let run = dir.path().join("run");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+    let child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
         .args(run_args("--out", &run))
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    for line in lines.by_ref() {
-        if line.unwrap().starts_with("epoch 1/3") {
-            break;
-        }
-    }
-    let kill = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
-    assert!(child.wait().unwrap().success(), "{rest:?}");
+    let (status, rest) = interrupt_after(child, "epoch 1/3");
+    assert!(status.success(), "{rest:?}");
     assert_eq!(
         sidecar(&run.join("last.json"))["interrupted"],
         true,
