@@ -52,6 +52,7 @@ fn label_for_pair(p: usize, annotator: &str, salt: u64) -> PairLabel {
         annotator: annotator.to_string(),
         time: "2026-12-13T06:00:00.123Z".to_string(),
         shown_ms: h % 5000,
+        repeat: false,
     }
 }
 

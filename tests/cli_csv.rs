@@ -19,6 +19,7 @@ fn labels_for(plan: &Plan) -> Vec<PairLabel> {
             annotator: "ann".into(),
             time: "2026-12-13T06:00:00.000Z".into(),
             shown_ms: 1,
+            repeat: false,
         })
         .collect()
 }

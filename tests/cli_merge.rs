@@ -19,6 +19,7 @@ fn label_of(plan: &Plan, pair: usize, t: i8, who: &str) -> PairLabel {
         annotator: who.into(),
         time: format!("2026-12-13T06:00:{pair:02}.000Z"),
         shown_ms: 700,
+        repeat: false,
     }
 }
 

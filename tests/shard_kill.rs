@@ -62,6 +62,7 @@ fn append_records(dir: &Path, annotator: &str, count: u64, out: &mut impl Write)
                 annotator: annotator.into(),
                 time: now_utc(),
                 shown_ms: i,
+                repeat: false,
             }),
         };
         w.append(&record).unwrap();

@@ -56,6 +56,7 @@ pub fn run(args: Args) -> Result<()> {
         min_separation: args.min_separation,
         bottom_bias: args.bottom_bias,
         overlap: 0.0,
+        repeat: 0.0,
     };
     let out = autolabel(&args.images, &args.masks, &map, settings)?;
     for image in &out.all_ignored {

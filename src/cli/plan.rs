@@ -58,6 +58,7 @@ impl Args {
             min_separation: self.min_separation.unwrap_or(d.min_separation),
             bottom_bias: self.bottom_bias.unwrap_or(d.bottom_bias),
             overlap: self.overlap.unwrap_or(d.overlap),
+            repeat: 0.0,
         }
     }
 

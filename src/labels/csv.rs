@@ -224,6 +224,7 @@ pub fn import_csv(
                 annotator: opts.annotator.clone(),
                 time: String::new(),
                 shown_ms: 0,
+                repeat: false,
             };
             label
                 .validate()
@@ -344,6 +345,7 @@ mod tests {
             annotator: "ann".into(),
             time: "2026-01-01T00:00:00.000Z".into(),
             shown_ms: 9,
+            repeat: false,
         }
     }
 

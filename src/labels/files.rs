@@ -297,6 +297,7 @@ mod tests {
                 annotator: annotator.into(),
                 time: "2026-12-13T06:00:00.123Z".into(),
                 shown_ms: u64::MAX,
+                repeat: false,
             };
             let mut ours = Vec::new();
             encode_label(&mut ours, &l);

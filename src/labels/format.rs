@@ -229,6 +229,9 @@ pub struct PlannedPair {
     /// Marked for a second annotator (inter-annotator agreement).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub overlap: bool,
+    /// Marked to be shown again to the same annotator later in the session (self-agreement).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub repeat: bool,
 }
 
 /// One answered pair.
@@ -244,6 +247,10 @@ pub struct PairLabel {
     pub time: String,
     /// Milliseconds the pair was on screen before the key.
     pub shown_ms: u64,
+    /// A second answer by the same annotator to a pair the plan marked `repeat`, for
+    /// self-agreement; not a label to train on. Absent (false) on ordinary labels.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub repeat: bool,
 }
 
 /// An undo: retracts this annotator's latest effective label of `pair` in the same shard.
@@ -339,6 +346,7 @@ impl PlannedPair {
             a,
             b,
             overlap: false,
+            repeat: false,
         }
     }
     pub fn validate(&self) -> Result<(), Invalid> {

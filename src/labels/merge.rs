@@ -406,6 +406,7 @@ mod tests {
             annotator: who.into(),
             time: time.into(),
             shown_ms: 100,
+            repeat: false,
         }
     }
 

@@ -45,6 +45,14 @@ pub struct PlanSettings {
     pub bottom_bias: f64,
     /// Fraction of pairs marked `overlap` for a second annotator.
     pub overlap: f64,
+    /// Fraction of pairs marked `repeat`: shown a second time to the same annotator later in
+    /// the session, for self-agreement. Absent (0) in plans made before it existed.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub repeat: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Default for PlanSettings {
@@ -56,6 +64,7 @@ impl Default for PlanSettings {
             min_separation: 0.05,
             bottom_bias: 0.0,
             overlap: 0.0,
+            repeat: 0.0,
         }
     }
 }

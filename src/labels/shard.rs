@@ -391,6 +391,7 @@ mod tests {
             annotator: annotator.into(),
             time: "2026-12-13T06:00:00.000Z".into(),
             shown_ms: 500,
+            repeat: false,
         }
     }
 

@@ -118,6 +118,7 @@ pub fn autolabel(
                 annotator: annotator.clone(),
                 time: AUTO_TIME.to_string(),
                 shown_ms: 0,
+                repeat: false,
             }
         })
         .collect();

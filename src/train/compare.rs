@@ -104,6 +104,7 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
         min_separation: 0.05,
         bottom_bias: 0.5,
         overlap: 0.0,
+        repeat: 0.0,
     };
     let val_settings = PlanSettings {
         seed: cfg.seed + 1,

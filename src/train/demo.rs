@@ -107,6 +107,7 @@ pub fn make_labeled_set(
             annotator: "simulated".into(),
             time: time.clone(),
             shown_ms: 0,
+            repeat: false,
         });
     }
     out.sort_by(|a, b| a.pair.cmp(&b.pair));
@@ -159,6 +160,7 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
         min_separation: 0.05,
         bottom_bias: 0.5,
         overlap: 0.0,
+        repeat: 0.0,
     };
     say(format!(
         "[1/4] synthesising {} training and {} test scenes ({}x{}), planning pairs and labeling them with a simulated annotator",

@@ -304,6 +304,7 @@ impl State {
             annotator: self.annotator.clone(),
             time: clock.utc.clone(),
             shown_ms: clock.ms.saturating_sub(self.shown_at_ms),
+            repeat: false,
         })
     }
 

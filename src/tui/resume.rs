@@ -93,6 +93,7 @@ pub(crate) mod tests {
             annotator: who.into(),
             time: "2026-12-13T06:00:00.000Z".into(),
             shown_ms: 100,
+            repeat: false,
         })
     }
 

@@ -26,6 +26,8 @@ struct LabelLineOut<'a> {
     annotator: &'a str,
     time: &'a str,
     shown_ms: u64,
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    repeat: bool,
 }
 
 #[derive(Serialize)]
@@ -56,6 +58,8 @@ struct LineIn {
     time: String,
     #[serde(default)]
     shown_ms: Option<u64>,
+    #[serde(default)]
+    repeat: bool,
 }
 
 /// The JSON line (with its `\n`) for a record.
@@ -72,6 +76,7 @@ pub fn encode_record(record: &Record) -> Vec<u8> {
             annotator: &l.annotator,
             time: &l.time,
             shown_ms: l.shown_ms,
+            repeat: l.repeat,
         }),
         Record::Retract(r) => serde_json::to_vec(&RetractLineOut {
             schema: SCHEMA_VERSION,
@@ -111,6 +116,7 @@ pub fn decode_record(line: &[u8]) -> std::result::Result<Record, String> {
                 annotator: raw.annotator,
                 time: raw.time,
                 shown_ms: raw.shown_ms.ok_or_else(|| missing("shown_ms"))?,
+                repeat: raw.repeat,
             })
         }
         Op::Retract => Record::Retract(Retraction {
