@@ -305,3 +305,56 @@ fn a_plan_made_in_one_folder_is_used_from_another_without_images() {
         );
     }
 }
+
+#[test]
+fn repeat_marks_a_seeded_fraction_and_extension_keeps_it() {
+    let t = tempfile::tempdir().unwrap();
+    let images = t.path().join("images");
+    write_pngs(&images, 8, 40, 30);
+    let plan_path = t.path().join("plan.json");
+    let err = fails(&["plan", s(&images), "-o", s(&plan_path), "--repeat", "1.5"]);
+    assert!(err.contains("--repeat") && err.contains("1.5"), "{err}");
+    assert!(!plan_path.exists());
+
+    let args = [
+        "plan",
+        s(&images),
+        "-o",
+        s(&plan_path),
+        "--intra-per-image",
+        "4",
+        "--repeat",
+        "0.5",
+    ];
+    let out = ok(&args);
+    let plan = Plan::load(&plan_path).unwrap();
+    let n = plan.repeat_count();
+    assert!(n > 0 && n < plan.pairs.len(), "{n} of {}", plan.pairs.len());
+    assert!(out.contains(&format!("{n} pairs marked repeat")), "{out}");
+    assert_eq!(plan.settings.repeat, 0.5);
+    let text = std::fs::read_to_string(&plan_path).unwrap();
+    assert!(text.contains("\"repeat\": 0.5") && text.contains("\"repeat\": true"));
+    // The same flags again: the same bytes (the file is extended with nothing new).
+    let again = t.path().join("again.json");
+    let mut args2 = args.to_vec();
+    args2[3] = s(&again);
+    ok(&args2);
+    assert_eq!(std::fs::read(&again).unwrap(), text.as_bytes());
+
+    // Extending keeps the setting, marks new pairs, and refuses another fraction.
+    write_png(&images.join("new.png"), 40, 30, 77);
+    write_png(&images.join("new2.png"), 40, 30, 78);
+    ok(&["plan", s(&images), "-o", s(&plan_path)]);
+    let extended = Plan::load(&plan_path).unwrap();
+    assert_eq!(extended.settings.repeat, 0.5);
+    assert_eq!(&extended.pairs[..plan.pairs.len()], &plan.pairs[..]);
+    let err = fails(&["plan", s(&images), "-o", s(&plan_path), "--repeat", "0.1"]);
+    assert!(
+        err.contains("--repeat 0.1 (the plan has 0.5)") && err.contains("--overwrite"),
+        "{err}"
+    );
+    // Without --repeat no pair is marked and the setting is not written.
+    let plain = t.path().join("plain.json");
+    ok(&["plan", s(&images), "-o", s(&plain)]);
+    assert!(!std::fs::read_to_string(&plain).unwrap().contains("repeat"));
+}

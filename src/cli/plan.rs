@@ -46,6 +46,10 @@ pub struct Args {
     /// [default: 0].
     #[arg(long, value_name = "F")]
     pub overlap: Option<f64>,
+    /// Fraction of pairs marked `repeat`: `wrizz label` shows them a second time to the same
+    /// annotator later in the session, and `wrizz stats` reports self-agreement [default: 0].
+    #[arg(long, value_name = "F")]
+    pub repeat: Option<f64>,
 }
 
 impl Args {
@@ -58,7 +62,7 @@ impl Args {
             min_separation: self.min_separation.unwrap_or(d.min_separation),
             bottom_bias: self.bottom_bias.unwrap_or(d.bottom_bias),
             overlap: self.overlap.unwrap_or(d.overlap),
-            repeat: 0.0,
+            repeat: self.repeat.unwrap_or(d.repeat),
         }
     }
 
@@ -101,6 +105,11 @@ impl Args {
             "--overlap",
             self.overlap.map(|v| v.to_string()),
             old.overlap.to_string(),
+        );
+        check(
+            "--repeat",
+            self.repeat.map(|v| v.to_string()),
+            old.repeat.to_string(),
         );
         out
     }
@@ -169,6 +178,12 @@ pub fn run(args: Args) -> Result<()> {
         plan.pairs.len(),
         plan.overlap_count()
     );
+    if plan.repeat_count() > 0 {
+        println!(
+            "{} pairs marked repeat (shown again to the same annotator)",
+            plan.repeat_count()
+        );
+    }
     println!("wrote {}", args.output.display());
     Ok(())
 }

@@ -12,6 +12,10 @@
 //!   by two or more annotators, each two of them is one rating pair (an annotator who answered
 //!   the pair twice counts with their latest answer). Percent agreement and Cohen's kappa over
 //!   the three classes, the first rater being the name that sorts first.
+//! - A `repeat` label is an annotator's second answer to a pair the plan marked `repeat`. It is
+//!   neither a duplicate nor a conflict of their first answer and is not in the output: it only
+//!   feeds self-agreement, (first answer, repeat answer) per pair and annotator, each side the
+//!   latest such answer, both ordinal.
 
 use anyhow::Result;
 use rayon::prelude::*;
@@ -23,9 +27,10 @@ use std::path::Path;
 use super::files::{load_label_files, LabelSource};
 use super::format::{Answer, Ordinal, PairId, PairKind, PairLabel};
 
+mod repeats;
 mod report;
 
-pub use report::{agreement, policy_name, render_summary, Agreement};
+pub use report::{agreement, policy_name, render_summary, Agreement, SelfAgreement};
 
 /// What to do with a pair whose annotators disagree.
 #[derive(clap::ValueEnum, Serialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -80,6 +85,9 @@ pub struct Summary {
     pub conflicts_by_annotators: BTreeMap<String, usize>,
     pub agreement: Agreement,
     pub conflict_list: Vec<Conflict>,
+    /// Repeat answers read (second answers for self-agreement); none is in the output.
+    pub repeats: usize,
+    pub self_agreement: SelfAgreement,
 }
 
 /// Merge output: the labels to write (sorted) and the summary.
@@ -124,6 +132,20 @@ pub fn merge_sources(sources: Vec<LabelSource>, policy: ConflictPolicy) -> Merge
 
 /// Merges effective labels (retractions already applied per shard).
 pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
+    let (labels, repeats) = if labels.iter().any(|l| l.repeat) {
+        labels.into_iter().partition(|l| !l.repeat)
+    } else {
+        (labels, Vec::new())
+    };
+    let self_agreement = repeats::self_agreement(&labels, &repeats);
+    let mut merged = merge_firsts(labels, policy);
+    merged.summary.repeats = repeats.len();
+    merged.summary.self_agreement = self_agreement;
+    merged
+}
+
+// Merges labels none of which is a repeat.
+fn merge_firsts(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
     // Everything below works on compact sorted keys; each label is moved once, at the end.
     let (mut keys, annotators) = sorted_keys(&labels);
     let before = keys.len();
@@ -386,7 +408,7 @@ mod tests {
     use crate::labels::files::{encode_labels_file, parse_labels_file};
     use crate::labels::format::{Endpoint, Point};
 
-    fn lab(x: u32, answer: Option<i8>, who: &str, time: &str) -> PairLabel {
+    pub(super) fn lab(x: u32, answer: Option<i8>, who: &str, time: &str) -> PairLabel {
         let ep = |x: u32| Endpoint {
             image: "a.png".into(),
             x,
@@ -410,8 +432,8 @@ mod tests {
         }
     }
 
-    const T0: &str = "2026-01-01T00:00:00.000Z";
-    const T1: &str = "2026-01-01T00:00:01.000Z";
+    pub(super) const T0: &str = "2026-01-01T00:00:00.000Z";
+    pub(super) const T1: &str = "2026-01-01T00:00:01.000Z";
 
     #[test]
     fn exact_duplicates_collapse_to_the_earliest() {

@@ -5,6 +5,7 @@
 //! - `shard`: append-only JSON Lines shards (write + fsync, read, retractions).
 //! - `files`: reading any label file (shards, directories, labels files); the labels file format.
 //! - `merge`: union of sources, duplicates, conflicts, agreement.
+//! - `progress`: the lead's view: pace per annotator and progress against a plan.
 //! - `csv`: the paper's reference CSV, export and import.
 //! - `validate`: checking files and plans against each other and the images.
 //! - `io`: named reads and JSON error positions (atomic writes are `crate::fsio`).
@@ -15,5 +16,6 @@ pub mod format;
 pub mod io;
 pub mod merge;
 pub mod plan;
+pub mod progress;
 pub mod shard;
 pub mod validate;

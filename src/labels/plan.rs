@@ -81,6 +81,7 @@ impl PlanSettings {
         frac("--min-separation", self.min_separation)?;
         frac("--bottom-bias", self.bottom_bias)?;
         frac("--overlap", self.overlap)?;
+        frac("--repeat", self.repeat)?;
         if self.min_separation > 0.9 {
             bail!(
                 "--min-separation {} leaves no room for two points; use at most 0.9",
@@ -357,6 +358,11 @@ impl Plan {
     /// How many pairs are marked for a second annotator.
     pub fn overlap_count(&self) -> usize {
         self.pairs.iter().filter(|p| p.overlap).count()
+    }
+
+    /// How many pairs are marked to be shown again to the same annotator.
+    pub fn repeat_count(&self) -> usize {
+        self.pairs.iter().filter(|p| p.repeat).count()
     }
 }
 

@@ -299,19 +299,30 @@ fn effective_indices(records: &[Record]) -> (Vec<bool>, Vec<usize>) {
     // so that a key costs no allocation of its own (shards can hold a million labels).
     const NONE: usize = usize::MAX;
     let mut below = vec![NONE; records.len()];
-    let mut top: HashMap<(&str, &str), usize, FastHash> =
+    // A repeat answer has a stack of its own: it does not supersede the first answer.
+    let mut top: HashMap<(&str, &str, bool), usize, FastHash> =
         HashMap::with_capacity_and_hasher(records.len(), FastHash);
     let mut unmatched = Vec::new();
     for (i, record) in records.iter().enumerate() {
         match record {
             Record::Label(l) => {
-                let t = top.entry((&l.pair.0, &l.annotator)).or_insert(NONE);
+                let t = top
+                    .entry((&l.pair.0, &l.annotator, l.repeat))
+                    .or_insert(NONE);
                 below[i] = std::mem::replace(t, i);
             }
-            Record::Retract(r) => match top.get_mut(&(r.pair.0.as_str(), r.annotator.as_str())) {
-                Some(t) if *t != NONE => *t = below[*t],
-                _ => unmatched.push(i),
-            },
+            Record::Retract(r) => {
+                // The latest label of the pair and annotator, first answer or repeat.
+                let key = |repeat| (r.pair.0.as_str(), r.annotator.as_str(), repeat);
+                let latest = |repeat| top.get(&key(repeat)).copied().filter(|&t| t != NONE);
+                match latest(false).max(latest(true)) {
+                    Some(t) => {
+                        let repeat = matches!(&records[t], Record::Label(l) if l.repeat);
+                        top.insert(key(repeat), below[t]);
+                    }
+                    None => unmatched.push(i),
+                }
+            }
         }
     }
     // Only the top of each stack is in effect; retracted ones were popped, the rest superseded.

@@ -1,6 +1,7 @@
 //! What a merge reports: agreement statistics and the summary table `merge` and `stats` print.
 
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use super::{ConflictPolicy, Summary};
@@ -18,6 +19,15 @@ pub struct Agreement {
     pub kappa: Option<f64>,
     /// Rows: first rater's t (-1, 0, 1); columns: second rater's.
     pub confusion: [[usize; 3]; 3],
+}
+
+/// An annotator's repeat answers against their first answers to the same pairs.
+#[derive(Serialize, Clone, Debug, PartialEq, Default)]
+pub struct SelfAgreement {
+    /// Over every annotator's (first, repeat) rating pairs.
+    pub overall: Agreement,
+    /// Per annotator who has a repeat answer to a pair they answered before.
+    pub annotators: BTreeMap<String, Agreement>,
 }
 
 /// Percent agreement and Cohen's kappa of rating pairs (classes 0..3).
@@ -102,11 +112,49 @@ pub fn render_summary(s: &Summary) -> String {
             );
         }
     }
+    if s.repeats > 0 {
+        render_self_agreement(&mut out, s);
+    }
     let _ = writeln!(out, "annotator              labels  skipped");
     for (who, c) in &s.annotators {
         let _ = writeln!(out, "  {who:<20} {:>6}  {:>7}", c.labels, c.skipped);
     }
     out
+}
+
+fn kappa_text(a: &Agreement) -> String {
+    a.kappa.map_or("n/a".to_string(), |k| format!("{k:.3}"))
+}
+
+fn render_self_agreement(out: &mut String, s: &Summary) {
+    let _ = writeln!(
+        out,
+        "repeats           {:>8}   (second answers, not in the output)",
+        s.repeats
+    );
+    let sa = &s.self_agreement;
+    let Some(p) = sa.overall.percent else {
+        let _ = writeln!(
+            out,
+            "self-agreement         n/a   (no repeat answer to a pair answered before)"
+        );
+        return;
+    };
+    let _ = writeln!(
+        out,
+        "self-agreement    {p:>7.1}%   over {} repeat pairs, Cohen's kappa {}",
+        sa.overall.pairs,
+        kappa_text(&sa.overall)
+    );
+    for (who, a) in &sa.annotators {
+        let _ = writeln!(
+            out,
+            "  {who:<16}{:>7.1}%   over {}, kappa {}",
+            a.percent.unwrap_or(0.0),
+            a.pairs,
+            kappa_text(a)
+        );
+    }
 }
 
 pub fn policy_name(p: ConflictPolicy) -> &'static str {

@@ -161,7 +161,20 @@ pub(super) fn sample_pairs(
             pairs.extend(ps.iter().cloned());
         }
     }
+    mark_repeats(&mut pairs, s);
     Ok(pairs)
+}
+
+/// Marks each pair `repeat` with probability `s.repeat`, from a stream of its own (seed and
+/// pair id): no other draw moves, so plans made before the setting existed keep their bytes,
+/// and an extension marks its new pairs as a fresh plan would.
+fn mark_repeats(pairs: &mut [PlannedPair], s: &PlanSettings) {
+    if s.repeat <= 0.0 {
+        return;
+    }
+    for pair in pairs {
+        pair.repeat = stream(s.seed, &["repeat", &pair.id.0]).random::<f64>() < s.repeat;
+    }
 }
 
 #[cfg(test)]
@@ -245,6 +258,49 @@ mod tests {
         for p in small.pairs.iter().filter(|p| p.kind == PairKind::Intra) {
             assert!(big.pairs.contains(p), "intra pair {} moved", p.id);
         }
+    }
+
+    #[test]
+    fn repeat_marks_about_that_fraction_deterministically_and_moves_no_point() {
+        let with = |repeat: f64| {
+            let s = PlanSettings {
+                repeat,
+                intra_per_image: 10,
+                ..settings()
+            };
+            Plan::new(images(40, 64, 48), s).unwrap()
+        };
+        let plan = with(0.2);
+        let frac = plan.repeat_count() as f64 / plan.pairs.len() as f64;
+        assert!((frac - 0.2).abs() < 0.06, "{frac}");
+        assert_eq!(plan, with(0.2));
+        // The same pairs in the same order as without repeats: only the marks differ.
+        let plain = with(0.0);
+        assert_eq!(plain.repeat_count(), 0);
+        let ids = |p: &Plan| p.pairs.iter().map(|p| p.id.clone()).collect::<Vec<_>>();
+        assert_eq!(ids(&plan), ids(&plain));
+        assert_eq!(with(1.0).repeat_count(), plan.pairs.len());
+        // An extension marks its new pairs as a plan of all the images would.
+        let s = PlanSettings {
+            repeat: 0.5,
+            ..settings()
+        };
+        let all = images(12, 64, 48);
+        let old = Plan::new(all[..6].to_vec(), s.clone()).unwrap();
+        let (extended, _) = old.extend(all.clone()).unwrap();
+        let marks = |p: &Plan| {
+            p.pairs
+                .iter()
+                .map(|p| (p.id.clone(), p.repeat))
+                .collect::<std::collections::BTreeMap<_, _>>()
+        };
+        let fresh = marks(&Plan::new(all, s).unwrap());
+        for (id, r) in marks(&extended) {
+            if let Some(f) = fresh.get(&id) {
+                assert_eq!(*f, r, "pair {id}");
+            }
+        }
+        assert!(extended.repeat_count() > 0);
     }
 
     #[test]
