@@ -1,13 +1,24 @@
 # Two commands on a fresh machine: `make demo` and `make test`. Each does its own set-up.
 CARGO ?= cargo
 
-.PHONY: all build demo test libtorch tmux labeler bench fmt clippy clean
+.PHONY: all build demo test libtorch libtorch-cuda build-cuda tmux labeler bench fmt clippy clean
 
 all: build
 
 # CPU libtorch 2.13 from PyPI wheels into .libtorch/ (idempotent; about 540 MB once).
 libtorch:
 	@bash scripts/setup-libtorch.sh
+
+# CUDA 13 libtorch 2.13 from PyPI wheels (torch + its nvidia-* runtime wheels, hash-pinned) into
+# .libtorch-cuda/ (about 2.6 GB once). `scripts/setup-libtorch.sh --cuda --dry-run` lists them.
+libtorch-cuda:
+	@bash scripts/setup-libtorch.sh --cuda
+
+# wrizz linked against the CUDA libtorch, in its own target dir so the CPU build stays as it is:
+# target/cuda/release/wrizz, for `--device cuda`. The rpath (build.rs) and torch's own RUNPATHs
+# find every library; nothing needs LD_LIBRARY_PATH. Only the GPU driver comes from the system.
+build-cuda: libtorch-cuda
+	LIBTORCH=$(CURDIR)/.libtorch-cuda/torch $(CARGO) build --release --target-dir target/cuda
 
 # The end-to-end labeler tests drive the real binary inside tmux.
 tmux:

@@ -85,6 +85,26 @@ pub fn report(pairs: &[ScoredPair]) -> HdrReport {
     }
 }
 
+/// The reference's result keys (its test.py) and values for one model: HDR, HDR= and HDR≠ at
+/// each Table II threshold, named `disagreement(t=0.10)`, `disagreement,eq(t=0.10)` and
+/// `disagreement,neq(t=0.10)`; a rate with no pairs to count is null.
+pub fn reference_keys(report: &HdrReport) -> serde_json::Map<String, serde_json::Value> {
+    let mut keys = serde_json::Map::new();
+    for (mode, rate) in [
+        ("", (|h: &Hdr| h.all) as fn(&Hdr) -> Option<f64>),
+        (",eq", |h: &Hdr| h.equal),
+        (",neq", |h: &Hdr| h.unequal),
+    ] {
+        for h in &report.table_ii {
+            keys.insert(
+                format!("disagreement{mode}(t={:.2})", h.tau),
+                rate(h).into(),
+            );
+        }
+    }
+    keys
+}
+
 fn pct(r: Option<f64>) -> String {
     r.map_or("-".to_string(), |r| format!("{:.1}", 100.0 * r))
 }
@@ -129,6 +149,20 @@ pub fn format_tables(models: &[(String, HdrReport)]) -> String {
         out.push_str(&format!("{name:<name_w$}"));
         for h in &r.table_ii {
             out.push_str(&format!("  {:>9}", pct(h.all)));
+        }
+        out.push('\n');
+    }
+    out.push('\n');
+    // HDR= and HDR≠ at every threshold, as the reference's test.py reports them.
+    let kinds: Vec<String> = TABLE_II_TAUS
+        .iter()
+        .flat_map(|t| [format!("HDR= {t}"), format!("HDR≠ {t}")])
+        .collect();
+    header(&mut out, "HDR= and HDR≠ (%) by threshold", &kinds);
+    for (name, r) in models {
+        out.push_str(&format!("{name:<name_w$}"));
+        for h in &r.table_ii {
+            out.push_str(&format!("  {:>9}  {:>9}", pct(h.equal), pct(h.unequal)));
         }
         out.push('\n');
     }
@@ -178,6 +212,39 @@ mod tests {
         assert_eq!(h.all, Some(0.0));
         assert_eq!(h.equal, None);
         assert_eq!(hdr(&[], 0.25).all, None);
+    }
+
+    #[test]
+    fn reference_keys_carry_each_rate_at_each_threshold() {
+        // d: 0.8 (t 1), 0.3 (t 1), 0.2 (t 0), 0.0 (t 0).
+        let r = report(&[
+            sp(0.1, 0.9, 1),
+            sp(0.2, 0.5, 1),
+            sp(0.4, 0.6, 0),
+            sp(0.5, 0.5, 0),
+        ]);
+        let keys = reference_keys(&r);
+        assert_eq!(keys.len(), 9);
+        let k = |name: &str| keys[name].as_f64().unwrap();
+        // tau 0.1: 0.3 > 0.1 agrees, 0.2 > 0.1 disagrees with its equality.
+        assert_eq!(k("disagreement(t=0.10)"), 0.25);
+        assert_eq!(k("disagreement,eq(t=0.10)"), 0.5);
+        assert_eq!(k("disagreement,neq(t=0.10)"), 0.0);
+        // tau 0.5: 0.8 still reads as an inequality, 0.3 as an equality.
+        assert_eq!(k("disagreement(t=0.50)"), 0.25);
+        assert_eq!(k("disagreement,eq(t=0.50)"), 0.0);
+        assert_eq!(k("disagreement,neq(t=0.50)"), 0.5);
+        assert_eq!(k("disagreement,neq(t=0.25)"), 0.0);
+        let none = reference_keys(&report(&[sp(0.0, 1.0, 1)]));
+        assert!(none["disagreement,eq(t=0.25)"].is_null());
+        let text = format_tables(&[("m".into(), r)]);
+        let row = text.lines().rev().find(|l| l.starts_with('m')).unwrap();
+        let cells: Vec<&str> = row.split_whitespace().skip(1).collect();
+        assert_eq!(
+            cells,
+            ["50.0", "0.0", "0.0", "0.0", "0.0", "50.0"],
+            "{text}"
+        );
     }
 
     #[test]

@@ -143,10 +143,69 @@ fn import_takes_bracket_and_quote_variants_and_names_bad_lines() {
         "imageA_name,imageB_name,width,height,labels\na.png,b.png,10,10,\"(0,1,2,0,3,40,1)\"\n",
     )
     .unwrap();
-    let err = fails(&["import", s(&csv), "-o", s(&out_path)]);
+    let err = fails(&["import", s(&csv), "-o", s(&out_path), "--strict"]);
     assert!(err.contains("in.csv:2") && err.contains("outside"), "{err}");
     // The earlier output is untouched.
     assert_eq!(read_labels_file(&out_path).unwrap().len(), 4);
     let err = fails(&["merge", s(&csv), "-o", s(&out_path)]);
     assert!(err.contains("wrizz import"), "{err}");
+}
+
+#[test]
+fn authors_csv_layout_imports_with_border_points_clamped() {
+    // The layout the reference's dataset.py reads with pandas (columns by name; here with the
+    // unnamed index column pandas' to_csv writes), `(i,x,y,j,x,y,t)` tuples joined by ';'. Two
+    // points sit on the border (x = width, y = height), as annotation tools may give them; the
+    // reference clamps them to width - 1 and height - 1.
+    let t = tempfile::tempdir().unwrap();
+    let csv = t.path().join("train.csv");
+    std::fs::write(
+        &csv,
+        ",imageA_name,imageB_name,width,height,labels\n\
+         0,creek/00001.png,creek/00002.png,688,550,\"(0,12,400,0,300,500,1);(1,40,410,1,688,520,0);(0,100,450,1,200,550,-1)\"\n\
+         1,park/00007.png,park/00007.png,688,550,\"(0,5,5,0,600,540,1)\"\n",
+    )
+    .unwrap();
+    let out = t.path().join("labels.json");
+    let msg = ok(&["import", s(&csv), "-o", s(&out)]);
+    assert!(
+        msg.contains("clamped 2 point(s)")
+            && msg.contains("train.csv:2")
+            && msg.contains("--strict"),
+        "{msg}"
+    );
+    let labels = read_labels_file(&out).unwrap();
+    assert_eq!(labels.len(), 4);
+    let find = |image: &str, x: u32| {
+        labels
+            .iter()
+            .find(|l| l.a.image == image && l.a.x == x)
+            .unwrap_or_else(|| panic!("no label from {image} x {x}: {labels:?}"))
+    };
+    assert_eq!(
+        (
+            find("creek/00002.png", 40).b.x,
+            find("creek/00002.png", 40).b.y
+        ),
+        (687, 520)
+    );
+    let cross = find("creek/00001.png", 100);
+    assert_eq!(
+        (cross.kind, cross.b.image.as_str(), cross.b.y),
+        (PairKind::Cross, "creek/00002.png", 549)
+    );
+    assert_eq!(cross.answer, Answer::Ordinal(Ordinal::AMore));
+    assert_eq!(find("park/00007.png", 5).kind, PairKind::Intra);
+    // --strict keeps the old rejection, naming the line.
+    let err = fails(&[
+        "import",
+        s(&csv),
+        "-o",
+        s(&t.path().join("x.json")),
+        "--strict",
+    ]);
+    assert!(
+        err.contains("train.csv:2") && err.contains("outside"),
+        "{err}"
+    );
 }

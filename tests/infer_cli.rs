@@ -5,6 +5,7 @@
 mod common;
 
 use common::{ok, s, wrizz};
+use std::path::Path;
 use wrizz::labels::plan::PlanSettings;
 
 #[test]
@@ -70,6 +71,7 @@ fn eval_and_predict_agree_across_precisions() {
     };
     let (full, half) = (hdr("fp32"), hdr("bf16"));
     assert_eq!(full.len(), 3);
+    reference_keys_match_ours(&run, &images, &labels);
     for (f, h) in full.iter().zip(&half) {
         // A few pairs near a threshold may flip under bf16 rounding, not more.
         assert!((f - h).abs() <= 0.1, "fp32 HDR {full:?} vs bf16 {half:?}");
@@ -93,6 +95,7 @@ fn eval_and_predict_agree_across_precisions() {
             .to_luma8()
     };
     let (full, half) = (map("fp32"), map("bf16"));
+    npy_is_the_float_map(&run, &img, &full, &dir.path().join("pred-npy"));
     assert_eq!(full.dimensions(), (48, 32));
     assert_eq!(half.dimensions(), (48, 32));
     let worst = full
@@ -118,4 +121,82 @@ fn eval_and_predict_agree_across_precisions() {
         String::from_utf8_lossy(&bad.stderr).contains("fp16"),
         "the error names the bad value"
     );
+}
+
+/// `eval --json` carries the reference test.py's keys, equal to our HDR, HDR= and HDR≠ at each
+/// tau; the text tables show HDR= and HDR≠ at every tau.
+fn reference_keys_match_ours(run: &Path, images: &Path, labels: &Path) {
+    let args = [
+        "eval",
+        "--model",
+        s(run),
+        "--images",
+        s(images),
+        "--labels",
+        s(labels),
+    ];
+    let json = ok(&[&args[..], &["--json"]].concat());
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let model = &v["models"][0];
+    let table_ii = model["hdr"]["table_ii"].as_array().unwrap();
+    for (h, tau) in table_ii.iter().zip(["0.10", "0.25", "0.50"]) {
+        for (mode, ours) in [("", "all"), (",eq", "equal"), (",neq", "unequal")] {
+            let key = format!("disagreement{mode}(t={tau})");
+            assert_eq!(model[&key], h[ours], "{key} in {json}");
+            assert!(model[&key].is_f64(), "{key} in {json}");
+        }
+    }
+    let text = ok(&args);
+    assert!(text.contains("HDR= and HDR≠ (%) by threshold"), "{text}");
+    assert!(text.contains("HDR≠ 0.5"), "{text}");
+}
+
+/// `predict --format npy` writes `<stem>.npy`: numpy's v1 header with the network's H x W, and
+/// float32 values that round to the 8-bit map of the PNG run; `png,npy` writes both.
+fn npy_is_the_float_map(run: &Path, img: &Path, trav: &image::GrayImage, out: &Path) {
+    ok(&[
+        "predict",
+        "--model",
+        s(run),
+        s(img),
+        "-o",
+        s(out),
+        "--format",
+        "npy",
+    ]);
+    assert!(
+        !out.join("scene_0001.trav.png").exists(),
+        "npy alone writes no PNG"
+    );
+    let bytes = std::fs::read(out.join("scene_0001.npy")).unwrap();
+    assert_eq!(&bytes[..8], b"\x93NUMPY\x01\x00");
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header = std::str::from_utf8(&bytes[10..10 + header_len]).unwrap();
+    assert!(
+        header.contains("'descr': '<f4'")
+            && header.contains("'fortran_order': False")
+            && header.contains("'shape': (32, 48)"),
+        "{header}"
+    );
+    let values: Vec<f32> = bytes[10 + header_len..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    assert_eq!(values.len(), 32 * 48);
+    for (v, p) in values.iter().zip(trav.pixels()) {
+        assert!((0.0..=1.0).contains(v), "{v}");
+        assert_eq!((v * 255.0).round() as u8, p[0], "npy {v} vs PNG {}", p[0]);
+    }
+    let both = out.join("both");
+    ok(&[
+        "predict",
+        "--model",
+        s(run),
+        s(img),
+        "-o",
+        s(&both),
+        "--format",
+        "png,npy",
+    ]);
+    assert!(both.join("scene_0001.npy").exists() && both.join("scene_0001.trav.png").exists());
 }

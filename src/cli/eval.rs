@@ -8,7 +8,7 @@ use crate::train::config::{DeviceChoice, Precision};
 /// Arguments of `wrizz eval`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  wrizz eval --model runs/a runs/b/best.safetensors --images data/images --labels test.labels.json\n\nPrints Table I (HDR, HDR= and HDR≠ at tau 0.25) and Table II (HDR at tau 0.1, 0.25, 0.5), checkpoints side by side. Skipped labels are left out."
+    after_help = "Example:\n  wrizz eval --model runs/a runs/b/best.safetensors --images data/images --labels test.labels.json\n\nPrints Table I (HDR, HDR= and HDR≠ at tau 0.25), Table II (HDR at tau 0.1, 0.25, 0.5) and HDR= and HDR≠ at each of those, checkpoints side by side. --json also carries the reference test.py's keys (disagreement(t=0.10), disagreement,eq(t=0.10), disagreement,neq(t=0.10), ...) in each model's object. Skipped labels are left out."
 )]
 pub struct Args {
     /// Checkpoints (.safetensors), run directories (their best.safetensors), or the authors' model
@@ -46,16 +46,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.precision,
     )?;
     if args.json {
-        let models: Vec<serde_json::Value> = reports
-            .iter()
-            .map(|(name, r)| serde_json::json!({"model": name, "hdr": r}))
-            .collect();
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&serde_json::json!({ "models": models }))?
-        );
+        println!("{}", serde_json::to_string_pretty(&eval_json(&reports)?)?);
     } else {
         print!("{}", crate::metrics::format_tables(&reports));
     }
     Ok(())
+}
+
+/// `--json`: `{"models": [{"model", "hdr", and the reference's keys}]}`.
+pub fn eval_json(
+    reports: &[(String, crate::metrics::HdrReport)],
+) -> anyhow::Result<serde_json::Value> {
+    let models = reports
+        .iter()
+        .map(|(name, r)| {
+            let mut m = crate::metrics::reference_keys(r);
+            m.insert("model".into(), name.clone().into());
+            m.insert("hdr".into(), serde_json::to_value(r)?);
+            Ok(serde_json::Value::Object(m))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(serde_json::json!({ "models": models }))
 }

@@ -3,16 +3,19 @@
 use anyhow::Result;
 use std::path::PathBuf;
 
-use crate::labels::csv::{import_csv, ImageTable, ImportOptions};
+use crate::labels::csv::{import_csv_counted, ImageTable, ImportOptions};
 use crate::labels::files::write_labels_file;
 use crate::labels::merge::{merge, render_summary, ConflictPolicy};
 
 /// Arguments of `wrizz import`.
 #[derive(clap::Args, Debug)]
 #[command(after_help = "\
-Accepts (..) or [..] tuples, quoted or not, and rows with any number of labels. The CSV has no \
-annotator, time or fingerprints: labels get --annotator, an empty time, shown_ms 0 and an empty \
-fingerprint, unless --images is given, which fills fingerprints and checks every size.")]
+Accepts (..) or [..] tuples, quoted or not, and rows with any number of labels. With a header, \
+columns are found by name (any order; others, such as pandas' index, ignored). Points on or past \
+the border are clamped into the image as the reference's loader does, and counted; --strict \
+rejects them instead. The CSV has no annotator, time or fingerprints: labels get --annotator, an \
+empty time, shown_ms 0 and an empty fingerprint, unless --images is given, which fills \
+fingerprints and checks every size.")]
 pub struct Args {
     /// CSV file(s) to read.
     #[arg(required = true, value_name = "FILE.csv")]
@@ -26,6 +29,9 @@ pub struct Args {
     /// Images folder: fill fingerprints and check that every image exists with the row's size.
     #[arg(long, value_name = "DIR")]
     pub images: Option<PathBuf>,
+    /// Reject points on or past the border instead of clamping them into the image.
+    #[arg(long)]
+    pub strict: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -40,16 +46,26 @@ pub fn run(args: Args) -> Result<()> {
     };
     let opts = ImportOptions {
         annotator: args.annotator.clone(),
+        clamp: !args.strict,
     };
     let mut labels = Vec::new();
+    let (mut clamped, mut first_clamped) = (0, None);
     for path in &args.inputs {
         let bytes = crate::fsio::read_named(path)?;
-        labels.extend(import_csv(path, &bytes, &opts, table.as_ref())?);
+        let read = import_csv_counted(path, &bytes, &opts, table.as_ref())?;
+        labels.extend(read.labels);
+        clamped += read.clamped;
+        first_clamped = first_clamped.or(read.first_clamped);
     }
     // Sorted and deduplicated like a merge; conflicts in the CSV are kept as they are.
     let merged = merge(labels, ConflictPolicy::KeepAll);
     write_labels_file(&args.output, &merged.labels)?;
     print!("{}", render_summary(&merged.summary));
+    if let Some(first) = first_clamped {
+        println!(
+            "clamped {clamped} point(s) on or past the border into their images, as the reference's loader does (first at {first}; --strict rejects them)"
+        );
+    }
     println!(
         "wrote {} labels to {}",
         merged.labels.len(),

@@ -7,7 +7,7 @@ use crate::train::config::{DeviceChoice, Precision};
 /// Arguments of `wrizz predict`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "For each image writes <stem>.heatmap.png (warm = more traversable), <stem>.overlay.png (heatmap over the photo) and <stem>.trav.png (8-bit grayscale map, value/255 = traversability) into OUT_DIR."
+    after_help = "For each image writes into OUT_DIR, by --format:\n  png (the default): <stem>.heatmap.png (warm = more traversable), <stem>.overlay.png (heatmap over the photo) and <stem>.trav.png (8-bit grayscale map, value/255 = traversability);\n  npy: <stem>.npy, the float32 map at network resolution (H x W), for scripts (numpy.load).\n--format npy writes only the .npy; --format png,npy (or --format png --format npy) writes both."
 )]
 pub struct Args {
     /// Checkpoint (.safetensors), run directory (its best.safetensors), or the authors' model as
@@ -20,7 +20,16 @@ pub struct Args {
     /// Output directory.
     #[arg(short = 'o', long = "out", value_name = "OUT_DIR")]
     pub out: PathBuf,
-    /// Also show each heatmap in the terminal.
+    /// What to write: png (heatmap, overlay, 8-bit map), npy (float32 map); a list or repeated.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "png",
+        value_name = "FORMAT"
+    )]
+    pub format: Vec<MapFormat>,
+    /// Also show each heatmap in the terminal (needs the png format).
     #[arg(long)]
     pub show: bool,
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
@@ -31,6 +40,13 @@ pub struct Args {
     pub precision: Precision,
 }
 
+/// An output of `wrizz predict`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum MapFormat {
+    Png,
+    Npy,
+}
+
 #[cfg(not(feature = "train"))]
 pub fn run(_args: Args) -> anyhow::Result<()> {
     anyhow::bail!(super::train::NO_TRAIN_FEATURE)
@@ -38,6 +54,13 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
 
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let outputs = crate::train::predict::Outputs {
+        png: args.format.contains(&MapFormat::Png),
+        npy: args.format.contains(&MapFormat::Npy),
+    };
+    if args.show && !outputs.png {
+        anyhow::bail!("--show shows the heatmap PNG: add png to --format (e.g. --format png,npy)");
+    }
     let device = args.device.resolve()?;
     let mut files = Vec::new();
     for p in &args.images {
@@ -55,24 +78,35 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         anyhow::bail!("no images found in the given paths");
     }
     let model = crate::train::checkpoint::load(&args.model, device)?;
-    let written =
-        crate::train::predict::predict_images(&model, &files, &args.out, device, args.precision)?;
+    let written = crate::train::predict::predict_images_as(
+        &model,
+        &files,
+        &args.out,
+        device,
+        args.precision,
+        outputs,
+    )?;
     for w in &written {
-        println!(
-            "{} -> {}, {}",
-            w.source.display(),
-            w.heatmap.display(),
-            w.overlay.display()
-        );
-        if args.show {
+        let mut files: Vec<String> = Vec::new();
+        if let Some(p) = &w.png {
+            files.extend([
+                p.heatmap.display().to_string(),
+                p.overlay.display().to_string(),
+            ]);
+        }
+        if let Some(n) = &w.npy {
+            files.push(n.display().to_string());
+        }
+        println!("{} -> {}", w.source.display(), files.join(", "));
+        if let (true, Some(p)) = (args.show, &w.png) {
             let conf = viuer::Config {
                 absolute_offset: false,
                 width: Some(60),
                 ..Default::default()
             };
-            let img = image::open(&w.heatmap)?;
+            let img = image::open(&p.heatmap)?;
             viuer::print(&img, &conf)
-                .map_err(|e| anyhow::anyhow!("showing {}: {e}", w.heatmap.display()))?;
+                .map_err(|e| anyhow::anyhow!("showing {}: {e}", p.heatmap.display()))?;
         }
     }
     Ok(())

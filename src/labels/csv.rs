@@ -11,6 +11,11 @@
 //! list around the tuples, quoted or unquoted fields, fractional pixels (floored), and rows with
 //! any number of tuples. A row whose two names are equal holds labels on that one image.
 //!
+//! With a header row, columns are found by name, as the reference reads its CSVs with pandas:
+//! any order, other columns (such as the unnamed index pandas writes) ignored. With
+//! `ImportOptions::clamp`, points on or past the border (x >= width, y >= height, or negative)
+//! are clamped into the image as the reference's loader does, and counted.
+//!
 //! What the CSV lacks, import fills in: annotator "import" (or `--annotator`), time "",
 //! shown_ms 0, and fp "" (unknown; `wrizz validate` skips the fingerprint check of such labels)
 //! unless the images are given, in which case their sizes are checked and fingerprints filled.
@@ -44,13 +49,64 @@ pub struct ExportReport {
 #[derive(Debug, Clone)]
 pub struct ImportOptions {
     pub annotator: String,
+    /// Clamp points on or past the border into the image (the reference's reading; `wrizz
+    /// import` without `--strict`) instead of rejecting them.
+    pub clamp: bool,
 }
 
 impl Default for ImportOptions {
     fn default() -> Self {
         ImportOptions {
             annotator: "import".to_string(),
+            clamp: false,
         }
+    }
+}
+
+/// What import read: the labels and the points it clamped into their images.
+#[derive(Debug, Clone, Default)]
+pub struct Imported {
+    pub labels: Vec<PairLabel>,
+    /// Points clamped into their image (`ImportOptions::clamp`).
+    pub clamped: usize,
+    /// `file:line` of the first row with a clamped point.
+    pub first_clamped: Option<String>,
+}
+
+/// Where each column is: positions of imageA_name, imageB_name, width, height and labels, and
+/// whether labels is the last column (so an unquoted cell split at its commas is rejoined).
+#[derive(Debug, Clone, Copy)]
+struct Columns {
+    at: [usize; 5],
+    labels_last: bool,
+}
+
+impl Columns {
+    const POSITIONAL: Columns = Columns {
+        at: [0, 1, 2, 3, 4],
+        labels_last: true,
+    };
+
+    /// The columns of a header row, or `None` if the row is not a header (no imageA_name).
+    fn of_header(fields: &[&str], at: &dyn Fn() -> String) -> Result<Option<Columns>> {
+        let find = |name: &str| fields.iter().position(|f| f.eq_ignore_ascii_case(name));
+        if find(HEADER[0]).is_none() {
+            return Ok(None);
+        }
+        let mut cols = [0; 5];
+        for (slot, name) in cols.iter_mut().zip(HEADER) {
+            *slot = find(name).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: header lacks column {name} (needs {})",
+                    at(),
+                    HEADER.join(",")
+                )
+            })?;
+        }
+        Ok(Some(Columns {
+            at: cols,
+            labels_last: cols[4] + 1 == fields.len(),
+        }))
     }
 }
 
@@ -145,12 +201,23 @@ pub fn import_csv(
     opts: &ImportOptions,
     images: Option<&ImageTable>,
 ) -> Result<Vec<PairLabel>> {
+    Ok(import_csv_counted(path, bytes, opts, images)?.labels)
+}
+
+/// `import_csv`, also saying which points were clamped.
+pub fn import_csv_counted(
+    path: &Path,
+    bytes: &[u8],
+    opts: &ImportOptions,
+    images: Option<&ImageTable>,
+) -> Result<Imported> {
     let mut rdr = ::csv::ReaderBuilder::new()
         .has_headers(false)
         .flexible(true)
         .trim(::csv::Trim::All)
         .from_reader(bytes);
-    let mut out = Vec::new();
+    let mut out = Imported::default();
+    let mut columns = Columns::POSITIONAL;
     for (n, rec) in rdr.records().enumerate() {
         let rec =
             rec.with_context(|| format!("{}: row {}: not valid CSV", path.display(), n + 1))?;
@@ -160,20 +227,29 @@ pub fn import_csv(
         if fields.iter().all(|f| f.is_empty()) {
             continue;
         }
-        if n == 0 && fields[0].eq_ignore_ascii_case(HEADER[0]) {
-            continue;
+        if n == 0 {
+            if let Some(c) = Columns::of_header(&fields, &at)? {
+                columns = c;
+                continue;
+            }
         }
-        if fields.len() < 5 {
+        let needed = columns.at.iter().max().expect("five columns") + 1;
+        if fields.len() < needed {
             bail!(
-                "{}: expected 5 columns ({}), found {}",
+                "{}: expected {needed} columns ({}), found {}",
                 at(),
                 HEADER.join(","),
                 fields.len()
             );
         }
+        let field = |k: usize| fields[columns.at[k]];
         // An unquoted labels column was split at its commas: put it back together.
-        let labels_field = fields[4..].join(",");
-        let (a_name, b_name) = (fields[0], fields[1]);
+        let labels_field = if columns.labels_last {
+            fields[columns.at[4]..].join(",")
+        } else {
+            field(4).to_string()
+        };
+        let (a_name, b_name) = (field(0), field(1));
         if a_name.is_empty() || b_name.is_empty() {
             bail!("{}: empty image name", at());
         }
@@ -183,9 +259,10 @@ pub fn import_csv(
                 .filter(|&v| v > 0)
                 .ok_or_else(|| anyhow::anyhow!("{}: {what} {s:?} is not a positive integer", at()))
         };
-        let (width, height) = (num(fields[2], "width")?, num(fields[3], "height")?);
+        let (width, height) = (num(field(2), "width")?, num(field(3), "height")?);
         let tuples = parse_tuples(&labels_field).map_err(|e| anyhow::anyhow!("{}: {e}", at()))?;
-        let endpoint = |idx: u8, x: u32, y: u32| -> Result<Endpoint> {
+        let mut clamped_here = 0;
+        let mut endpoint = |k: usize, idx: u8, x: i64, y: i64| -> Result<Endpoint> {
             let image = if idx == 0 { a_name } else { b_name };
             let fp = match images {
                 None => String::new(),
@@ -198,18 +275,30 @@ pub fn import_csv(
                     Some((_, _, fp)) => fp.clone(),
                 },
             };
+            let inside = |v: i64, size: u32| v.clamp(0, size as i64 - 1);
+            let (cx, cy) = (inside(x, width), inside(y, height));
+            let (x, y) = if opts.clamp {
+                clamped_here += ((cx, cy) != (x, y)) as usize;
+                (cx, cy)
+            } else if x < 0 || y < 0 {
+                bail!("{}: label {k}: pixel ({x}, {y}) is negative", at());
+            } else {
+                (x, y)
+            };
+            // Past u32 only when not clamping; validation below names it as outside.
+            let px = |v: i64| u32::try_from(v).unwrap_or(u32::MAX);
             Ok(Endpoint {
                 image: image.to_string(),
-                x,
-                y,
+                x: px(x),
+                y: px(y),
                 w: width,
                 h: height,
                 fp,
             })
         };
         for (k, t) in tuples.iter().enumerate() {
-            let a = endpoint(t.i, t.x1, t.y1)?;
-            let b = endpoint(t.j, t.x2, t.y2)?;
+            let a = endpoint(k + 1, t.i, t.x1, t.y1)?;
+            let b = endpoint(k + 1, t.j, t.x2, t.y2)?;
             let kind = if a.image == b.image {
                 PairKind::Intra
             } else {
@@ -229,7 +318,11 @@ pub fn import_csv(
             label
                 .validate()
                 .map_err(|e| anyhow::anyhow!("{}: label {}: {e}", at(), k + 1))?;
-            out.push(label);
+            out.labels.push(label);
+        }
+        if clamped_here > 0 {
+            out.clamped += clamped_here;
+            out.first_clamped.get_or_insert_with(at);
         }
     }
     Ok(out)
@@ -239,11 +332,11 @@ pub fn import_csv(
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct CsvTuple {
     pub i: u8,
-    pub x1: u32,
-    pub y1: u32,
+    pub x1: i64,
+    pub y1: i64,
     pub j: u8,
-    pub x2: u32,
-    pub y2: u32,
+    pub x2: i64,
+    pub y2: i64,
     pub t: Ordinal,
 }
 
@@ -303,9 +396,6 @@ fn parse_one(inner: &str) -> std::result::Result<CsvTuple, String> {
             )),
         }
     };
-    let pixel = |s: &str| -> std::result::Result<u32, String> {
-        u32::try_from(int(s)?).map_err(|_| format!("pixel {s} in label ({inner}) is negative"))
-    };
     let t = int(parts[6])?;
     let t = i8::try_from(t)
         .ok()
@@ -313,203 +403,14 @@ fn parse_one(inner: &str) -> std::result::Result<CsvTuple, String> {
         .ok_or_else(|| format!("t must be -1, 0 or 1, got {t} in label ({inner})"))?;
     Ok(CsvTuple {
         i: image(parts[0])?,
-        x1: pixel(parts[1])?,
-        y1: pixel(parts[2])?,
+        x1: int(parts[1])?,
+        y1: int(parts[2])?,
         j: image(parts[3])?,
-        x2: pixel(parts[4])?,
-        y2: pixel(parts[5])?,
+        x2: int(parts[4])?,
+        y2: int(parts[5])?,
         t,
     })
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::labels::format::Point;
-
-    fn lab(kind: PairKind, a: (&str, u32, u32), b: (&str, u32, u32), t: i8) -> PairLabel {
-        let ep = |(image, x, y): (&str, u32, u32)| Endpoint {
-            image: image.into(),
-            x,
-            y,
-            w: 688,
-            h: 550,
-            fp: "sha256:ab".into(),
-        };
-        PairLabel {
-            pair: PairId::of(a.0, Point::new(a.1, a.2), b.0, Point::new(b.1, b.2)),
-            kind,
-            a: ep(a),
-            b: ep(b),
-            answer: Answer::Ordinal(Ordinal::from_t(t).unwrap()),
-            annotator: "ann".into(),
-            time: "2026-01-01T00:00:00.000Z".into(),
-            shown_ms: 9,
-            repeat: false,
-        }
-    }
-
-    // The fields the CSV carries.
-    fn csv_view(l: &PairLabel) -> (String, u32, u32, String, u32, u32, u32, u32, i8, PairKind) {
-        (
-            l.a.image.clone(),
-            l.a.x,
-            l.a.y,
-            l.b.image.clone(),
-            l.b.x,
-            l.b.y,
-            l.a.w,
-            l.a.h,
-            l.answer.ordinal().unwrap().t(),
-            l.kind,
-        )
-    }
-
-    #[test]
-    fn round_trip_keeps_every_csv_field() {
-        let labels = vec![
-            lab(PairKind::Intra, ("a.png", 1, 2), ("a.png", 300, 400), 1),
-            lab(PairKind::Intra, ("b.png", 5, 6), ("b.png", 7, 500), -1),
-            lab(PairKind::Cross, ("a.png", 10, 20), ("b.png", 30, 40), 0),
-            lab(PairKind::Intra, ("c.png", 0, 0), ("c.png", 687, 549), 1),
-            lab(PairKind::Cross, ("c.png", 9, 9), ("d.png", 8, 8), -1),
-        ];
-        let (bytes, report) = export_csv(&labels).unwrap();
-        let text = String::from_utf8(bytes.clone()).unwrap();
-        assert!(text.starts_with("imageA_name,imageB_name,width,height,labels\n"));
-        assert!(
-            text.contains("a.png,b.png,688,550,\"(0,1,2,0,300,400,1);(1,5,6,1,7,500,-1);(0,10,20,1,30,40,0)\""),
-            "{text}"
-        );
-        assert_eq!(
-            (report.full_rows, report.partial_rows, report.labels),
-            (1, 1, 5)
-        );
-        let back = import_csv(Path::new("x.csv"), &bytes, &ImportOptions::default(), None).unwrap();
-        let mut want: Vec<_> = labels.iter().map(csv_view).collect();
-        let mut got: Vec<_> = back.iter().map(csv_view).collect();
-        want.sort();
-        got.sort();
-        assert_eq!(got, want);
-        assert!(back
-            .iter()
-            .all(|l| l.annotator == "import" && l.a.fp.is_empty()));
-        // Same pair ids: they depend only on what the CSV carries.
-        let mut ids: Vec<_> = back.iter().map(|l| l.pair.clone()).collect();
-        let mut orig: Vec<_> = labels.iter().map(|l| l.pair.clone()).collect();
-        ids.sort();
-        orig.sort();
-        assert_eq!(ids, orig);
-    }
-
-    #[test]
-    fn leftover_and_unwritable_labels_are_reported() {
-        let mut skip = lab(PairKind::Intra, ("a.png", 1, 2), ("a.png", 3, 4), 1);
-        skip.answer = Answer::Skip;
-        let mut mixed = lab(PairKind::Cross, ("a.png", 1, 2), ("b.png", 3, 4), 1);
-        mixed.b.w = 100;
-        let labels = vec![
-            lab(PairKind::Intra, ("a.png", 1, 2), ("a.png", 300, 400), 1),
-            lab(PairKind::Intra, ("a.png", 2, 2), ("a.png", 300, 400), 0),
-            lab(PairKind::Cross, ("c.png", 1, 2), ("d.png", 3, 4), 1),
-            skip,
-            mixed,
-        ];
-        let (bytes, r) = export_csv(&labels).unwrap();
-        assert_eq!(r.skipped_not_written, 1);
-        assert_eq!(r.mixed_size_not_written, 1);
-        assert_eq!((r.full_rows, r.partial_rows, r.labels), (0, 3, 3));
-        let text = String::from_utf8(bytes).unwrap();
-        assert!(
-            text.contains("a.png,a.png,688,550,\"(0,1,2,0,300,400,1)\""),
-            "{text}"
-        );
-        let back = import_csv(
-            Path::new("x.csv"),
-            text.as_bytes(),
-            &ImportOptions::default(),
-            None,
-        )
-        .unwrap();
-        assert_eq!(back.len(), 3);
-    }
-
-    #[test]
-    fn import_accepts_brackets_quotes_and_unquoted_rows() {
-        let text = "\
-imageA_name,imageB_name,width,height,labels
-a.png,b.png,10,10,\"[0,1,2,0,3,4,1];[1,1,1,1,5,5,0]\"
-a.png,b.png,10,10,(0,1,2,1,3,4,-1);(1, 2.7, 3, 1, 4, 4, 1)
-a.png,b.png,10,10,\"[(0,1,1,0,2,2,1), ('1','3','3','1','4','4','0')]\"
-'a.png',b.png,10,10,
-";
-        let labels = import_csv(
-            Path::new("x.csv"),
-            text.as_bytes(),
-            &ImportOptions::default(),
-            None,
-        );
-        // A quoted-with-apostrophes name is taken literally by CSV; it is just a name.
-        let labels = labels.unwrap();
-        assert_eq!(labels.len(), 6);
-        assert_eq!(labels[0].kind, PairKind::Intra);
-        assert_eq!(labels[2].kind, PairKind::Cross);
-        assert_eq!(labels[2].answer, Answer::Ordinal(Ordinal::AMore));
-        assert_eq!((labels[3].a.image.as_str(), labels[3].a.x), ("b.png", 2)); // 2.7 floored
-        assert_eq!(labels[5].b.point(), Point::new(4, 4));
-    }
-
-    #[test]
-    fn import_errors_name_file_line_and_reason() {
-        let cases = [
-            ("a.png,b.png,10,10,\"(0,1,2,0,3,4,2)\"\n", "t must be"),
-            ("a.png,b.png,10,10,\"(0,1,2,0,3,4)\"\n", "expected 7"),
-            ("a.png,b.png,10,10,\"(0,11,2,0,3,4,1)\"\n", "outside"),
-            ("a.png,b.png,10,10,\"(2,1,2,0,3,4,1)\"\n", "image index 2"),
-            ("a.png,b.png,ten,10,\"(0,1,2,0,3,4,1)\"\n", "width"),
-            ("a.png,b.png,10\n", "expected 5 columns"),
-            ("a.png,b.png,10,10,\"(0,1,2,0,3,4,1) junk\"\n", "unexpected"),
-        ];
-        for (row, why) in cases {
-            let text = format!("imageA_name,imageB_name,width,height,labels\n{row}");
-            let e = import_csv(
-                Path::new("x.csv"),
-                text.as_bytes(),
-                &ImportOptions::default(),
-                None,
-            )
-            .unwrap_err()
-            .to_string();
-            assert!(
-                e.contains("x.csv:2") && e.contains(why),
-                "{e} (wanted {why})"
-            );
-        }
-    }
-
-    #[test]
-    fn import_with_images_fills_fingerprints_and_checks_sizes() {
-        let mut table = ImageTable::new();
-        table.insert("a.png".into(), (10, 10, "sha256:aa".into()));
-        table.insert("b.png".into(), (10, 12, "sha256:bb".into()));
-        let ok = "a.png,a.png,10,10,(0,1,2,0,3,4,1)\n";
-        let l = import_csv(
-            Path::new("x.csv"),
-            ok.as_bytes(),
-            &ImportOptions::default(),
-            Some(&table),
-        )
-        .unwrap();
-        assert_eq!(l[0].a.fp, "sha256:aa");
-        let bad = "a.png,b.png,10,10,(0,1,2,1,3,4,1)\n";
-        let e = import_csv(
-            Path::new("x.csv"),
-            bad.as_bytes(),
-            &ImportOptions::default(),
-            Some(&table),
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains("b.png is 10x12"), "{e}");
-    }
-}
+mod tests;

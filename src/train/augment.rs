@@ -46,38 +46,16 @@ impl Geometry {
         }
     }
 
-    /// Draws a flip (p 0.5) and a crop (p 0.5) keeping at most 25% off each axis and every point
-    /// in `points` (model pixels) inside the crop.
+    /// Draws a flip (p 0.5) and a crop (p 0.5) as the reference does: each of the four sides
+    /// independently moves in by up to `CROP_SIDE` of its axis, never past a point in `points`
+    /// (model pixels; the caller passes the labelled points of both images of the item).
     pub fn random(rng: &mut impl Rng, size: Size, points: &[(f32, f32)]) -> Geometry {
         let mut g = Geometry::identity(size);
         g.flip = rng.random_bool(0.5);
         if rng.random_bool(0.5) {
-            let axis = |rng: &mut dyn rand::RngCore, full: u32, lo: f32, hi: f32| -> (u32, u32) {
-                let lo = lo.floor().max(0.0) as u32;
-                let hi = (hi.ceil().max(0.0) as u32).min(full - 1);
-                let min_len = ((full as f32 * 0.75).ceil() as u32).max(hi - lo + 1);
-                let len = rng.random_range(min_len..=full);
-                // Start so that [start, start + len) holds [lo, hi] and fits in [0, full).
-                let first = (hi + 1).saturating_sub(len);
-                let last = lo.min(full - len);
-                if first > last {
-                    return (0, full);
-                }
-                (rng.random_range(first..=last), len)
-            };
             let (xs, ys): (Vec<f32>, Vec<f32>) = points.iter().copied().unzip();
-            let min = |v: &[f32], d: f32| v.iter().copied().fold(d, f32::min);
-            let max = |v: &[f32], d: f32| v.iter().copied().fold(d, f32::max);
-            let (x0, w) = axis(rng, size.width, min(&xs, size.width as f32), max(&xs, 0.0));
-            let (y0, h) = axis(
-                rng,
-                size.height,
-                min(&ys, size.height as f32),
-                max(&ys, 0.0),
-            );
-            if points.is_empty() {
-                // Nothing to keep: any crop is fine, the bounds above are the whole image.
-            }
+            let (x0, w) = crop_axis(rng, size.width, &xs);
+            let (y0, h) = crop_axis(rng, size.height, &ys);
             g.crop = (x0, y0, w, h);
         }
         g
@@ -113,46 +91,105 @@ impl Geometry {
     }
 }
 
+/// The most a crop takes off each side, as a fraction of the axis (the reference's factor 0.25,
+/// halved per side).
+pub const CROP_SIDE: f32 = 0.125;
+
+/// One axis of a crop: (start, length). The first kept pixel is drawn from
+/// [0, min(floor(CROP_SIDE x full), lowest point)], the last from
+/// [max(floor((1 - CROP_SIDE) x full), highest point), full - 1], each uniformly (so the right
+/// and bottom sides lose a pixel less than the left and top when the fraction is not whole).
+fn crop_axis(rng: &mut impl Rng, full: u32, coords: &[f32]) -> (u32, u32) {
+    let last_pixel = full - 1;
+    let side = (CROP_SIDE * full as f32) as u32;
+    let lowest = coords
+        .iter()
+        .map(|c| c.floor().clamp(0.0, last_pixel as f32) as u32)
+        .min()
+        .unwrap_or(last_pixel);
+    let highest = coords
+        .iter()
+        .map(|c| c.ceil().clamp(0.0, last_pixel as f32) as u32)
+        .max()
+        .unwrap_or(0);
+    let first = rng.random_range(0..=side.min(lowest));
+    let upper_min = ((1.0 - CROP_SIDE) * full as f32) as u32;
+    let last = rng.random_range(upper_min.min(last_pixel).max(highest).max(first)..=last_pixel);
+    (first, last - first + 1)
+}
+
+/// One of the four colour-jitter operations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum JitterOp {
+    Brightness,
+    Contrast,
+    Saturation,
+    Hue,
+}
+
 /// Colour jitter like torchvision's ColorJitter(brightness=(0.75, 1.75), contrast=0.5,
-/// saturation=0.5, hue=0.1), applied in that fixed order.
+/// saturation=0.5, hue=0.1): the four factors and the order they are applied in, which is drawn
+/// afresh for every call as torchvision does.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Jitter {
     pub brightness: f32,
     pub contrast: f32,
     pub saturation: f32,
     pub hue: f32,
+    pub order: [JitterOp; 4],
 }
 
 impl Jitter {
-    /// With probability 0.5 a random jitter, else none.
+    /// The order the factors are listed in (torchvision's before it shuffles).
+    pub const LISTED: [JitterOp; 4] = [
+        JitterOp::Brightness,
+        JitterOp::Contrast,
+        JitterOp::Saturation,
+        JitterOp::Hue,
+    ];
+
+    /// With probability 0.5 a random jitter (factors and order), else none.
     pub fn random(rng: &mut impl Rng) -> Option<Jitter> {
-        rng.random_bool(0.5).then(|| Jitter {
-            brightness: rng.random_range(0.75..=1.75),
-            contrast: rng.random_range(0.5..=1.5),
-            saturation: rng.random_range(0.5..=1.5),
-            hue: rng.random_range(-0.1..=0.1),
+        use rand::seq::SliceRandom;
+        rng.random_bool(0.5).then(|| {
+            let mut order = Self::LISTED;
+            order.shuffle(rng);
+            Jitter {
+                brightness: rng.random_range(0.75..=1.75),
+                contrast: rng.random_range(0.5..=1.5),
+                saturation: rng.random_range(0.5..=1.5),
+                hue: rng.random_range(-0.1..=0.1),
+                order,
+            }
         })
     }
 
-    /// Jitters RGB values in [0, 1], in place.
+    /// Jitters RGB values in [0, 1], in place, one whole-image operation at a time in `order`.
     pub fn apply(&self, rgb: &mut [[f32; 3]]) {
         let gray = |p: &[f32; 3]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
-        for p in rgb.iter_mut() {
-            for c in p.iter_mut() {
-                *c = (*c * self.brightness).clamp(0.0, 1.0);
-            }
-        }
-        let mean = rgb.iter().map(gray).sum::<f32>() / rgb.len().max(1) as f32;
-        for p in rgb.iter_mut() {
-            for c in p.iter_mut() {
-                *c = (mean + self.contrast * (*c - mean)).clamp(0.0, 1.0);
-            }
-            let g = gray(p);
-            for c in p.iter_mut() {
-                *c = (g + self.saturation * (*c - g)).clamp(0.0, 1.0);
-            }
-            if self.hue != 0.0 {
-                *p = shift_hue(*p, self.hue);
+        let blend = |c: f32, with: f32, factor: f32| (with + factor * (c - with)).clamp(0.0, 1.0);
+        for op in self.order {
+            match op {
+                JitterOp::Brightness => rgb
+                    .iter_mut()
+                    .flatten()
+                    .for_each(|c| *c = blend(*c, 0.0, self.brightness)),
+                JitterOp::Contrast => {
+                    // Against the mean grey of the image as it is at this point.
+                    let mean = rgb.iter().map(gray).sum::<f32>() / rgb.len().max(1) as f32;
+                    rgb.iter_mut()
+                        .flatten()
+                        .for_each(|c| *c = blend(*c, mean, self.contrast));
+                }
+                JitterOp::Saturation => rgb.iter_mut().for_each(|p| {
+                    let g = gray(p);
+                    p.iter_mut()
+                        .for_each(|c| *c = blend(*c, g, self.saturation));
+                }),
+                JitterOp::Hue if self.hue != 0.0 => {
+                    rgb.iter_mut().for_each(|p| *p = shift_hue(*p, self.hue))
+                }
+                JitterOp::Hue => {}
             }
         }
     }
@@ -244,15 +281,14 @@ fn augment_item(
     let mut geometries = [Geometry::identity(size); 2];
     let slot_of = |img: usize| if img == item.images[0] { 0 } else { 1 };
     if augment {
-        for (slot, g) in geometries.iter_mut().enumerate() {
-            let img = item.images[slot];
-            let points: Vec<(f32, f32)> = item
-                .pairs
-                .iter()
-                .flat_map(|p| [(p.a_image, p.a), (p.b_image, p.b)])
-                .filter(|(i, _)| *i == img)
-                .map(|(i, pt)| to_model(pt, cache.source_sizes[i], size))
-                .collect();
+        // As the reference: each image's crop keeps the labelled points of both images.
+        let points: Vec<(f32, f32)> = item
+            .pairs
+            .iter()
+            .flat_map(|p| [(p.a_image, p.a), (p.b_image, p.b)])
+            .map(|(i, pt)| to_model(pt, cache.source_sizes[i], size))
+            .collect();
+        for g in geometries.iter_mut() {
             *g = Geometry::random(rng, size, &points);
         }
     }
@@ -406,6 +442,99 @@ mod tests {
     }
 
     #[test]
+    fn crop_sides_stay_within_an_eighth_and_keep_every_point() {
+        // At 240x424: at most floor(0.125 x 424) = 53 px off the left, the last kept column at
+        // least floor(0.875 x 424) = 371; 30 off the top, the last kept row at least 210.
+        let size = Size {
+            height: 240,
+            width: 424,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (mut lefts, mut rights) = (std::collections::BTreeSet::new(), Vec::new());
+        let mut corners = [false; 4];
+        let mut cropped = 0;
+        for i in 0..4000 {
+            // Half the draws without points (the bounds alone), half with points anywhere.
+            let pts: Vec<(f32, f32)> = if i % 2 == 0 {
+                vec![]
+            } else {
+                (0..3)
+                    .map(|_| (rng.random_range(0.0..423.0), rng.random_range(0.0..239.0)))
+                    .collect()
+            };
+            let g = Geometry::random(&mut rng, size, &pts);
+            let (x0, y0, w, h) = g.crop;
+            if (w, h) == (size.width, size.height) {
+                continue;
+            }
+            cropped += 1;
+            let (x1, y1) = (x0 + w - 1, y0 + h - 1);
+            assert!(
+                x0 <= 53 && x1 >= 371 && x1 <= 423,
+                "case {i}: x {x0}..={x1}"
+            );
+            assert!(
+                y0 <= 30 && y1 >= 210 && y1 <= 239,
+                "case {i}: y {y0}..={y1}"
+            );
+            for p in &pts {
+                assert!(
+                    p.0 >= x0 as f32 && p.0 <= x1 as f32 && p.1 >= y0 as f32 && p.1 <= y1 as f32,
+                    "case {i}: point {p:?} cut off by {:?}",
+                    g.crop
+                );
+            }
+            if pts.is_empty() {
+                lefts.insert(x0);
+                rights.push(x1);
+                // Each side is drawn on its own: a small or large left cut with a small or
+                // large right cut, all four.
+                corners[(x0 < 27) as usize * 2 + (x1 > 397) as usize] = true;
+            }
+        }
+        assert!(cropped > 1700, "p 0.5: {cropped} of 4000 cropped");
+        assert_eq!(lefts.len(), 54, "every left offset 0..=53 is drawn");
+        assert!(rights.contains(&371) && rights.contains(&423));
+        assert!(corners.iter().all(|&c| c), "{corners:?}");
+    }
+
+    #[test]
+    fn jitter_order_is_drawn_per_call_and_followed() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let orders: std::collections::HashSet<String> = (0..2000)
+            .filter_map(|_| Jitter::random(&mut rng))
+            .map(|j| format!("{:?}", j.order))
+            .collect();
+        assert_eq!(
+            orders.len(),
+            24,
+            "every order of the four operations occurs"
+        );
+        // Two greys, brightness 1.5 and contrast 0.5, by hand. Brightness first: 1.0 (clipped
+        // from 1.2) and 0.3, mean 0.65, then 0.825 and 0.475. Contrast first: mean 0.5, 0.65 and
+        // 0.35, then 0.975 and 0.525.
+        let jitter = |order: [JitterOp; 4]| {
+            let mut px = vec![[0.8f32; 3], [0.2; 3]];
+            Jitter {
+                brightness: 1.5,
+                contrast: 0.5,
+                saturation: 1.0,
+                hue: 0.0,
+                order,
+            }
+            .apply(&mut px);
+            [px[0][0], px[1][0]]
+        };
+        use JitterOp::*;
+        let close =
+            |a: [f32; 2], b: [f32; 2]| (a[0] - b[0]).abs() < 1e-5 && (a[1] - b[1]).abs() < 1e-5;
+        let b_first = jitter([Brightness, Contrast, Saturation, Hue]);
+        assert!(close(b_first, [0.825, 0.475]), "{b_first:?}");
+        let c_first = jitter([Hue, Contrast, Saturation, Brightness]);
+        assert!(close(c_first, [0.975, 0.525]), "{c_first:?}");
+    }
+
+    #[test]
     fn batch_indices_follow_flip_to_the_marks() {
         // Two images with marks; the whole augmented batch keeps the labels on the red pixels.
         let cache = ImageCache {
@@ -450,6 +579,7 @@ mod tests {
             contrast: 1.5,
             saturation: 1.5,
             hue: 0.1,
+            order: Jitter::LISTED,
         }
         .apply(&mut px);
         assert!(px.iter().flatten().all(|v| (0.0..=1.0).contains(v)));

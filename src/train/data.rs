@@ -231,33 +231,78 @@ pub fn make_items(pairs: &[Pair]) -> Vec<Item> {
     out
 }
 
-/// How many times each item appears in an epoch so inequality labels are not outnumbered by
-/// equalities: items holding an inequality are repeated round(equalities / inequalities) times,
-/// between 1 and 4.
-pub fn rebalance_repeats(items: &[Item]) -> Vec<usize> {
-    let (mut eq, mut ne) = (0usize, 0usize);
-    for p in items.iter().flat_map(|i| &i.pairs) {
-        if p.t == 0 {
-            eq += 1
-        } else {
-            ne += 1
-        }
-    }
-    let factor = if ne == 0 {
-        1
-    } else {
-        ((eq as f64 / ne as f64).round() as usize).clamp(1, 4)
+/// Image pairs (items) by the class of their labels, as the reference counts its CSV rows.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RowCounts {
+    /// Items whose labels are mostly equalities (a tie counts as equal).
+    pub equal: usize,
+    /// Items whose labels are mostly inequalities.
+    pub inequal: usize,
+}
+
+/// What rebalancing did: the items by class before it and in one epoch after it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RebalanceCounts {
+    pub before: RowCounts,
+    pub after: RowCounts,
+}
+
+/// One epoch's items before shuffling (indices into the items, repeats included) and the counts.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rebalanced {
+    pub order: Vec<usize>,
+    pub counts: RebalanceCounts,
+}
+
+/// Whether an item counts as an equality item: the mode of its labels' equality, ties equal
+/// (the reference takes the smallest mode, and equality is its class 0).
+pub fn is_equal_item(item: &Item) -> bool {
+    let equal = item.pairs.iter().filter(|p| p.t == 0).count();
+    2 * equal >= item.pairs.len()
+}
+
+/// Oversamples the minority class of items up to exactly the majority's count, as the
+/// reference does once at load: the minority items are stacked ceil(excess / minority) times
+/// and `excess` of those copies drawn without replacement (so no item is repeated more than once
+/// beyond any other). Nothing is added when a class is empty. `seed` fixes the draw.
+pub fn rebalance(items: &[Item], seed: u64) -> Rebalanced {
+    let (equal, inequal): (Vec<usize>, Vec<usize>) =
+        (0..items.len()).partition(|&i| is_equal_item(&items[i]));
+    let before = RowCounts {
+        equal: equal.len(),
+        inequal: inequal.len(),
     };
-    items
-        .iter()
-        .map(|i| {
-            if i.pairs.iter().any(|p| p.t != 0) {
-                factor
-            } else {
-                1
-            }
-        })
-        .collect()
+    let mut order: Vec<usize> = (0..items.len()).collect();
+    let minority = if equal.len() < inequal.len() {
+        &equal
+    } else {
+        &inequal
+    };
+    let excess = equal.len().abs_diff(inequal.len());
+    if !minority.is_empty() && excess > 0 {
+        let copies = excess.div_ceil(minority.len());
+        let stacked: Vec<usize> = std::iter::repeat_n(minority, copies)
+            .flatten()
+            .copied()
+            .collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        order.extend(
+            rand::seq::index::sample(&mut rng, stacked.len(), excess)
+                .into_iter()
+                .map(|k| stacked[k]),
+        );
+    }
+    let after_equal = order.iter().filter(|&&i| is_equal_item(&items[i])).count();
+    Rebalanced {
+        counts: RebalanceCounts {
+            before,
+            after: RowCounts {
+                equal: after_equal,
+                inequal: order.len() - after_equal,
+            },
+        },
+        order,
+    }
 }
 
 /// Reads every label file given (shards, merged labels files, directories of shards).
@@ -298,8 +343,117 @@ mod tests {
         assert_eq!(items[0].pairs.len(), 3);
         assert_eq!(items[1].images, [2, 3]);
         assert_eq!(items[2].images, [4, 4]);
-        // 5 equalities vs 1 inequality: the item with the inequality appears 4 times (the cap).
-        assert_eq!(rebalance_repeats(&items), vec![4, 1, 1]);
+        // Item 0 holds one inequality and two equalities: mostly equal, like the other two.
+        // Every item is in the majority, so nothing is added.
+        let r = rebalance(&items, 0);
+        assert_eq!(r.order, vec![0, 1, 2]);
+        assert_eq!(
+            r.counts.before,
+            RowCounts {
+                equal: 3,
+                inequal: 0
+            }
+        );
+        assert_eq!(r.counts.after, r.counts.before);
+    }
+
+    /// Items of a small reference CSV, one item per row (each row is its own image couple).
+    fn csv_items(text: &str) -> Vec<Item> {
+        let labels = crate::labels::csv::import_csv(
+            Path::new("small.csv"),
+            text.as_bytes(),
+            &Default::default(),
+            None,
+        )
+        .unwrap();
+        let (mut names, mut index) = (Vec::new(), HashMap::new());
+        let pairs: Vec<Pair> = resolve_pairs(&labels, &mut names, &mut index)
+            .into_iter()
+            .map(|s| s.0)
+            .collect();
+        make_items(&pairs)
+    }
+
+    #[test]
+    fn rebalance_counts_rows_by_mode_and_fills_the_minority() {
+        // Row classes by hand: 1 = two equalities of three (equal); 2 = two inequalities
+        // (inequal); 3 = one of each, a tie (equal); 4 = all equal; 5 = one inequality.
+        let items = csv_items(
+            "imageA_name,imageB_name,width,height,labels
+a.png,b.png,10,10,\"(0,1,1,0,2,2,0);(1,1,1,1,2,2,1);(0,3,3,1,4,4,0)\"
+c.png,d.png,10,10,\"(0,1,1,0,2,2,1);(1,1,1,1,2,2,-1);(0,3,3,1,4,4,0)\"
+e.png,f.png,10,10,\"(0,1,1,0,2,2,0);(0,3,3,1,4,4,-1)\"
+g.png,h.png,10,10,\"(0,1,1,0,2,2,0);(1,1,1,1,2,2,0);(0,3,3,1,4,4,0)\"
+i.png,j.png,10,10,\"(0,3,3,1,4,4,1)\"
+",
+        );
+        assert_eq!(items.len(), 5);
+        let inequal: Vec<bool> = items.iter().map(|i| !is_equal_item(i)).collect();
+        assert_eq!(inequal.iter().filter(|&&x| x).count(), 2);
+        for seed in 0..10 {
+            let r = rebalance(&items, seed);
+            assert_eq!(
+                r.counts.before,
+                RowCounts {
+                    equal: 3,
+                    inequal: 2
+                }
+            );
+            assert_eq!(
+                r.counts.after,
+                RowCounts {
+                    equal: 3,
+                    inequal: 3
+                }
+            );
+            assert_eq!(&r.order[..5], &[0, 1, 2, 3, 4], "every row once first");
+            assert!(
+                inequal[r.order[5]],
+                "the one added row is an inequality row"
+            );
+        }
+        // Draws without replacement from the stacked copies: 5 equal against 2 inequal rows adds
+        // 3 from two copies of each, so each inequal row comes 2 or 3 times, never 1 or 4.
+        let p = |t: i8| Pair {
+            a_image: 0,
+            a: (0, 0),
+            b_image: 0,
+            b: (1, 1),
+            t,
+        };
+        let item = |t: i8| Item {
+            images: [0, 0],
+            pairs: vec![p(t)],
+        };
+        let items: Vec<Item> = [0, 0, 1, 0, 0, -1, 0].into_iter().map(item).collect();
+        let mut seen = std::collections::BTreeSet::new();
+        for seed in 0..50 {
+            let r = rebalance(&items, seed);
+            assert_eq!(
+                r.counts.after,
+                RowCounts {
+                    equal: 5,
+                    inequal: 5
+                }
+            );
+            let times = |i: usize| r.order.iter().filter(|&&k| k == i).count();
+            assert!((2..=3).contains(&times(2)) && (2..=3).contains(&times(5)));
+            assert_eq!(times(2) + times(5), 5);
+            seen.insert(r.order[7..].to_vec());
+        }
+        assert!(seen.len() > 1, "the draw depends on the seed");
+        // One class empty: nothing to oversample from.
+        let r = rebalance(&items[..2], 1);
+        assert_eq!(
+            (r.order.len(), r.counts.after),
+            (
+                2,
+                RowCounts {
+                    equal: 2,
+                    inequal: 0
+                }
+            )
+        );
     }
 
     #[test]

@@ -1,18 +1,20 @@
 //! A run's data: its label files loaded and resolved, the images decoded once, the validation
-//! split, and the training items with their repeats per epoch.
+//! split, and the training items with the rebalanced order of an epoch (drawn once, at load).
 
 use anyhow::{bail, Result};
 use std::collections::HashMap;
 
 use super::checkpoint::{self, LabelFile};
 use super::config::TrainConfig;
-use super::data::{self, ImageCache, ImageSplit, Item, Pair};
+use super::data::{self, ImageCache, ImageSplit, Item, Pair, RebalanceCounts, Rebalanced};
 use super::seeds::{self, derive_seed};
 use crate::labels::format::PairLabel;
 
 pub struct Dataset {
     pub cache: ImageCache,
     pub train_items: Vec<Item>,
+    /// `train_items` rebalanced as the reference does (whether or not the run rebalances).
+    pub rebalanced: Rebalanced,
     pub val_pairs: Vec<Pair>,
     /// The label files and their hashes, for the sidecars (and the resume check).
     pub label_files: Vec<LabelFile>,
@@ -75,9 +77,12 @@ impl Dataset {
             train_pairs = split.train;
             val_pairs = split.val;
         }
+        let train_items = data::make_items(&train_pairs);
+        let rebalanced = data::rebalance(&train_items, derive_seed(cfg.seed, &[seeds::REBALANCE]));
         Ok(Dataset {
             cache,
-            train_items: data::make_items(&train_pairs),
+            train_items,
+            rebalanced,
             val_pairs,
             label_files: checkpoint::hash_label_files(&cfg.labels)?,
             val_files: checkpoint::hash_label_files(&cfg.val_labels)?,
@@ -85,18 +90,27 @@ impl Dataset {
     }
 
     /// One epoch's items before shuffling, as indices into `train_items`: each once, or with
-    /// `rebalance` items holding inequalities repeated.
+    /// `rebalance` the minority class's items oversampled to the majority's count.
     pub fn epoch_items(&self, rebalance: bool) -> Vec<usize> {
-        let repeats = if rebalance {
-            data::rebalance_repeats(&self.train_items)
+        if rebalance {
+            self.rebalanced.order.clone()
         } else {
-            vec![1; self.train_items.len()]
-        };
-        repeats
-            .iter()
-            .enumerate()
-            .flat_map(|(i, &r)| std::iter::repeat_n(i, r))
-            .collect()
+            (0..self.train_items.len()).collect()
+        }
+    }
+
+    /// Image pairs (items) by class before and after rebalancing; without `rebalance` the after
+    /// counts are the before counts.
+    pub fn rebalance_counts(&self, rebalance: bool) -> RebalanceCounts {
+        let counts = self.rebalanced.counts;
+        if rebalance {
+            counts
+        } else {
+            RebalanceCounts {
+                after: counts.before,
+                ..counts
+            }
+        }
     }
 }
 

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use tch::Device;
 
 use super::checkpoint::Loaded;
-use super::data::ImageCache;
+use super::data::{ImageCache, Size};
 use super::fold::FoldedNet;
 use super::infer;
 use super::model::Precision;
@@ -63,6 +63,22 @@ pub struct Written {
     pub map: PathBuf,
 }
 
+/// Which files `predict_images_as` writes per image.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Outputs {
+    /// `<stem>.heatmap.png`, `<stem>.overlay.png`, `<stem>.trav.png`.
+    pub png: bool,
+    /// `<stem>.npy`: the float32 map at network resolution, H x W, row-major.
+    pub npy: bool,
+}
+
+/// What `predict_images_as` wrote for one image.
+pub struct WrittenAs {
+    pub source: PathBuf,
+    pub png: Option<Written>,
+    pub npy: Option<PathBuf>,
+}
+
 /// For each image: `<stem>.heatmap.png`, `<stem>.overlay.png` (both at the image's size) and
 /// `<stem>.trav.png` (8-bit grayscale, v / 255 = predicted traversability) in `out_dir`.
 /// The model runs with BatchNorm folded, in `precision`.
@@ -73,6 +89,27 @@ pub fn predict_images(
     device: Device,
     precision: Precision,
 ) -> Result<Vec<Written>> {
+    let png_only = Outputs {
+        png: true,
+        npy: false,
+    };
+    Ok(
+        predict_images_as(model, images, out_dir, device, precision, png_only)?
+            .into_iter()
+            .filter_map(|w| w.png)
+            .collect(),
+    )
+}
+
+/// `predict_images` writing the chosen `outputs`.
+pub fn predict_images_as(
+    model: &Loaded,
+    images: &[PathBuf],
+    out_dir: &Path,
+    device: Device,
+    precision: Precision,
+    outputs: Outputs,
+) -> Result<Vec<WrittenAs>> {
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let size = model.sidecar.size;
     let net = FoldedNet::new(&model.net, precision);
@@ -82,37 +119,81 @@ pub fn predict_images(
         let cache = ImageCache::load_paths(chunk, names, size)?;
         let idx: Vec<usize> = (0..chunk.len()).collect();
         let maps = infer::predict_cached(&net, &cache, &idx, device, 8);
-        for (k, src) in chunk.iter().enumerate() {
-            let photo = crate::images::load_rgb(src)?;
-            let (w, h) = photo.dimensions();
-            let heat_small = heatmap(&maps[k], size.width, size.height);
-            let heat = crate::images::resize_rgb(&heat_small, w, h);
-            let gray = GrayImage::from_fn(size.width, size.height, |x, y| {
-                Luma([
-                    (maps[k][(y * size.width + x) as usize].clamp(0.0, 1.0) * 255.0).round() as u8,
-                ])
-            });
+        for (src, map) in chunk.iter().zip(&maps) {
             let stem = src
                 .file_stem()
                 .unwrap_or_default()
                 .to_string_lossy()
                 .into_owned();
-            let out = Written {
-                source: src.clone(),
-                heatmap: out_dir.join(format!("{stem}.heatmap.png")),
-                overlay: out_dir.join(format!("{stem}.overlay.png")),
-                map: out_dir.join(format!("{stem}.trav.png")),
+            let png = match outputs.png {
+                true => Some(write_pngs(src, map, size, out_dir, &stem)?),
+                false => None,
             };
-            save_atomic(&out.heatmap, &image::DynamicImage::ImageRgb8(heat.clone()))?;
-            save_atomic(
-                &out.overlay,
-                &image::DynamicImage::ImageRgb8(overlay(&photo, &heat)),
-            )?;
-            save_atomic(&out.map, &image::DynamicImage::ImageLuma8(gray))?;
-            written.push(out);
+            let npy = match outputs.npy {
+                true => {
+                    let path = out_dir.join(format!("{stem}.npy"));
+                    let shape = [size.height as usize, size.width as usize];
+                    crate::fsio::write_atomic(&path, &npy_f32(shape, map))?;
+                    Some(path)
+                }
+                false => None,
+            };
+            written.push(WrittenAs {
+                source: src.clone(),
+                png,
+                npy,
+            });
         }
     }
     Ok(written)
+}
+
+/// The three PNGs of one image's map (`size` values, row-major).
+fn write_pngs(src: &Path, map: &[f32], size: Size, out_dir: &Path, stem: &str) -> Result<Written> {
+    let photo = crate::images::load_rgb(src)?;
+    let (w, h) = photo.dimensions();
+    let heat_small = heatmap(map, size.width, size.height);
+    let heat = crate::images::resize_rgb(&heat_small, w, h);
+    let gray = GrayImage::from_fn(size.width, size.height, |x, y| {
+        Luma([(map[(y * size.width + x) as usize].clamp(0.0, 1.0) * 255.0).round() as u8])
+    });
+    let out = Written {
+        source: src.to_path_buf(),
+        heatmap: out_dir.join(format!("{stem}.heatmap.png")),
+        overlay: out_dir.join(format!("{stem}.overlay.png")),
+        map: out_dir.join(format!("{stem}.trav.png")),
+    };
+    save_atomic(&out.heatmap, &image::DynamicImage::ImageRgb8(heat.clone()))?;
+    save_atomic(
+        &out.overlay,
+        &image::DynamicImage::ImageRgb8(overlay(&photo, &heat)),
+    )?;
+    save_atomic(&out.map, &image::DynamicImage::ImageLuma8(gray))?;
+    Ok(out)
+}
+
+/// A float32 array as a `.npy` file (format version 1.0, little-endian, C order). The header is
+/// a few lines, so no crate: magic, version, header length, then the dict padded with spaces
+/// and a newline so the data starts at a multiple of 64 bytes.
+pub fn npy_f32(shape: [usize; 2], data: &[f32]) -> Vec<u8> {
+    assert_eq!(shape[0] * shape[1], data.len(), "shape matches the data");
+    let dict = format!(
+        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, {}), }}",
+        shape[0], shape[1]
+    );
+    const PREAMBLE: usize = 10; // magic (6), version (2), header length (2)
+    let padded = (PREAMBLE + dict.len() + 1).div_ceil(64) * 64;
+    let header_len = padded - PREAMBLE;
+    let mut out = Vec::with_capacity(padded + 4 * data.len());
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(header_len as u16).to_le_bytes());
+    out.extend_from_slice(dict.as_bytes());
+    out.resize(padded - 1, b' ');
+    out.push(b'\n');
+    for v in data {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
 }
 
 fn save_atomic(path: &Path, img: &image::DynamicImage) -> Result<()> {
@@ -138,5 +219,23 @@ mod tests {
         assert_eq!(colour(f32::NAN), colour(0.0));
         let hm = heatmap(&[0.0, 1.0], 2, 1);
         assert_eq!(*hm.get_pixel(1, 0), high);
+    }
+
+    #[test]
+    fn npy_header_is_numpy_v1_and_data_follows_aligned() {
+        let bytes = npy_f32([2, 3], &[0.0, 0.5, 1.0, 0.25, -1.0, 2.0]);
+        assert_eq!(&bytes[..8], b"\x93NUMPY\x01\x00");
+        let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+        assert_eq!((10 + header_len) % 64, 0);
+        let header = std::str::from_utf8(&bytes[10..10 + header_len]).unwrap();
+        assert_eq!(
+            header.trim_end(),
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }"
+        );
+        assert!(header.ends_with('\n'));
+        let data = &bytes[10 + header_len..];
+        assert_eq!(data.len(), 24);
+        assert_eq!(&data[4..8], &0.5f32.to_le_bytes());
+        assert_eq!(&data[20..24], &2.0f32.to_le_bytes());
     }
 }

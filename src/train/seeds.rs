@@ -7,6 +7,7 @@ pub const SPLIT: u64 = 1;
 pub const SHUFFLE: u64 = 2;
 pub const BATCH: u64 = 3;
 pub const TORCH: u64 = 4;
+pub const REBALANCE: u64 = 5;
 
 /// A seed for one purpose and position (e.g. `[BATCH, epoch, batch]`) derived from the run's
 /// seed by splitmix64 mixing.
