@@ -62,11 +62,14 @@ pub fn load_label_files<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<LabelSource>>
     files.par_iter().map(|p| load_one(p)).collect()
 }
 
-/// All effective labels of `load_label_files`, concatenated (no dedup: see `merge` for that).
+/// All effective labels of `load_label_files` to train on, concatenated (no dedup: see `merge`
+/// for that). Repeat answers are left out: they check an annotator against themself and would
+/// otherwise count a pair twice.
 pub fn load_labels<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<PairLabel>> {
     Ok(load_label_files(paths)?
         .into_iter()
         .flat_map(|s| s.labels)
+        .filter(|l| !l.repeat)
         .collect())
 }
 
@@ -256,7 +259,7 @@ pub fn write_labels_file(path: &Path, labels: &[PairLabel]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::labels::format::{Answer, Endpoint, Ordinal, PairId, PairKind, Point};
+    use crate::labels::format::{Answer, Endpoint, Ordinal, PairId, PairKind, Point, Record};
 
     #[test]
     fn hand_encoder_writes_exactly_what_serde_writes() {
@@ -324,5 +327,40 @@ mod tests {
         .unwrap();
         let e = read_labels_file(&p).unwrap_err().to_string();
         assert!(e.contains("schema 3"), "{e}");
+    }
+
+    #[test]
+    fn training_labels_leave_repeat_answers_out() {
+        let dir = tempfile::tempdir().unwrap();
+        let ep = |x: u32| Endpoint {
+            image: "a.png".into(),
+            x,
+            y: 1,
+            w: 8,
+            h: 8,
+            fp: "sha256:0f".into(),
+        };
+        let first = PairLabel {
+            pair: PairId::of("a.png", Point::new(0, 1), "a.png", Point::new(5, 1)),
+            kind: PairKind::Intra,
+            a: ep(0),
+            b: ep(5),
+            answer: Answer::Ordinal(Ordinal::AMore),
+            annotator: "ann".into(),
+            time: "2026-12-13T06:00:00.123Z".into(),
+            shown_ms: 900,
+            repeat: false,
+        };
+        let again = PairLabel {
+            answer: Answer::Ordinal(Ordinal::Equal),
+            time: "2026-12-13T06:01:00.123Z".into(),
+            repeat: true,
+            ..first.clone()
+        };
+        let mut w = super::shard::ShardWriter::create(dir.path(), "ann").unwrap();
+        w.append(&Record::Label(first.clone())).unwrap();
+        w.append(&Record::Label(again)).unwrap();
+        drop(w);
+        assert_eq!(load_labels(&[dir.path()]).unwrap(), vec![first]);
     }
 }
