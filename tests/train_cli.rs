@@ -425,3 +425,86 @@ fn plan_stands_in_for_images_from_another_directory() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--images") && err.contains("--plan"), "{err}");
 }
+
+#[test]
+fn dry_run_prints_the_plan_without_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let mut args = vec![
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--epochs",
+        "12",
+        "--lr-step",
+        "5",
+        "--dry-run",
+        "--json",
+    ];
+    args.extend_from_slice(TINY);
+    let plan: serde_json::Value = serde_json::from_str(&ok(&args)).unwrap();
+    let list = |k: &str| -> Vec<f64> {
+        plan[k]
+            .as_array()
+            .unwrap_or_else(|| panic!("{k} missing: {plan}"))
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    // The ramp of R = 10 epochs: 10 exp(-5 (1 - 1/10)^2) at epoch 1, 10 from epoch 10 on; the
+    // EMA decay 0.99 through epoch 10, 0.999 after.
+    let beta = list("beta_by_epoch");
+    assert_eq!(beta.len(), 12);
+    assert!((beta[0] - 10.0 * (-4.05f64).exp()).abs() < 1e-9, "{beta:?}");
+    assert_eq!((beta[9], beta[10]), (10.0, 10.0));
+    let decay = list("ema_decay_by_epoch");
+    assert_eq!((decay[0], decay[9], decay[10]), (0.99, 0.99, 0.999));
+    // StepLR every 5 epochs.
+    let lr = list("lr_by_epoch");
+    assert_eq!(lr.len(), 12);
+    assert!(
+        (lr[4] - 1e-3).abs() < 1e-12 && (lr[5] - 1e-4).abs() < 1e-12,
+        "{lr:?}"
+    );
+    let n = |k: &str| {
+        plan[k]
+            .as_u64()
+            .unwrap_or_else(|| panic!("{k} missing: {plan}"))
+    };
+    let labels_file: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&labels).unwrap()).unwrap();
+    let stored = labels_file["labels"].as_array().unwrap().len() as u64;
+    assert_eq!(n("labels_intra") + n("labels_cross"), stored);
+    assert!(n("labels_cross") > 0 && n("labels_intra") > 0, "{plan}");
+    assert_eq!(n("rows_equal") + n("rows_inequal"), n("rows_after"));
+    assert_eq!(n("rows_equal_before") + n("rows_inequal_before"), n("rows"));
+    assert!(n("rows_after") >= n("rows"), "{plan}");
+    assert_eq!(n("steps_per_epoch"), n("rows_after").div_ceil(2));
+    assert!(n("val_pairs") > 0, "{plan}");
+
+    // The text form says the same; student-only has no ramp; nothing was written.
+    let mut args = vec![
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--no-mean-teacher",
+        "--dry-run",
+    ];
+    args.extend_from_slice(TINY);
+    let text = ok(&args);
+    assert!(
+        text.contains(&format!("steps per epoch: {}", n("steps_per_epoch")))
+            && text.contains("lr by epoch:")
+            && !text.contains("beta by epoch"),
+        "{text}"
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        2,
+        "a dry run writes no run directory"
+    );
+}

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 /// Arguments of `wrizz demo`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Synthesises scenes with known traversability, plans point pairs on them, answers them with a simulated annotator, trains on CPU at a reduced resolution and prints the HDR of the untrained and the trained model on held-out scenes. Everything goes under --out (default demo-out/)."
+    after_help = "Synthesises scenes with known traversability, plans point pairs on them, answers them with a simulated annotator, trains on CPU at a reduced resolution (the paper's method, mean teacher, unless --no-mean-teacher) and prints the HDR of the untrained and the trained model on held-out scenes. Everything goes under --out (default demo-out/)."
 )]
 pub struct Args {
     /// Output directory (scenes, labels, run, heatmaps).
@@ -17,9 +17,9 @@ pub struct Args {
     /// Training scenes (test scenes are a third of this).
     #[arg(long, default_value_t = 48)]
     pub scenes: u64,
-    /// Train with the mean teacher (slower; pays off on long runs, not in a short demo).
+    /// Train the student alone (the paper's INIT variant) instead of with the mean teacher.
     #[arg(long)]
-    pub mean_teacher: bool,
+    pub no_mean_teacher: bool,
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
 }
@@ -37,7 +37,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.epochs = args.epochs;
     cfg.train_scenes = args.scenes;
     cfg.test_scenes = (args.scenes / 3).max(2);
-    cfg.mean_teacher = args.mean_teacher;
+    cfg.mean_teacher = !args.no_mean_teacher;
     cfg.seed = args.seed;
     let stop = super::train::stop_flag()?;
     let r = run(&cfg, stop, &|m| println!("{m}"))?;

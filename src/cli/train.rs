@@ -2,7 +2,9 @@
 
 use std::path::PathBuf;
 
-use crate::train::config::{DeviceChoice, LossKind, Precision, Size, TrainConfig};
+use crate::train::config::{
+    BestBy, DeviceChoice, LossKind, Precision, Size, TeacherNorm, TrainConfig,
+};
 
 /// The message for commands that need libtorch in a build without it.
 pub const NO_TRAIN_FEATURE: &str =
@@ -34,7 +36,7 @@ fn defaults() -> TrainConfig {
 /// Arguments of `wrizz train`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  wrizz train --images data/images --labels labels/ --out runs/first\n\nWrites RUN_DIR/best.safetensors (best validation HDR) and RUN_DIR/last.safetensors, each with a .json sidecar. Ctrl-C writes a checkpoint and stops; continue with --resume RUN_DIR (with the same flags)."
+    after_help = "Example:\n  wrizz train --images data/images --labels labels/ --out runs/first\n\nWrites RUN_DIR/best.safetensors (the best validation result, per --best-by) and RUN_DIR/last.safetensors, each with a .json sidecar. Ctrl-C writes a checkpoint and stops; continue with --resume RUN_DIR (with the same flags). --dry-run shows the plan of a run without training."
 )]
 pub struct Args {
     #[command(flatten)]
@@ -51,7 +53,7 @@ pub struct Args {
     #[arg(long, default_value_t = defaults().val_fraction)]
     pub val_fraction: f64,
     /// Run directory for checkpoints (created if missing).
-    #[arg(long, value_name = "RUN_DIR", required_unless_present = "resume")]
+    #[arg(long, value_name = "RUN_DIR", required_unless_present_any = ["resume", "dry_run"])]
     pub out: Option<PathBuf>,
     /// Continue the run in RUN_DIR exactly where it stopped: weights, Adam state, epoch and
     /// step (pass the same other flags; --epochs may change).
@@ -79,6 +81,20 @@ pub struct Args {
     /// Final weight of the student-teacher consistency (MSE) loss.
     #[arg(long, default_value_t = defaults().beta)]
     pub beta: f64,
+    /// Epochs R of the consistency ramp: beta * exp(-5 (1 - e/R)^2) at epoch e = 1..R with EMA
+    /// decay 0.99, then beta and decay 0.999 (the authors' rule and default).
+    #[arg(long, value_name = "R", default_value_t = defaults().ramp_epochs)]
+    pub ramp_epochs: usize,
+    /// How the teacher's BatchNorm runs in a training step.
+    #[arg(long, value_enum, default_value_t = defaults().teacher_norm)]
+    pub teacher_norm: TeacherNorm,
+    /// Use the EMA decay from the first step instead of torch-ema's warm-up
+    /// min(decay, (1 + n) / (10 + n)) at update n.
+    #[arg(long)]
+    pub no_ema_warmup: bool,
+    /// Which validation result makes RUN_DIR/best.
+    #[arg(long, value_enum, default_value_t = defaults().best_by)]
+    pub best_by: BestBy,
     #[arg(long, default_value_t = defaults().epochs)]
     pub epochs: usize,
     /// Image pairs per batch (each pair is two images).
@@ -110,6 +126,13 @@ pub struct Args {
     /// Turn off flip, crop and colour jitter.
     #[arg(long)]
     pub no_augment: bool,
+    /// Load and check the labels and images, print the run's plan (image pairs, rebalancing,
+    /// steps, beta, EMA decay and learning rate per epoch) and stop without training.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// With --dry-run: print the plan as JSON.
+    #[arg(long, requires = "dry_run")]
+    pub json: bool,
 }
 
 impl Args {
@@ -118,6 +141,7 @@ impl Args {
         let (out, resume) = match (&self.out, &self.resume) {
             (_, Some(r)) => (r.clone(), true),
             (Some(o), None) => (o.clone(), false),
+            (None, None) if self.dry_run => (PathBuf::new(), false),
             (None, None) => anyhow::bail!("give --out RUN_DIR (or --resume RUN_DIR)"),
         };
         Ok(TrainConfig {
@@ -141,6 +165,10 @@ impl Args {
             mean_teacher: !self.no_mean_teacher,
             alpha: self.alpha,
             beta: self.beta,
+            ramp_epochs: self.ramp_epochs,
+            teacher_norm: self.teacher_norm,
+            ema_warmup: !self.no_ema_warmup,
+            best_by: self.best_by,
             epochs: self.epochs,
             batch: self.batch,
             lr: self.lr,
@@ -178,6 +206,15 @@ pub fn stop_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBoo
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.config()?;
+    if args.dry_run {
+        let plan = crate::train::dry_run::plan(&cfg, &|m| eprintln!("{m}"))?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&plan)?);
+        } else {
+            print!("{}", plan.text());
+        }
+        return Ok(());
+    }
     if cfg.init.is_none() && !cfg.resume {
         eprintln!("{}", crate::train::checkpoint::RANDOM_INIT_WARNING);
     }

@@ -49,6 +49,8 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
         },
         alpha: 1.0,
         precision,
+        teacher_norm: TrainConfig::default().teacher_norm,
+        ema_warmup: true,
     };
     let mut times = Vec::new();
     for k in 0..steps + 1 {

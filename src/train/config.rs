@@ -103,6 +103,28 @@ impl Precision {
     }
 }
 
+/// How the mean teacher's BatchNorm runs in a training step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum TeacherNorm {
+    /// The authors' trainer: the teacher runs in train mode (batch statistics, and its own
+    /// running statistics for validation); the EMA averages parameters only.
+    Batch,
+    /// wrizz before issue 10: the teacher runs in eval mode on running statistics that the EMA
+    /// averages from the student's, with the parameters.
+    Running,
+}
+
+/// Which validation result makes a checkpoint `best`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BestBy {
+    /// The authors' trainer: whenever the lowest of HDR at tau 0.01, 0.05, 0.1, 0.25 and 0.5
+    /// is lower than any seen before.
+    Reference,
+    /// The lowest HDR at tau 0.25 (the paper's Table I figure) so far; ties go to the later epoch.
+    #[value(name = "hdr0.25")]
+    Hdr025,
+}
+
 /// Where tensors live.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum DeviceChoice {
@@ -145,6 +167,12 @@ pub struct TrainConfig {
     pub mean_teacher: bool,
     pub alpha: f64,
     pub beta: f64,
+    /// Epochs R of the consistency ramp-up (`mean_teacher::ramp`), counted from 1.
+    pub ramp_epochs: usize,
+    pub teacher_norm: TeacherNorm,
+    /// torch-ema's warm-up of the EMA decay.
+    pub ema_warmup: bool,
+    pub best_by: BestBy,
     pub epochs: usize,
     pub batch: usize,
     pub lr: f64,
@@ -179,6 +207,10 @@ impl Default for TrainConfig {
             mean_teacher: true,
             alpha: 1.0,
             beta: 10.0,
+            ramp_epochs: 10,
+            teacher_norm: TeacherNorm::Batch,
+            ema_warmup: true,
+            best_by: BestBy::Reference,
             epochs: 30,
             batch: 8,
             lr: 1e-3,
@@ -226,6 +258,12 @@ impl TrainConfig {
             );
         }
         Ok(())
+    }
+
+    /// StepLR: the learning rate of epoch `epoch` (counted from 0), the base rate times gamma for
+    /// every `lr_step` epochs done.
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        self.lr * self.lr_gamma.powi((epoch / self.lr_step.max(1)) as i32)
     }
 
     /// The sidecar's name for the trained variant.

@@ -45,7 +45,7 @@ impl DemoConfig {
                 width: 112,
             },
             epochs: 12,
-            mean_teacher: false,
+            mean_teacher: true,
             seed: 7,
             progress: true,
         }
@@ -204,7 +204,7 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
         if cfg.mean_teacher {
             "mean teacher"
         } else {
-            "student only"
+            "student only, --no-mean-teacher"
         }
     ));
     let mut tc = TrainConfig::new(

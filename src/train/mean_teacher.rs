@@ -2,53 +2,60 @@
 //! exponential moving average (EMA) of it, and a consistency loss pulling the student's map on
 //! one augmented view towards the teacher's on another. The consistency weight ramps up.
 //!
-//! `step` is one training step, shared by the trainer and `bench-train`; how the teacher runs
-//! (eval mode, no grad), the ramp and the EMA decay live here and only here.
+//! `step` is one training step, shared by the trainer and `bench-train`; how the teacher runs,
+//! the ramp and the EMA decay live here and only here. The defaults are the authors' trainer:
+//! the teacher runs in train mode (batch statistics, its own running statistics), the EMA covers
+//! parameters only with torch-ema's warm-up, and beta and the decay change once per epoch.
 
 use anyhow::Result;
 use tch::{nn, Device, Kind, Reduction, Tensor};
 
 use super::adam::Adam;
 use super::augment::Batch;
-use super::config::Precision;
+use super::config::{Precision, TeacherNorm};
 use super::loss::LossConfig;
 use super::model::{prepare_input, TravNet};
 
-/// Consistency weight and EMA decay at fractional epoch `e` of `epochs`: a Gaussian ramp-up over
-/// the first quarter, beta_max * exp(-5 (1 - e/R)^2), decay 0.99 during the ramp and 0.999 after.
-pub fn ramp(e: f64, epochs: usize, beta_max: f64) -> (f64, f64) {
-    let r = (epochs as f64 / 4.0).max(1e-9);
-    if e < r {
-        let x = 1.0 - e / r;
-        (beta_max * (-5.0 * x * x).exp(), 0.99)
+/// EMA decay while beta ramps up, and after.
+pub const DECAY_DURING_RAMP: f64 = 0.99;
+pub const DECAY_AFTER_RAMP: f64 = 0.999;
+
+/// Consistency weight and EMA decay for epoch `epoch` (counted from 1) with `ramp_epochs` R:
+/// beta_max * exp(-5 (1 - e/R)^2) and decay 0.99 for e <= R, then beta_max and 0.999.
+pub fn ramp(epoch: usize, ramp_epochs: usize, beta_max: f64) -> (f64, f64) {
+    if epoch <= ramp_epochs {
+        let x = 1.0 - epoch as f64 / ramp_epochs as f64;
+        (beta_max * (-5.0 * x * x).exp(), DECAY_DURING_RAMP)
     } else {
-        (beta_max, 0.999)
+        (beta_max, DECAY_AFTER_RAMP)
     }
 }
 
-/// `ramp` at step `step` (0-based) of epoch `epoch` (0-based), `steps_per_epoch` steps each.
-pub fn ramp_at(
-    epoch: usize,
-    step: usize,
-    steps_per_epoch: usize,
-    epochs: usize,
-    beta_max: f64,
-) -> (f64, f64) {
-    let e = epoch as f64 + step as f64 / steps_per_epoch as f64;
-    ramp(e, epochs, beta_max)
+/// torch-ema's warm-up: the decay of EMA update number `n` (counted from 1, as torch-ema counts
+/// `num_updates` before using it) is min(decay, (1 + n) / (10 + n)), so early updates follow the
+/// student closely instead of averaging in the random start for hundreds of steps.
+pub fn warmed_decay(decay: f64, n: i64) -> f64 {
+    let n = n as f64;
+    decay.min((1.0 + n) / (10.0 + n))
 }
 
-/// teacher = decay * teacher + (1 - decay) * student, over every floating-point variable
-/// (weights and BatchNorm statistics); counters are copied.
-pub fn ema_update(teacher: &nn::VarStore, student: &nn::VarStore, decay: f64) {
+/// teacher = decay * teacher + (1 - decay) * student. With `TeacherNorm::Batch` over the
+/// student's parameters only (the teacher's BatchNorm statistics are its own); with
+/// `TeacherNorm::Running` over every floating-point variable, BatchNorm statistics included, and
+/// counters copied.
+pub fn ema_update(teacher: &nn::VarStore, student: &nn::VarStore, decay: f64, norm: TeacherNorm) {
     let s = student.variables();
     tch::no_grad(|| {
         for (name, mut t) in teacher.variables() {
             let src = &s[&name];
-            if t.is_floating_point() {
+            let averaged = match norm {
+                TeacherNorm::Batch => src.requires_grad(),
+                TeacherNorm::Running => t.is_floating_point(),
+            };
+            if averaged {
                 t *= decay;
                 t += src * (1.0 - decay);
-            } else {
+            } else if norm == TeacherNorm::Running {
                 t.copy_(src);
             }
         }
@@ -104,6 +111,10 @@ pub struct StepLoss {
     /// Weight of the ranking loss.
     pub alpha: f64,
     pub precision: Precision,
+    /// How the teacher's BatchNorm runs in the step, and so what the EMA covers.
+    pub teacher_norm: TeacherNorm,
+    /// torch-ema's warm-up of the EMA decay (`warmed_decay`).
+    pub ema_warmup: bool,
 }
 
 /// One batch on the device: the student's images, the teacher's (another augmentation of the
@@ -137,8 +148,10 @@ impl StepInput {
 }
 
 /// One training step: the student's map (train mode), alpha x the ranking loss on the labeled
-/// pixels, plus with a teacher view beta x the MSE to the teacher's map (eval mode, no grad);
-/// then Adam, and with a teacher view the EMA with `decay`. `(beta, decay)` come from `ramp`.
+/// pixels, plus with a teacher view beta x the MSE to the teacher's map (no grad; train mode under
+/// `TeacherNorm::Batch`, eval mode under `Running`); then Adam, and with a teacher view the EMA
+/// at `decay`, warmed up by Adam's step count (one EMA update per step, so it is torch-ema's
+/// `num_updates` and survives a resume with Adam's state). `(beta, decay)` come from `ramp`.
 /// Returns the loss; a non-finite loss is returned before any update, for the caller to stop.
 pub fn step(
     nets: &Networks,
@@ -159,7 +172,10 @@ pub fn step(
         Some(xt) => {
             let target = tch::no_grad(|| {
                 nets.teacher
-                    .forward_t(&prepare_input(xt, loss.precision), false)
+                    .forward_t(
+                        &prepare_input(xt, loss.precision),
+                        loss.teacher_norm == TeacherNorm::Batch,
+                    )
                     .to_kind(Kind::Float)
             });
             let mse = pred.mse_loss(&target, Reduction::Mean);
@@ -173,7 +189,12 @@ pub fn step(
     }
     adam.backward_step(&total);
     if input.teacher.is_some() {
-        ema_update(&nets.teacher_vs, &nets.student_vs, decay);
+        let decay = if loss.ema_warmup {
+            warmed_decay(decay, adam.step_count())
+        } else {
+            decay
+        };
+        ema_update(&nets.teacher_vs, &nets.student_vs, decay, loss.teacher_norm);
     }
     value
 }
@@ -182,26 +203,58 @@ pub fn step(
 mod tests {
     use super::*;
 
-    #[test]
-    fn ramp_rises_to_beta_max_over_a_quarter() {
-        let (b0, d0) = ramp(0.0, 40, 10.0);
-        assert!((b0 - 10.0 * (-5f64).exp()).abs() < 1e-12);
-        assert_eq!(d0, 0.99);
-        let (b5, _) = ramp(5.0, 40, 10.0);
-        assert!((b5 - 10.0 * (-1.25f64).exp()).abs() < 1e-12);
-        assert_eq!(ramp(10.0, 40, 10.0), (10.0, 0.999));
-        assert_eq!(ramp(30.0, 40, 10.0), (10.0, 0.999));
-        assert_eq!(ramp_at(2, 5, 10, 40, 10.0), ramp(2.5, 40, 10.0));
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-12
     }
 
     #[test]
-    fn ema_moves_teacher_towards_student() {
+    fn ramp_follows_the_reference_per_epoch() {
+        // R = 10, beta_max = 10: e = 1 gives 10 exp(-5 * 0.81), e = 5 gives 10 exp(-1.25),
+        // e = 10 ends the ramp at beta_max with decay 0.99, e = 11 is past it: 0.999.
+        let (b1, d1) = ramp(1, 10, 10.0);
+        assert!(close(b1, 10.0 * (-4.05f64).exp()), "{b1}");
+        assert!(close(b1, 0.174_223_746_394_935_15), "{b1}");
+        assert_eq!(d1, 0.99);
+        let (b5, d5) = ramp(5, 10, 10.0);
+        assert!(close(b5, 2.865_047_968_601_901), "{b5}");
+        assert_eq!(d5, 0.99);
+        assert_eq!(ramp(10, 10, 10.0), (10.0, 0.99));
+        assert_eq!(ramp(11, 10, 10.0), (10.0, 0.999));
+        // beta_max multiplies the ramp; no ramp at all is beta_max from epoch 1.
+        assert!(close(ramp(5, 10, 2.0).0, 2.0 * (-1.25f64).exp()));
+        assert_eq!(ramp(1, 0, 10.0), (10.0, 0.999));
+    }
+
+    #[test]
+    fn ema_decay_warms_up_as_torch_ema() {
+        // min(0.99, (1 + n) / (10 + n)): n = 0 -> 1/10, n = 1 -> 2/11, n = 100 -> 101/110.
+        assert!(close(warmed_decay(0.99, 0), 0.1));
+        assert!(close(warmed_decay(0.99, 1), 2.0 / 11.0));
+        assert!(close(warmed_decay(0.99, 100), 101.0 / 110.0));
+        assert!(close(warmed_decay(0.99, 100), 0.918_181_818_181_818_2));
+        // Late updates use the decay itself.
+        assert_eq!(warmed_decay(0.99, 10_000), 0.99);
+        assert_eq!(warmed_decay(0.999, 10_000), 0.999);
+    }
+
+    #[test]
+    fn ema_covers_parameters_only_under_batch_norm() {
         let s = nn::VarStore::new(Device::Cpu);
-        let _a = s.root().ones("w", &[2]);
+        let _w = s.root().ones("w", &[2]);
+        let _stat = s.root().ones_no_train("running_mean", &[2]);
         let t = nn::VarStore::new(Device::Cpu);
-        let _b = t.root().zeros("w", &[2]);
-        ema_update(&t, &s, 0.9);
-        let w = t.variables()["w"].double_value(&[0]);
-        assert!((w - 0.1).abs() < 1e-6);
+        let _tw = t.root().zeros("w", &[2]);
+        let _tstat = t.root().zeros_no_train("running_mean", &[2]);
+        let read = |vs: &nn::VarStore, n: &str| vs.variables()[n].double_value(&[0]);
+        ema_update(&t, &s, 0.9, TeacherNorm::Batch);
+        assert!((read(&t, "w") - 0.1).abs() < 1e-6);
+        assert_eq!(
+            read(&t, "running_mean"),
+            0.0,
+            "the teacher keeps its own stats"
+        );
+        ema_update(&t, &s, 0.9, TeacherNorm::Running);
+        assert!((read(&t, "w") - 0.19).abs() < 1e-6);
+        assert!((read(&t, "running_mean") - 0.1).abs() < 1e-6);
     }
 }

@@ -27,6 +27,8 @@ pub mod dataset;
 #[cfg(feature = "train")]
 pub mod demo;
 #[cfg(feature = "train")]
+pub mod dry_run;
+#[cfg(feature = "train")]
 pub mod fold;
 #[cfg(feature = "train")]
 pub mod infer;

@@ -142,7 +142,7 @@ fn notes(side: &Sidecar, cfg: &TrainConfig, labels: (&[LabelFile], &[LabelFile])
     let mut notes = Vec::new();
     if side.epochs != cfg.epochs {
         notes.push(format!(
-            "note: --epochs {} (the run: {}): the mean-teacher ramp and the end follow the new count",
+            "note: --epochs {} (the run: {}): the run now ends there (the ramp is fixed by --ramp-epochs)",
             cfg.epochs, side.epochs
         ));
     }

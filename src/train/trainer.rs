@@ -16,7 +16,7 @@ use tch::Device;
 use super::adam::Adam;
 use super::augment::{self, Batch};
 use super::checkpoint::{self, Position};
-use super::config::TrainConfig;
+use super::config::{BestBy, TrainConfig};
 use super::data::Item;
 use super::dataset::Dataset;
 use super::infer;
@@ -25,7 +25,7 @@ use super::mean_teacher::{self, Networks, StepInput, StepLoss};
 use super::resume;
 use super::run_dir::{RunDir, RunWriter};
 use super::seeds::{self, derive_seed};
-use crate::metrics::{self, HdrReport};
+use crate::metrics::{self, HdrReport, ScoredPair};
 
 /// How a run ended.
 #[derive(Debug, Clone, PartialEq)]
@@ -106,7 +106,8 @@ struct Run<'a> {
     /// One epoch's items before shuffling (with the rebalancing repeats).
     epoch_items: Vec<usize>,
     steps_per_epoch: usize,
-    best_hdr: f64,
+    /// The best validation score so far, per `--best-by` (resume files call it best_hdr).
+    best_score: f64,
 }
 
 impl<'a> Run<'a> {
@@ -148,17 +149,15 @@ impl<'a> Run<'a> {
             nets,
             adam,
             writer,
-            best_hdr: start.best_hdr,
+            best_score: start.best_hdr,
             start,
             epoch_items,
             steps_per_epoch,
         })
     }
 
-    /// StepLR: the base rate times gamma for every `lr_step` epochs done.
     fn lr(&self, epoch: usize) -> f64 {
-        let cfg = self.cfg;
-        cfg.lr * cfg.lr_gamma.powi((epoch / cfg.lr_step.max(1)) as i32)
+        self.cfg.lr_at(epoch)
     }
 
     /// The steps of `epoch` still to do, until its end or `stop`; `on_step` hears of each.
@@ -195,7 +194,7 @@ impl<'a> Run<'a> {
             epoch,
             steps_done: done.steps,
             loss_sum: done.loss_sum,
-            best_hdr: self.best_hdr,
+            best_hdr: self.best_score,
         };
         let w = &self.writer;
         w.save_last(&self.nets, &self.adam, pos, done.mean_loss(), None, true)?;
@@ -220,7 +219,8 @@ impl<'a> Run<'a> {
     ) -> Result<()> {
         let mean_loss = done.mean_loss();
         summary.epoch_losses.extend(mean_loss);
-        let metrics = validate(self.cfg, self.device, &self.ds, &self.nets)?;
+        let scored = validate(self.cfg, self.device, &self.ds, &self.nets)?;
+        let metrics = scored.as_deref().map(metrics::report);
         let rate = done.images as f64 / done.seconds.max(1e-9);
         if done.images > 0 {
             summary.images_per_second.push(rate);
@@ -233,13 +233,12 @@ impl<'a> Run<'a> {
             self.lr(epoch),
             hdr_text(metrics.as_ref())
         ));
-        let hdr_now = metrics
-            .as_ref()
-            .and_then(|m| m.table_i.all)
-            .unwrap_or(f64::INFINITY);
         // Without validation pairs the latest epoch counts as the best.
-        if hdr_now <= self.best_hdr || metrics.is_none() {
-            self.best_hdr = hdr_now;
+        let score = scored
+            .as_ref()
+            .map_or(f64::INFINITY, |v| self.cfg.best_by.score(v));
+        if metrics.is_none() || self.cfg.best_by.improves(score, self.best_score) {
+            self.best_score = score;
             self.writer
                 .save_best(&self.nets, epoch + 1, mean_loss, metrics.clone())?;
             summary.best = metrics.clone();
@@ -248,7 +247,7 @@ impl<'a> Run<'a> {
             epoch: epoch + 1,
             steps_done: 0,
             loss_sum: 0.0,
-            best_hdr: self.best_hdr,
+            best_hdr: self.best_score,
         };
         let (nets, adam) = (&self.nets, &self.adam);
         self.writer
@@ -286,19 +285,49 @@ fn shuffled(items: &[usize], seed: u64, epoch: usize) -> Vec<usize> {
     order
 }
 
-/// The validation HDR of the evaluated network, when there are validation pairs.
+/// The validation pairs scored by the evaluated network, when there are any.
 fn validate(
     cfg: &TrainConfig,
     device: Device,
     ds: &Dataset,
     nets: &Networks,
-) -> Result<Option<HdrReport>> {
+) -> Result<Option<Vec<ScoredPair>>> {
     if ds.val_pairs.is_empty() {
         return Ok(None);
     }
     let (_, net) = nets.evaluated(cfg.mean_teacher);
-    let scored = infer::evaluate(net, &ds.cache, &ds.val_pairs, device)?;
-    Ok(Some(metrics::report(&scored)))
+    Ok(Some(infer::evaluate(
+        net,
+        &ds.cache,
+        &ds.val_pairs,
+        device,
+    )?))
+}
+
+/// The thresholds the authors' trainer validates at; `--best-by reference` keeps the lowest.
+pub const REFERENCE_TAUS: [f64; 5] = [0.01, 0.05, 0.1, 0.25, 0.5];
+
+impl BestBy {
+    /// The figure of merit of one validation (lower is better).
+    pub fn score(self, scored: &[ScoredPair]) -> f64 {
+        let at = |tau| metrics::hdr(scored, tau).all.unwrap_or(f64::INFINITY);
+        match self {
+            BestBy::Reference => REFERENCE_TAUS
+                .map(at)
+                .into_iter()
+                .fold(f64::INFINITY, f64::min),
+            BestBy::Hdr025 => at(metrics::DEFAULT_TAU),
+        }
+    }
+
+    /// Whether `score` makes a new best over `best`: strictly lower for the reference (its
+    /// first minimum stays), lower or equal for hdr0.25 (a tie goes to the later epoch).
+    pub fn improves(self, score: f64, best: f64) -> bool {
+        match self {
+            BestBy::Reference => score < best,
+            BestBy::Hdr025 => score <= best,
+        }
+    }
 }
 
 fn hdr_text(metrics: Option<&HdrReport>) -> String {
@@ -366,6 +395,8 @@ impl EpochRun<'_> {
             },
             alpha: cfg.alpha,
             precision: cfg.precision,
+            teacher_norm: cfg.teacher_norm,
+            ema_warmup: cfg.ema_warmup,
         };
         let bar = self.progress_bar(skip);
         let started = Instant::now();
@@ -382,8 +413,7 @@ impl EpochRun<'_> {
             for b in rx.iter() {
                 let step = done.steps;
                 let input = StepInput::from_batch(&b, self.device);
-                let weights =
-                    mean_teacher::ramp_at(epoch, step, self.steps_per_epoch, cfg.epochs, cfg.beta);
+                let weights = mean_teacher::ramp(epoch + 1, cfg.ramp_epochs, cfg.beta);
                 let value = mean_teacher::step(self.nets, adam, &input, &loss, weights);
                 if !value.is_finite() {
                     return Err(non_finite_loss(value, epoch + 1, step + 1, &cfg.out));

@@ -1,0 +1,135 @@
+//! `wrizz train --dry-run`: everything a run loads and checks, then its plan (image pairs before
+//! and after rebalancing, labels by kind, steps, and the per-epoch schedules) without training.
+
+use anyhow::Result;
+use serde::Serialize;
+
+use super::config::TrainConfig;
+use super::data::Item;
+use super::dataset::Dataset;
+use super::mean_teacher;
+
+/// The plan of a run, as `--dry-run --json` prints it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RunPlan {
+    pub mean_teacher: bool,
+    pub epochs: usize,
+    pub batch: usize,
+    pub size: String,
+    /// Labels in the training files, by kind.
+    pub labels_intra: usize,
+    pub labels_cross: usize,
+    pub val_pairs: usize,
+    /// Image pairs (items) before rebalancing, and how many of them count as equal / unequal.
+    pub rows: usize,
+    pub rows_equal_before: usize,
+    pub rows_inequal_before: usize,
+    /// Image pairs of one epoch after rebalancing (repeats counted), equal / unequal.
+    pub rows_after: usize,
+    pub rows_equal: usize,
+    pub rows_inequal: usize,
+    pub steps_per_epoch: usize,
+    /// Over epochs 1..E: the consistency weight and EMA decay (empty without a mean teacher) and
+    /// the learning rate.
+    pub beta_by_epoch: Vec<f64>,
+    pub ema_decay_by_epoch: Vec<f64>,
+    pub lr_by_epoch: Vec<f64>,
+}
+
+/// Whether rebalancing counts an image pair as equal. Today's rebalancing (`data::
+/// rebalance_repeats`) repeats items holding any inequality, so an item is equal when it holds
+/// none; this is the one place the dry run's equal/unequal counts are decided.
+fn counts_as_equal(item: &Item) -> bool {
+    item.pairs.iter().all(|p| p.t == 0)
+}
+
+/// (equal, unequal) among `items[i]` for each i in `indices`.
+fn equal_split(items: &[Item], indices: impl Iterator<Item = usize>) -> (usize, usize) {
+    let (mut eq, mut ne) = (0, 0);
+    for i in indices {
+        if counts_as_equal(&items[i]) {
+            eq += 1
+        } else {
+            ne += 1
+        }
+    }
+    (eq, ne)
+}
+
+/// Loads and checks what `cfg` would train on (labels, images, split) and returns its plan.
+pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
+    cfg.check()?;
+    cfg.device.resolve()?;
+    let ds = Dataset::prepare(cfg, say)?;
+    let labels = super::data::load_label_files(&cfg.labels)?;
+    let (labels_intra, labels_cross) = super::data::count_kinds(&labels);
+    let epoch_items = ds.epoch_items(cfg.rebalance);
+    let items = &ds.train_items;
+    let (rows_equal_before, rows_inequal_before) = equal_split(items, 0..items.len());
+    let (rows_equal, rows_inequal) = equal_split(items, epoch_items.iter().copied());
+    let epochs = 1..=cfg.epochs;
+    let ramp = |e| mean_teacher::ramp(e, cfg.ramp_epochs, cfg.beta);
+    let (beta_by_epoch, ema_decay_by_epoch) = if cfg.mean_teacher {
+        epochs.clone().map(ramp).unzip()
+    } else {
+        (vec![], vec![])
+    };
+    Ok(RunPlan {
+        mean_teacher: cfg.mean_teacher,
+        epochs: cfg.epochs,
+        batch: cfg.batch,
+        size: cfg.size.to_string(),
+        labels_intra,
+        labels_cross,
+        val_pairs: ds.val_pairs.len(),
+        rows: items.len(),
+        rows_equal_before,
+        rows_inequal_before,
+        rows_after: epoch_items.len(),
+        rows_equal,
+        rows_inequal,
+        steps_per_epoch: epoch_items.len().div_ceil(cfg.batch),
+        beta_by_epoch,
+        ema_decay_by_epoch,
+        lr_by_epoch: epochs.map(|e| cfg.lr_at(e - 1)).collect(),
+    })
+}
+
+impl RunPlan {
+    /// The plan as lines for a person.
+    pub fn text(&self) -> String {
+        let list = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:.4}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        let mut out = format!(
+            "dry run: training {} for {} epochs at {}, batch {}\n",
+            if self.mean_teacher {
+                "with mean teacher"
+            } else {
+                "without mean teacher (INIT)"
+            },
+            self.epochs,
+            self.size,
+            self.batch
+        );
+        out += &format!(
+            "labels: {} intra, {} cross; {} validation pairs\n",
+            self.labels_intra, self.labels_cross, self.val_pairs
+        );
+        out += &format!(
+            "image pairs: {} ({} equal, {} unequal); after rebalancing {} per epoch ({} equal, {} unequal)\n",
+            self.rows, self.rows_equal_before, self.rows_inequal_before, self.rows_after,
+            self.rows_equal, self.rows_inequal
+        );
+        out += &format!("steps per epoch: {}\n", self.steps_per_epoch);
+        if self.mean_teacher {
+            out += &format!("beta by epoch: {}\n", list(&self.beta_by_epoch));
+            out += &format!("EMA decay by epoch: {}\n", list(&self.ema_decay_by_epoch));
+        }
+        out += &format!("lr by epoch: {}\n", list(&self.lr_by_epoch));
+        out
+    }
+}
