@@ -125,6 +125,36 @@ pub enum BestBy {
     Hdr025,
 }
 
+/// The thresholds the authors' trainer validates at; `--best-by reference` keeps the lowest.
+pub const REFERENCE_TAUS: [f64; 5] = [0.01, 0.05, 0.1, 0.25, 0.5];
+
+impl BestBy {
+    /// The figure of merit of one validation (lower is better).
+    pub fn score(self, scored: &[crate::metrics::ScoredPair]) -> f64 {
+        let at = |tau| {
+            crate::metrics::hdr(scored, tau)
+                .all
+                .unwrap_or(f64::INFINITY)
+        };
+        match self {
+            BestBy::Reference => REFERENCE_TAUS
+                .map(at)
+                .into_iter()
+                .fold(f64::INFINITY, f64::min),
+            BestBy::Hdr025 => at(crate::metrics::DEFAULT_TAU),
+        }
+    }
+
+    /// Whether `score` makes a new best over `best`: strictly lower for the reference (its
+    /// first minimum stays), lower or equal for hdr0.25 (a tie goes to the later epoch).
+    pub fn improves(self, score: f64, best: f64) -> bool {
+        match self {
+            BestBy::Reference => score < best,
+            BestBy::Hdr025 => score <= best,
+        }
+    }
+}
+
 /// Where tensors live.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum DeviceChoice {
@@ -308,6 +338,31 @@ mod tests {
         for p in Precision::value_variants() {
             assert_eq!(p.name(), flag(&|| p.to_possible_value()));
         }
+    }
+
+    #[test]
+    fn best_by_scores_and_compares_as_documented() {
+        use crate::metrics::ScoredPair;
+        // An equality with d = 0.03 (wrong only at tau 0.01) and an inequality with d = 0.2
+        // (wrong at tau 0.25 and 0.5): HDR 0.5, 0, 0, 0.5, 0.5 at the five thresholds.
+        let scored = [
+            ScoredPair {
+                p_a: 0.5,
+                p_b: 0.53,
+                t: 0,
+            },
+            ScoredPair {
+                p_a: 0.3,
+                p_b: 0.5,
+                t: 1,
+            },
+        ];
+        assert_eq!(BestBy::Reference.score(&scored), 0.0);
+        assert_eq!(BestBy::Hdr025.score(&scored), 0.5);
+        assert!(!BestBy::Reference.improves(0.3, 0.3));
+        assert!(BestBy::Reference.improves(0.29, 0.3));
+        assert!(BestBy::Hdr025.improves(0.3, 0.3));
+        assert!(!BestBy::Hdr025.improves(0.31, 0.3));
     }
 
     #[test]

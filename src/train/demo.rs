@@ -215,6 +215,9 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
     tc.size = cfg.size;
     tc.epochs = cfg.epochs;
     tc.lr_step = (cfg.epochs * 2 / 3).max(1);
+    // 43 training images make 22 image pairs: 3 steps an epoch at batch 8, too few EMA updates
+    // for the teacher to follow the student in 12 epochs; batch 2 gives 11 (same images/s).
+    tc.batch = 2;
     tc.mean_teacher = cfg.mean_teacher;
     tc.seed = cfg.seed;
     tc.progress = cfg.progress;

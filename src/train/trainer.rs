@@ -16,7 +16,7 @@ use tch::Device;
 use super::adam::Adam;
 use super::augment::{self, Batch};
 use super::checkpoint::{self, Position};
-use super::config::{BestBy, TrainConfig};
+use super::config::TrainConfig;
 use super::data::Item;
 use super::dataset::Dataset;
 use super::infer;
@@ -302,32 +302,6 @@ fn validate(
         &ds.val_pairs,
         device,
     )?))
-}
-
-/// The thresholds the authors' trainer validates at; `--best-by reference` keeps the lowest.
-pub const REFERENCE_TAUS: [f64; 5] = [0.01, 0.05, 0.1, 0.25, 0.5];
-
-impl BestBy {
-    /// The figure of merit of one validation (lower is better).
-    pub fn score(self, scored: &[ScoredPair]) -> f64 {
-        let at = |tau| metrics::hdr(scored, tau).all.unwrap_or(f64::INFINITY);
-        match self {
-            BestBy::Reference => REFERENCE_TAUS
-                .map(at)
-                .into_iter()
-                .fold(f64::INFINITY, f64::min),
-            BestBy::Hdr025 => at(metrics::DEFAULT_TAU),
-        }
-    }
-
-    /// Whether `score` makes a new best over `best`: strictly lower for the reference (its
-    /// first minimum stays), lower or equal for hdr0.25 (a tie goes to the later epoch).
-    pub fn improves(self, score: f64, best: f64) -> bool {
-        match self {
-            BestBy::Reference => score < best,
-            BestBy::Hdr025 => score <= best,
-        }
-    }
 }
 
 fn hdr_text(metrics: Option<&HdrReport>) -> String {
