@@ -98,9 +98,15 @@ pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
 impl RunPlan {
     /// The plan as lines for a person.
     pub fn text(&self) -> String {
-        let list = |v: &[f64]| {
+        let list = |v: &[f64], lr: bool| {
             v.iter()
-                .map(|x| format!("{x:.4}"))
+                .map(|x| {
+                    if lr {
+                        format!("{x:.1e}")
+                    } else {
+                        format!("{x:.4}")
+                    }
+                })
                 .collect::<Vec<_>>()
                 .join(" ")
         };
@@ -126,10 +132,13 @@ impl RunPlan {
         );
         out += &format!("steps per epoch: {}\n", self.steps_per_epoch);
         if self.mean_teacher {
-            out += &format!("beta by epoch: {}\n", list(&self.beta_by_epoch));
-            out += &format!("EMA decay by epoch: {}\n", list(&self.ema_decay_by_epoch));
+            out += &format!("beta by epoch: {}\n", list(&self.beta_by_epoch, false));
+            out += &format!(
+                "EMA decay by epoch: {}\n",
+                list(&self.ema_decay_by_epoch, false)
+            );
         }
-        out += &format!("lr by epoch: {}\n", list(&self.lr_by_epoch));
+        out += &format!("lr by epoch: {}\n", list(&self.lr_by_epoch, true));
         out
     }
 }
