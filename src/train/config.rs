@@ -103,6 +103,58 @@ impl Precision {
     }
 }
 
+/// How the mean teacher's BatchNorm runs in a training step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum TeacherNorm {
+    /// The authors' trainer: the teacher runs in train mode (batch statistics, and its own
+    /// running statistics for validation); the EMA averages parameters only.
+    Batch,
+    /// wrizz before issue 10: the teacher runs in eval mode on running statistics that the EMA
+    /// averages from the student's, with the parameters.
+    Running,
+}
+
+/// Which validation result makes a checkpoint `best`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BestBy {
+    /// The authors' trainer: whenever the lowest of HDR at tau 0.01, 0.05, 0.1, 0.25 and 0.5
+    /// is lower than any seen before.
+    Reference,
+    /// The lowest HDR at tau 0.25 (the paper's Table I figure) so far; ties go to the later epoch.
+    #[value(name = "hdr0.25")]
+    Hdr025,
+}
+
+/// The thresholds the authors' trainer validates at; `--best-by reference` keeps the lowest.
+pub const REFERENCE_TAUS: [f64; 5] = [0.01, 0.05, 0.1, 0.25, 0.5];
+
+impl BestBy {
+    /// The figure of merit of one validation (lower is better).
+    pub fn score(self, scored: &[crate::metrics::ScoredPair]) -> f64 {
+        let at = |tau| {
+            crate::metrics::hdr(scored, tau)
+                .all
+                .unwrap_or(f64::INFINITY)
+        };
+        match self {
+            BestBy::Reference => REFERENCE_TAUS
+                .map(at)
+                .into_iter()
+                .fold(f64::INFINITY, f64::min),
+            BestBy::Hdr025 => at(crate::metrics::DEFAULT_TAU),
+        }
+    }
+
+    /// Whether `score` makes a new best over `best`: strictly lower for the reference (its
+    /// first minimum stays), lower or equal for hdr0.25 (a tie goes to the later epoch).
+    pub fn improves(self, score: f64, best: f64) -> bool {
+        match self {
+            BestBy::Reference => score < best,
+            BestBy::Hdr025 => score <= best,
+        }
+    }
+}
+
 /// Where tensors live.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum DeviceChoice {
@@ -145,6 +197,12 @@ pub struct TrainConfig {
     pub mean_teacher: bool,
     pub alpha: f64,
     pub beta: f64,
+    /// Epochs R of the consistency ramp-up (`mean_teacher::ramp`), counted from 1.
+    pub ramp_epochs: usize,
+    pub teacher_norm: TeacherNorm,
+    /// torch-ema's warm-up of the EMA decay.
+    pub ema_warmup: bool,
+    pub best_by: BestBy,
     pub epochs: usize,
     pub batch: usize,
     pub lr: f64,
@@ -179,6 +237,10 @@ impl Default for TrainConfig {
             mean_teacher: true,
             alpha: 1.0,
             beta: 10.0,
+            ramp_epochs: 10,
+            teacher_norm: TeacherNorm::Batch,
+            ema_warmup: true,
+            best_by: BestBy::Reference,
             epochs: 30,
             batch: 8,
             lr: 1e-3,
@@ -228,6 +290,12 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// StepLR: the learning rate of epoch `epoch` (counted from 0), the base rate times gamma for
+    /// every `lr_step` epochs done.
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        self.lr * self.lr_gamma.powi((epoch / self.lr_step.max(1)) as i32)
+    }
+
     /// The sidecar's name for the trained variant.
     pub fn variant(&self) -> &'static str {
         if self.mean_teacher {
@@ -270,6 +338,31 @@ mod tests {
         for p in Precision::value_variants() {
             assert_eq!(p.name(), flag(&|| p.to_possible_value()));
         }
+    }
+
+    #[test]
+    fn best_by_scores_and_compares_as_documented() {
+        use crate::metrics::ScoredPair;
+        // An equality with d = 0.03 (wrong only at tau 0.01) and an inequality with d = 0.2
+        // (wrong at tau 0.25 and 0.5): HDR 0.5, 0, 0, 0.5, 0.5 at the five thresholds.
+        let scored = [
+            ScoredPair {
+                p_a: 0.5,
+                p_b: 0.53,
+                t: 0,
+            },
+            ScoredPair {
+                p_a: 0.3,
+                p_b: 0.5,
+                t: 1,
+            },
+        ];
+        assert_eq!(BestBy::Reference.score(&scored), 0.0);
+        assert_eq!(BestBy::Hdr025.score(&scored), 0.5);
+        assert!(!BestBy::Reference.improves(0.3, 0.3));
+        assert!(BestBy::Reference.improves(0.29, 0.3));
+        assert!(BestBy::Hdr025.improves(0.3, 0.3));
+        assert!(!BestBy::Hdr025.improves(0.31, 0.3));
     }
 
     #[test]
