@@ -5,7 +5,6 @@ use anyhow::Result;
 use serde::Serialize;
 
 use super::config::TrainConfig;
-use super::data::Item;
 use super::dataset::Dataset;
 use super::mean_teacher;
 
@@ -36,26 +35,6 @@ pub struct RunPlan {
     pub lr_by_epoch: Vec<f64>,
 }
 
-/// Whether rebalancing counts an image pair as equal. Today's rebalancing (`data::
-/// rebalance_repeats`) repeats items holding any inequality, so an item is equal when it holds
-/// none; this is the one place the dry run's equal/unequal counts are decided.
-fn counts_as_equal(item: &Item) -> bool {
-    item.pairs.iter().all(|p| p.t == 0)
-}
-
-/// (equal, unequal) among `items[i]` for each i in `indices`.
-fn equal_split(items: &[Item], indices: impl Iterator<Item = usize>) -> (usize, usize) {
-    let (mut eq, mut ne) = (0, 0);
-    for i in indices {
-        if counts_as_equal(&items[i]) {
-            eq += 1
-        } else {
-            ne += 1
-        }
-    }
-    (eq, ne)
-}
-
 /// Loads and checks what `cfg` would train on (labels, images, split) and returns its plan.
 pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
     cfg.check()?;
@@ -65,8 +44,8 @@ pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
     let (labels_intra, labels_cross) = super::data::count_kinds(&labels);
     let epoch_items = ds.epoch_items(cfg.rebalance);
     let items = &ds.train_items;
-    let (rows_equal_before, rows_inequal_before) = equal_split(items, 0..items.len());
-    let (rows_equal, rows_inequal) = equal_split(items, epoch_items.iter().copied());
+    // The classes are rebalancing's own (`data::rebalance`), so the plan cannot disagree with it.
+    let counts = ds.rebalance_counts(cfg.rebalance);
     let epochs = 1..=cfg.epochs;
     let ramp = |e| mean_teacher::ramp(e, cfg.ramp_epochs, cfg.beta);
     let (beta_by_epoch, ema_decay_by_epoch) = if cfg.mean_teacher {
@@ -83,11 +62,11 @@ pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
         labels_cross,
         val_pairs: ds.val_pairs.len(),
         rows: items.len(),
-        rows_equal_before,
-        rows_inequal_before,
+        rows_equal_before: counts.before.equal,
+        rows_inequal_before: counts.before.inequal,
         rows_after: epoch_items.len(),
-        rows_equal,
-        rows_inequal,
+        rows_equal: counts.after.equal,
+        rows_inequal: counts.after.inequal,
         steps_per_epoch: epoch_items.len().div_ceil(cfg.batch),
         beta_by_epoch,
         ema_decay_by_epoch,
