@@ -18,8 +18,11 @@ pub struct Args {
     #[command(flatten)]
     pub images: ImagesArgs,
     /// Label shards, directories of shards or merged label files to score against.
-    #[arg(long, value_name = "FILE", num_args = 1.., required = true)]
+    #[arg(long, value_name = "FILE", num_args = 1.., required_unless_present = "tiers")]
     pub labels: Vec<PathBuf>,
+    /// Table IV against class masks instead (`--tiers MAP` and its flags).
+    #[command(flatten)]
+    pub tiers: super::eval_tiers::TierArgs,
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -38,6 +41,9 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
 
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(tiers) = &args.tiers.tiers {
+        return super::eval_tiers::run(&args, tiers);
+    }
     let reports = crate::train::infer::eval_checkpoints_in(
         &args.model,
         &args.images.dir()?,

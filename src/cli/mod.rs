@@ -5,6 +5,7 @@ pub mod autolabel;
 pub mod bench_train;
 pub mod demo;
 pub mod eval;
+pub mod eval_tiers;
 pub mod export;
 pub mod import;
 pub mod label;

@@ -26,6 +26,13 @@ impl ImagesArgs {
     }
 }
 
+/// What `wrizz train` trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Task {
+    Wrizz,
+    Segment,
+}
+
 /// The defaults shown in `--help`: the library's, so there is one copy.
 fn defaults() -> TrainConfig {
     TrainConfig::default()
@@ -39,9 +46,19 @@ fn defaults() -> TrainConfig {
 pub struct Args {
     #[command(flatten)]
     pub images: ImagesArgs,
-    /// Label shards, directories of shards, or merged label files.
-    #[arg(long, value_name = "FILES", num_args = 1.., required = true)]
+    /// Label shards, directories of shards, or merged label files (--task wrizz).
+    #[arg(long, value_name = "FILES", num_args = 1..)]
     pub labels: Vec<PathBuf>,
+    /// wrizz: traversability from pairwise --labels. segment: the segmentation baseline, a
+    /// C-class head on cross-entropy against --masks read through --tiers (docs/tiers.md).
+    #[arg(long, value_enum, default_value_t = Task::Wrizz)]
+    pub task: Task,
+    /// --task segment: the class masks of --images (same relative path, .png preferred).
+    #[arg(long, value_name = "DIR")]
+    pub masks: Option<PathBuf>,
+    /// --task segment: the masks' tier map (a file, or a built-in name: rugd, ycor).
+    #[arg(long, value_name = "MAP")]
+    pub tiers: Option<PathBuf>,
     /// Validation labels; without them a fraction of the training images is held out.
     #[arg(long, value_name = "FILES", num_args = 1..)]
     pub val_labels: Vec<PathBuf>,
@@ -178,11 +195,47 @@ pub fn stop_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBoo
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.config()?;
+    anyhow::ensure!(
+        args.task == Task::Segment || (args.masks.is_none() && args.tiers.is_none()),
+        "--masks and --tiers are for --task segment"
+    );
     if cfg.init.is_none() && !cfg.resume {
         eprintln!("{}", crate::train::checkpoint::RANDOM_INIT_WARNING);
     }
     let stop = stop_flag()?;
+    if args.task == Task::Segment {
+        return run_segment(&args, &cfg, stop);
+    }
     let summary = crate::train::trainer::train(&cfg, stop, &|m| println!("{m}"))?;
+    if !summary.interrupted {
+        println!(
+            "done: {} epochs; best checkpoint {}",
+            summary.epochs_done,
+            summary.best_path.display()
+        );
+    }
+    Ok(())
+}
+
+/// `--task segment`: the segmentation baseline.
+#[cfg(feature = "train")]
+fn run_segment(
+    args: &Args,
+    cfg: &TrainConfig,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> anyhow::Result<()> {
+    let (Some(masks), Some(tiers)) = (&args.masks, &args.tiers) else {
+        anyhow::bail!("--task segment needs --masks DIR and --tiers MAP");
+    };
+    anyhow::ensure!(
+        args.labels.is_empty(),
+        "--labels is for --task wrizz; a segmentation run learns from --masks"
+    );
+    let task = crate::train::segment::SegmentTask {
+        masks: masks.clone(),
+        tiers: tiers.clone(),
+    };
+    let summary = crate::train::segment::train(cfg, &task, stop, &|m| println!("{m}"))?;
     if !summary.interrupted {
         println!(
             "done: {} epochs; best checkpoint {}",

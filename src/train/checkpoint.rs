@@ -76,6 +76,20 @@ pub struct Sidecar {
     /// In `last.json` of a training run: the resume file and the run's settings.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub resume: Option<ResumeInfo>,
+    /// A segmentation model (`wrizz train --task segment`): its classes; absent for W-RIZZ.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub segment: Option<SegmentInfo>,
+}
+
+/// What a segmentation checkpoint predicts: one logit per class of a tier map.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct SegmentInfo {
+    /// The tier map's name, and its class names in head order (the map's class order).
+    pub tier_map: String,
+    pub classes: Vec<String>,
+    /// Validation mean IoU over classes, and over tiers, when there were validation images.
+    pub val_miou: Option<f64>,
+    pub val_tier_miou: Option<f64>,
 }
 
 /// The `resume` section of `last.json`.
@@ -323,10 +337,25 @@ pub const REFERENCE_SIZE: Size = Size {
     width: 424,
 };
 
-/// Loads a model (file or run directory) onto `device`: a wrizz checkpoint with its sidecar, or
-/// the authors' full model (a torch.save .pth, or their names in .safetensors without a
-/// sidecar), which runs at the reference's 240x424 with ImageNet normalisation.
+/// Loads a traversability model (file or run directory) onto `device`: a wrizz checkpoint with
+/// its sidecar, or the authors' full model (a torch.save .pth, or their names in .safetensors
+/// without a sidecar), which runs at the reference's 240x424 with ImageNet normalisation. A
+/// segmentation checkpoint is an error: its output is not a traversability map.
 pub fn load(arg: &Path, device: Device) -> Result<Loaded> {
+    let loaded = load_any(arg, device)?;
+    if let Some(seg) = &loaded.sidecar.segment {
+        bail!(
+            "{} is a segmentation model ({} classes of tier map {}), not a traversability model: score it with `wrizz eval --tiers`",
+            loaded.path.display(),
+            seg.classes.len(),
+            seg.tier_map
+        );
+    }
+    Ok(loaded)
+}
+
+/// `load` for either task: a segmentation checkpoint gets a head of its class count.
+pub fn load_any(arg: &Path, device: Device) -> Result<Loaded> {
     let path = resolve_model(arg)?;
     let tensors = read_tensors(&path)?;
     let layout = names::detect(tensors.iter().map(|(n, _)| n.as_str()));
@@ -336,7 +365,11 @@ pub fn load(arg: &Path, device: Device) -> Result<Loaded> {
         read_sidecar(&path)?
     };
     let mut vs = nn::VarStore::new(device);
-    let net = TravNet::new(&vs.root());
+    let classes = sidecar
+        .segment
+        .as_ref()
+        .map_or(1, |s| s.classes.len() as i64);
+    let net = TravNet::with_classes(&vs.root(), classes);
     copy_by_name(&mut vs, &path, tensors, Purpose::Model)?;
     Ok(Loaded {
         vs,
@@ -366,6 +399,7 @@ fn foreign_sidecar(layout: Layout) -> Sidecar {
         interrupted: false,
         time: crate::labels::format::now_utc(),
         resume: None,
+        segment: None,
     }
 }
 
@@ -385,8 +419,16 @@ pub fn read_tensors(file: &Path) -> Result<Vec<(String, Tensor)>> {
 
 /// Initialises `vs` from a file: torchvision ResNet-18 weights (the encoder; `fc.*` ignored), a
 /// wrizz checkpoint or the authors' TravNet (everything but the final layer, so their 25-class
-/// RUGD segmentation pretraining fits), as .safetensors or a torch.save .pth.
+/// RUGD segmentation pretraining fits), as .safetensors or a torch.save .pth. A run directory
+/// stands for its `best.safetensors` (a segmentation run gives the paper's PT initialisation).
 pub fn init_encoder(vs: &mut nn::VarStore, file: &Path) -> Result<InitReport> {
+    let resolved;
+    let file = if file.is_dir() {
+        resolved = resolve_model(file)?;
+        resolved.as_path()
+    } else {
+        file
+    };
     let tensors = read_tensors(file)?;
     copy_by_name(vs, file, tensors, Purpose::Init)
         .with_context(|| format!("--init {}", file.display()))
@@ -422,6 +464,7 @@ pub(crate) mod tests {
             interrupted: false,
             time: crate::labels::format::now_utc(),
             resume: None,
+            segment: None,
         }
     }
 

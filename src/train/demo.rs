@@ -138,6 +138,7 @@ pub fn save_untrained(path: &Path, size: Size, seed: u64) -> Result<()> {
         interrupted: false,
         time: crate::labels::format::now_utc(),
         resume: None,
+        segment: None,
     };
     checkpoint::save(&vs, path, &side)
 }

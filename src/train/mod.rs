@@ -6,7 +6,9 @@
 //! loop, `resume` continues a stopped run, `run_dir` names and writes a run's files and
 //! `checkpoint` saves and loads them (`pth` reads PyTorch files safely, `names` maps their
 //! tensor names). `infer` predicts maps and scores labels. `adam` is the optimizer, in plain
-//! tensor ops so that `--resume` can save and restore its state.
+//! tensor ops so that `--resume` can save and restore its state. `segment` (with
+//! `segment_data`) trains the segmentation baseline on class masks; `tier_eval` scores either
+//! kind of model on tiers (Table IV).
 
 pub mod config;
 
@@ -48,7 +50,13 @@ pub mod resume;
 pub mod run_dir;
 #[cfg(feature = "train")]
 pub mod seeds;
+#[cfg(feature = "train")]
+pub mod segment;
+#[cfg(feature = "train")]
+pub mod segment_data;
 #[cfg(all(test, feature = "train"))]
 mod test_support;
+#[cfg(feature = "train")]
+pub mod tier_eval;
 #[cfg(feature = "train")]
 pub mod trainer;

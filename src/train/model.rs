@@ -212,7 +212,8 @@ impl UpStage {
     }
 }
 
-/// The network. Build it with `TravNet::new(&vs.root())`.
+/// The network. Build it with `TravNet::new(&vs.root())` (traversability: one output and a
+/// sigmoid) or `TravNet::with_classes` (segmentation: C logits).
 #[derive(Debug)]
 pub struct TravNet {
     pub(super) conv1: Conv,
@@ -221,6 +222,8 @@ pub struct TravNet {
     pub(super) bottleneck: [Conv; 2],
     pub(super) stages: [UpStage; 5],
     pub(super) head: Conv,
+    /// Output channels of the head: 1 (traversability, sigmoid) or C classes (logits).
+    pub(super) outputs: i64,
 }
 
 /// (input channels, middle channels, output channels) of the five decoder stages.
@@ -233,7 +236,14 @@ const STAGES: [(i64, i64, i64); 5] = [
 ];
 
 impl TravNet {
+    /// The traversability network: a 1-channel head and a sigmoid.
     pub fn new(p: &nn::Path) -> TravNet {
+        TravNet::with_classes(p, 1)
+    }
+
+    /// The same network with a `classes`-channel head returning logits (no sigmoid) when
+    /// `classes` > 1: the segmentation baseline; 1 gives `new`.
+    pub fn with_classes(p: &nn::Path, classes: i64) -> TravNet {
         let b = p / "bottleneck";
         let d = p / "decoder";
         let stages = std::array::from_fn(|i| {
@@ -258,12 +268,19 @@ impl TravNet {
                 conv(&b / "1", 256, 256, 3, 1, 1),
             ],
             stages,
-            head: conv_with(p / "head", 32, 1, 1, 1, 0, true),
+            head: conv_with(p / "head", 32, classes, 1, 1, 0, true),
+            outputs: classes,
         }
     }
 
-    /// `xs`: N x 3 x H x W, ImageNet-normalised. Returns N x 1 x H x W in [0, 1], in the
-    /// input's kind: a bf16 input computes in bf16 (see `prepare_input`).
+    /// Output channels: 1 for traversability, C for a segmentation head.
+    pub fn outputs(&self) -> i64 {
+        self.outputs
+    }
+
+    /// `xs`: N x 3 x H x W, ImageNet-normalised. Returns N x 1 x H x W in [0, 1] (or, with a
+    /// C-class head, N x C x H x W logits), in the input's kind: a bf16 input computes in bf16
+    /// (see `prepare_input`).
     pub fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         let size = xs.size();
         let out_size = [size[2], size[3]];
@@ -293,7 +310,12 @@ impl TravNet {
                 y = Tensor::cat(&[&y, next], 1);
             }
         }
-        conv_fwd(&self.head, &y).sigmoid()
+        let out = conv_fwd(&self.head, &y);
+        if self.outputs == 1 {
+            out.sigmoid()
+        } else {
+            out
+        }
     }
 }
 
@@ -428,6 +450,22 @@ mod tests {
         let g = vs.variables()["conv1.weight"].grad();
         assert_eq!(g.kind(), Kind::Float);
         assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0);
+    }
+
+    #[test]
+    fn a_class_head_gives_one_logit_map_per_class() {
+        tch::manual_seed(4);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::with_classes(&vs.root(), 5);
+        assert_eq!(net.outputs(), 5);
+        // Only the head differs from the 1-output network: 32 x 4 more weights, 4 more biases.
+        assert_eq!(trainable_parameters(&vs), 15_730_849 + 4 * 32 + 4);
+        let x = Tensor::randn([2, 3, 32, 48], (Kind::Float, Device::Cpu));
+        let y = tch::no_grad(|| net.forward_t(&x, false));
+        assert_eq!(y.size(), vec![2, 5, 32, 48]);
+        // Logits, not a sigmoid: some fall outside [0, 1].
+        let outside = y.lt(0.0).logical_or(&y.gt(1.0)).any().int64_value(&[]);
+        assert_eq!(outside, 1);
     }
 
     #[test]

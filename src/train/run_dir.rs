@@ -178,6 +178,7 @@ impl<'a> RunWriter<'a> {
             interrupted,
             time: crate::labels::format::now_utc(),
             resume,
+            segment: None,
         }
     }
 }

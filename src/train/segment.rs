@@ -1,0 +1,592 @@
+//! `wrizz train --task segment`: the paper's strongly supervised baseline, TravNet with a C-class
+//! head (C = the tier map's classes) on per-pixel cross-entropy, ignored classes left out. Same
+//! augmentation (flip and crop move the mask too), Adam with StepLR, progress bar, `best`/`last`
+//! checkpoints and `--resume`; after each epoch the mean IoU on a held-out block of images.
+//!
+//! Its checkpoints are ordinary wrizz checkpoints whose sidecar has `variant: "segment"` and a
+//! `segment` section (the map's name and class names, in head order), so `eval --tiers` knows
+//! what it loads and `--init` of a W-RIZZ run takes everything but the head (the paper's PT).
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+use tch::{nn, Device, Kind, Reduction, Tensor};
+
+use super::adam::{self, Adam};
+use super::checkpoint::{
+    self, Normalization, OptimizerInfo, Position, ResumeInfo, RunSettings, SegmentInfo, Sidecar,
+};
+use super::config::TrainConfig;
+use super::fold::FoldedNet;
+use super::infer;
+use super::model::{self, prepare_input, Precision, TravNet};
+use super::run_dir::{RunDir, RESUME};
+use super::seeds::{self, derive_seed};
+use super::segment_data::{self, SegmentBatch, SegmentData, IGNORED, IGNORE_INDEX};
+use crate::tiers::metrics::ConfusionMatrix;
+use crate::tiers::TierMap;
+
+/// The sidecar's variant of a segmentation run.
+pub const VARIANT: &str = "segment";
+
+/// Where the masks are and how to read them.
+#[derive(Clone, Debug)]
+pub struct SegmentTask {
+    pub masks: PathBuf,
+    /// A tier map file or built-in name (`TierMap::open`).
+    pub tiers: PathBuf,
+}
+
+/// How a run ended.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SegmentSummary {
+    pub epochs_done: usize,
+    pub interrupted: bool,
+    pub epoch_losses: Vec<f64>,
+    /// Validation mean IoU over classes after each epoch (when there are held-out images).
+    pub val_miou: Vec<f64>,
+    pub best_path: PathBuf,
+}
+
+/// Validation of one epoch: mean IoU over the classes and over the tiers.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct ValScore {
+    miou: Option<f64>,
+    tier_miou: Option<f64>,
+}
+
+/// Trains per `cfg` (its label fields unused) on `task`'s masks. `stop` (Ctrl-C) writes `last`.
+pub fn train(
+    cfg: &TrainConfig,
+    task: &SegmentTask,
+    stop: Arc<AtomicBool>,
+    say: &dyn Fn(String),
+) -> Result<SegmentSummary> {
+    if cfg.epochs == 0 || cfg.batch == 0 {
+        bail!("--epochs and --batch must be at least 1");
+    }
+    if !(0.0..1.0).contains(&cfg.val_fraction) {
+        bail!(
+            "--val-fraction {} must be at least 0 and below 1",
+            cfg.val_fraction
+        );
+    }
+    let map = TierMap::open(&task.tiers)?;
+    let device = cfg.device.resolve()?;
+    let dir = RunDir::new(&cfg.out);
+    let resumed = if cfg.resume {
+        Some(check_resume(cfg, &map, &dir)?)
+    } else {
+        None
+    };
+    tch::manual_seed(cfg.seed as i64);
+    let data = SegmentData::load(&cfg.images, &task.masks, &map, cfg.size, cfg.val_fraction)?;
+    say(format!(
+        "loaded {} images with masks at {} ({} classes of tier map {}); held out the last {} for validation",
+        data.cache.names.len(),
+        cfg.size,
+        map.classes.len(),
+        map.name,
+        data.val.len()
+    ));
+    dir.create()?;
+    let mut vs = nn::VarStore::new(device);
+    let net = TravNet::with_classes(&vs.root(), map.classes.len() as i64);
+    let mut adam = Adam::new(&vs, cfg.lr);
+    let start = match &resumed {
+        Some(side) => {
+            let file = dir
+                .root()
+                .join(side.resume.as_ref().map_or(RESUME, |r| &r.file));
+            let pos = checkpoint::load_resume(&file, &vs, None, &mut adam)?;
+            say(format!(
+                "resuming {} at epoch {}, step {}",
+                dir.root().display(),
+                pos.epoch + 1,
+                pos.steps_done
+            ));
+            pos
+        }
+        None => {
+            if let Some(init) = &cfg.init {
+                let r = checkpoint::init_encoder(&mut vs, init)?;
+                say(format!(
+                    "initialised {} tensors from {} ({} ignored)",
+                    r.loaded,
+                    init.display(),
+                    r.ignored.len()
+                ));
+            }
+            Position {
+                epoch: 0,
+                steps_done: 0,
+                loss_sum: 0.0,
+                best_hdr: f64::INFINITY,
+            }
+        }
+    };
+    let run = SegmentRun {
+        cfg,
+        map: &map,
+        device,
+        data,
+        vs,
+        net,
+        dir,
+    };
+    run.train(adam, start, &stop, say)
+}
+
+/// Reads the run's `last` sidecar and checks that the flags repeat the run's.
+fn check_resume(cfg: &TrainConfig, map: &TierMap, dir: &RunDir) -> Result<Sidecar> {
+    let side = checkpoint::read_sidecar(&dir.last()).with_context(|| {
+        format!(
+            "--resume {}: no last checkpoint to resume from",
+            dir.root().display()
+        )
+    })?;
+    let Some(seg) = &side.segment else {
+        bail!(
+            "--resume {}: a W-RIZZ run, not a segmentation run (drop --task segment)",
+            dir.root().display()
+        );
+    };
+    let mut diffs = Vec::new();
+    if seg.classes != class_names(map) {
+        diffs.push(format!("--tiers: the run's map is {}", seg.tier_map));
+    }
+    if side.size != cfg.size {
+        diffs.push(format!("--size: the run's is {}", side.size));
+    }
+    if side.seed != cfg.seed {
+        diffs.push(format!("--seed: the run's is {}", side.seed));
+    }
+    if let Some(r) = &side.resume {
+        let s = &r.settings;
+        if (s.batch, s.augment) != (cfg.batch, cfg.augment) || s.val_fraction != cfg.val_fraction {
+            diffs.push(format!(
+                "--batch / --no-augment / --val-fraction: the run's are {}, {}, {}",
+                s.batch, !s.augment, s.val_fraction
+            ));
+        }
+    }
+    if !diffs.is_empty() {
+        bail!(
+            "--resume {}: these flags differ from the run's: {}",
+            dir.root().display(),
+            diffs.join("; ")
+        );
+    }
+    Ok(side)
+}
+
+fn class_names(map: &TierMap) -> Vec<String> {
+    map.classes.iter().map(|c| c.name.clone()).collect()
+}
+
+struct SegmentRun<'a> {
+    cfg: &'a TrainConfig,
+    map: &'a TierMap,
+    device: Device,
+    data: SegmentData,
+    vs: nn::VarStore,
+    net: TravNet,
+    dir: RunDir,
+}
+
+impl SegmentRun<'_> {
+    fn train(
+        &self,
+        mut adam: Adam,
+        start: Position,
+        stop: &AtomicBool,
+        say: &dyn Fn(String),
+    ) -> Result<SegmentSummary> {
+        let cfg = self.cfg;
+        let steps_per_epoch = self.data.train.len().div_ceil(cfg.batch);
+        say(format!(
+            "training segmentation on {} images, {steps_per_epoch} steps per epoch, {} epochs, {}",
+            self.data.train.len(),
+            cfg.epochs,
+            cfg.size
+        ));
+        let mut summary = SegmentSummary {
+            epochs_done: start.epoch,
+            interrupted: false,
+            epoch_losses: vec![],
+            val_miou: vec![],
+            best_path: self.dir.best(),
+        };
+        // Lower is better in `Position::best_hdr`: it holds minus the best validation mIoU.
+        let mut best = start.best_hdr;
+        for epoch in start.epoch..cfg.epochs {
+            adam.lr = cfg.lr * cfg.lr_gamma.powi((epoch / cfg.lr_step.max(1)) as i32);
+            let (skip, carried) = if epoch == start.epoch {
+                (start.steps_done, start.loss_sum)
+            } else {
+                (0, 0.0)
+            };
+            let mut order = self.data.train.clone();
+            let seed = derive_seed(cfg.seed, &[seeds::SHUFFLE, epoch as u64]);
+            order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+            let bar = progress_bar(cfg, epoch, steps_per_epoch, skip);
+            let started = Instant::now();
+            let (mut steps, mut loss_sum, mut images) = (skip, carried, 0usize);
+            for (k, chunk) in order.chunks(cfg.batch).enumerate().skip(skip) {
+                if stop.load(Ordering::Relaxed) && k > skip {
+                    break;
+                }
+                let seed = derive_seed(cfg.seed, &[seeds::BATCH, epoch as u64, k as u64]);
+                let batch = segment_data::make_batch(&self.data, chunk, cfg.augment, seed);
+                let value = self.step(&mut adam, &batch);
+                if !value.is_finite() {
+                    return Err(super::trainer::non_finite_loss(
+                        value,
+                        epoch + 1,
+                        k + 1,
+                        &cfg.out,
+                    ));
+                }
+                (steps, loss_sum, images) = (steps + 1, loss_sum + value, images + chunk.len());
+                let rate = images as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                bar.set_message(format!(
+                    "loss {:.4} {rate:.1} img/s",
+                    loss_sum / steps as f64
+                ));
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+            let mean_loss = (steps > 0).then(|| loss_sum / steps as f64);
+            if steps < steps_per_epoch {
+                let pos = Position {
+                    epoch,
+                    steps_done: steps,
+                    loss_sum,
+                    best_hdr: best,
+                };
+                self.save_last(&adam, pos, mean_loss, None, true)?;
+                say(format!(
+                    "interrupted in epoch {} after step {steps} of {steps_per_epoch}: checkpoint written to {} (continue with --resume {})",
+                    epoch + 1,
+                    self.dir.last().display(),
+                    cfg.out.display()
+                ));
+                summary.interrupted = true;
+                return Ok(summary);
+            }
+            let rate = images as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            let score = self.validate()?;
+            say(format!(
+                "epoch {}/{}: loss {:.4}, {rate:.1} img/s, lr {:.1e}, {}",
+                epoch + 1,
+                cfg.epochs,
+                mean_loss.unwrap_or(f64::NAN),
+                adam.lr,
+                val_text(score, self.data.val.len(), self.map)
+            ));
+            summary.epoch_losses.extend(mean_loss);
+            summary.val_miou.extend(score.miou);
+            let now = score.miou.map_or(f64::INFINITY, |m| -m);
+            // Without held-out images the latest epoch counts as the best.
+            if now <= best || score.miou.is_none() {
+                best = now;
+                let side = self.sidecar(epoch + 1, mean_loss, Some(score), false, None);
+                checkpoint::save(&self.vs, &self.dir.best(), &side)?;
+            }
+            let pos = Position {
+                epoch: epoch + 1,
+                steps_done: 0,
+                loss_sum: 0.0,
+                best_hdr: best,
+            };
+            self.save_last(&adam, pos, mean_loss, Some(score), false)?;
+            summary.epochs_done = epoch + 1;
+        }
+        Ok(summary)
+    }
+
+    /// One step: cross-entropy over the batch's labeled pixels, then Adam. A non-finite loss is
+    /// returned before any update.
+    fn step(&self, adam: &mut Adam, b: &SegmentBatch) -> f64 {
+        let (h, w) = (b.size.height as i64, b.size.width as i64);
+        let x = Tensor::from_slice(&b.pixels)
+            .view([b.images as i64, 3, h, w])
+            .to_device(self.device);
+        let target = Tensor::from_slice(&b.targets)
+            .view([b.images as i64, h, w])
+            .to_device(self.device);
+        let logits = self
+            .net
+            .forward_t(&prepare_input(&x, self.cfg.precision), true)
+            .to_kind(Kind::Float);
+        let labeled = b.targets.iter().filter(|&&t| t != IGNORE_INDEX).count();
+        // Summed and divided by hand: a batch whose pixels are all ignored gives 0, not NaN.
+        let loss =
+            logits.cross_entropy_loss::<Tensor>(&target, None, Reduction::Sum, IGNORE_INDEX, 0.0)
+                / labeled.max(1) as f64;
+        let value = loss.double_value(&[]);
+        if value.is_finite() {
+            adam.backward_step(&loss);
+        }
+        value
+    }
+
+    /// Mean IoU over classes and over tiers on the held-out images (eval mode, BatchNorm folded).
+    fn validate(&self) -> Result<ValScore> {
+        if self.data.val.is_empty() {
+            return Ok(ValScore {
+                miou: None,
+                tier_miou: None,
+            });
+        }
+        let folded = FoldedNet::new(&self.net, Precision::Fp32);
+        let maps = infer::predict_cached(&folded, &self.data.cache, &self.data.val, self.device, 8);
+        let classes = self.map.classes.len();
+        let mut by_class = ConfusionMatrix::new(classes);
+        let mut by_tier = ConfusionMatrix::new(self.map.tiers as usize);
+        let tier = |c: u8| {
+            if c == IGNORED {
+                IGNORED
+            } else {
+                self.map.tier(c).unwrap_or(IGNORED)
+            }
+        };
+        for (&i, scores) in self.data.val.iter().zip(&maps) {
+            let predicted = argmax_classes(scores, classes, self.map);
+            let truth = &self.data.targets[i];
+            by_class.add_maps(&predicted, truth, IGNORED)?;
+            let p: Vec<u8> = predicted.iter().map(|&c| tier(c)).collect();
+            let t: Vec<u8> = truth.iter().map(|&c| tier(c)).collect();
+            by_tier.add_maps(&p, &t, IGNORED)?;
+        }
+        Ok(ValScore {
+            miou: by_class.metrics().miou,
+            tier_miou: by_tier.metrics().miou,
+        })
+    }
+
+    fn save_last(
+        &self,
+        adam: &Adam,
+        pos: Position,
+        loss: Option<f64>,
+        score: Option<ValScore>,
+        interrupted: bool,
+    ) -> Result<()> {
+        let cfg = self.cfg;
+        checkpoint::save_resume(&self.dir.resume_file(), &self.vs, None, adam, &pos)?;
+        let info = ResumeInfo {
+            file: RESUME.into(),
+            optimizer: OptimizerInfo {
+                kind: "adam".into(),
+                lr: cfg.lr,
+                lr_step: cfg.lr_step,
+                lr_gamma: cfg.lr_gamma,
+                beta1: adam::BETA1,
+                beta2: adam::BETA2,
+                eps: adam::EPS,
+                weight_decay: 0.0,
+                step: adam.step_count(),
+            },
+            steps_done: pos.steps_done,
+            settings: RunSettings {
+                batch: cfg.batch,
+                margin: cfg.margin,
+                alpha: cfg.alpha,
+                beta: cfg.beta,
+                val_fraction: cfg.val_fraction,
+                rebalance: cfg.rebalance,
+                augment: cfg.augment,
+                precision: cfg.precision.name().into(),
+            },
+        };
+        let epoch = if interrupted {
+            pos.epoch + 1
+        } else {
+            pos.epoch
+        };
+        let side = self.sidecar(epoch, loss, score, interrupted, Some(info));
+        checkpoint::save(&self.vs, &self.dir.last(), &side)
+    }
+
+    fn sidecar(
+        &self,
+        epoch: usize,
+        loss: Option<f64>,
+        score: Option<ValScore>,
+        interrupted: bool,
+        resume: Option<ResumeInfo>,
+    ) -> Sidecar {
+        let cfg = self.cfg;
+        Sidecar {
+            schema: checkpoint::SIDECAR_SCHEMA,
+            kind: checkpoint::SIDECAR_KIND.into(),
+            architecture: model::ARCHITECTURE.into(),
+            size: cfg.size,
+            normalization: Normalization::default(),
+            variant: VARIANT.into(),
+            // Unused by a segmentation run (its loss is cross-entropy); kept for the schema.
+            loss: cfg.loss,
+            labels: vec![],
+            val_labels: vec![],
+            epoch,
+            epochs: cfg.epochs,
+            seed: cfg.seed,
+            train_loss: loss,
+            metrics: None,
+            interrupted,
+            time: crate::labels::format::now_utc(),
+            resume,
+            segment: Some(SegmentInfo {
+                tier_map: self.map.name.clone(),
+                classes: class_names(self.map),
+                val_miou: score.and_then(|s| s.miou),
+                val_tier_miou: score.and_then(|s| s.tier_miou),
+            }),
+        }
+    }
+}
+
+/// Per pixel, the class with the highest output among the map's classes that are not ignored
+/// (an ignored class is never a prediction). `scores` is C x H x W, row-major: logits or their
+/// sigmoid (the folded network's), which rank the same.
+pub fn argmax_classes(scores: &[f32], classes: usize, map: &TierMap) -> Vec<u8> {
+    let hw = scores.len() / classes;
+    let usable: Vec<usize> = (0..classes)
+        .filter(|&c| map.tier(c as u8).is_some())
+        .collect();
+    (0..hw)
+        .map(|i| {
+            let mut best = (usable[0], f32::NEG_INFINITY);
+            for &c in &usable {
+                let v = scores[c * hw + i];
+                if v > best.1 {
+                    best = (c, v);
+                }
+            }
+            best.0 as u8
+        })
+        .collect()
+}
+
+fn val_text(score: ValScore, images: usize, map: &TierMap) -> String {
+    let pct = |v: Option<f64>| v.map_or("-".into(), |v| format!("{:.1}%", 100.0 * v));
+    match score.miou {
+        Some(_) => format!(
+            "val mIoU {} over classes, {} over the {} tiers, on {images} images",
+            pct(score.miou),
+            pct(score.tier_miou),
+            map.name
+        ),
+        None => "no validation images".into(),
+    }
+}
+
+fn progress_bar(cfg: &TrainConfig, epoch: usize, steps: usize, position: usize) -> ProgressBar {
+    let bar = if cfg.progress {
+        ProgressBar::new(steps as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(format!("{}/{}", epoch + 1, cfg.epochs));
+    bar.set_position(position as u64);
+    bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::data::Size;
+    use std::path::Path;
+
+    #[test]
+    fn a_tiny_run_learns_synth_masks_and_resumes() {
+        let dir = tempfile::tempdir().unwrap();
+        let set = dir.path().join("synth");
+        crate::synth::write_dataset(&set, 6, 48, 32, 3).unwrap();
+        let mut cfg = TrainConfig::new(set.join("images"), vec![], dir.path().join("run"));
+        cfg.size = Size {
+            height: 32,
+            width: 48,
+        };
+        cfg.epochs = 8;
+        cfg.batch = 2;
+        cfg.augment = false;
+        cfg.progress = false;
+        cfg.val_fraction = 0.2;
+        cfg.seed = 4;
+        let task = SegmentTask {
+            masks: set.join("masks"),
+            tiers: set.join(crate::synth::TIER_MAP_FILE),
+        };
+        // Stop after the first step: `last` is written mid-epoch and the run resumes from it.
+        let stop = Arc::new(AtomicBool::new(true));
+        let first = train(&cfg, &task, stop, &|_| {}).unwrap();
+        assert!(first.interrupted);
+        let side = checkpoint::read_sidecar(&cfg.out.join("last.safetensors")).unwrap();
+        assert_eq!(side.variant, VARIANT);
+        assert_eq!(side.resume.as_ref().unwrap().steps_done, 1);
+        cfg.resume = true;
+        let lines = std::sync::Mutex::new(Vec::new());
+        let summary = train(&cfg, &task, Arc::new(AtomicBool::new(false)), &|l| {
+            lines.lock().unwrap().push(l)
+        })
+        .unwrap();
+        assert_eq!(summary.epochs_done, 8);
+        let lines = lines.into_inner().unwrap();
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.contains("resuming") && l.contains("step 1")),
+            "{lines:?}"
+        );
+        assert!(lines.iter().any(|l| l.contains("val mIoU")), "{lines:?}");
+        let losses = &summary.epoch_losses;
+        assert!(
+            losses.last().unwrap() < &(losses[0] * 0.8),
+            "loss did not fall: {losses:?}"
+        );
+        let best = checkpoint::read_sidecar(&summary.best_path).unwrap();
+        let seg = best.segment.expect("a segment section");
+        let map = TierMap::open(&task.tiers).unwrap();
+        assert_eq!(seg.classes, class_names(&map));
+        assert!(seg.val_miou.is_some());
+        // The head has one output per class, and loading gives it back.
+        let loaded = checkpoint::load_any(&cfg.out, Device::Cpu).unwrap();
+        assert_eq!(loaded.net.outputs(), map.classes.len() as i64);
+        let err = checkpoint::load(&cfg.out, Device::Cpu)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("segmentation model"), "{err}");
+        // A resume with another seed is refused, naming the flag.
+        cfg.seed = 5;
+        let err = train(&cfg, &task, Arc::new(AtomicBool::new(false)), &|_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--seed"), "{err}");
+    }
+
+    #[test]
+    fn argmax_skips_ignored_classes() {
+        let text = r#"{"schema":1,"kind":"wrizz-tiers","name":"t","encoding":"index","tiers":2,
+"classes":[{"name":"void","index":0,"ignore":true},{"name":"a","index":1,"tier":0},{"name":"b","index":2,"tier":1}]}"#;
+        let map = TierMap::parse(Path::new("t.json"), text.as_bytes()).unwrap();
+        // Two pixels, three classes: void is highest at both, then b at the first, a at the second.
+        let scores = [9.0, 9.0, 0.1, 0.7, 0.5, 0.2];
+        assert_eq!(argmax_classes(&scores, 3, &map), vec![2, 1]);
+    }
+}

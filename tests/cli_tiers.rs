@@ -1,0 +1,181 @@
+//! Table IV through the real binary on `wrizz synth` output: a tiny segmentation run, a W-RIZZ run
+//! on automatic labels initialised from it (MT+PT), then `eval --tiers --json --save-maps`; the
+//! four metrics recomputed here from the saved maps and the masks must equal the printed ones.
+#![cfg(feature = "train")]
+
+mod common;
+
+use common::{fails, ok, s};
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+const TINY: &[&str] = &["--size", "32x48", "--batch", "2", "--seed", "1"];
+
+/// Copies scenes `range` of a synth set (images and masks) into `to`.
+fn copy_scenes(from: &Path, to: &Path, range: std::ops::Range<usize>) {
+    for sub in ["images", "masks"] {
+        std::fs::create_dir_all(to.join(sub)).unwrap();
+        for i in range.clone() {
+            let name = format!("scene_{i:04}.png");
+            std::fs::copy(from.join(sub).join(&name), to.join(sub).join(&name)).unwrap();
+        }
+    }
+}
+
+/// Synth's tier map with "sky" ignored, so saved maps must carry 255; returns the mask value ->
+/// tier table (None: ignored).
+fn map_with_ignored_sky(synth: &Path, out: &Path) -> BTreeMap<u8, Option<u8>> {
+    let mut map: Value =
+        serde_json::from_slice(&std::fs::read(synth.join("tiers.json")).unwrap()).unwrap();
+    let mut tiers = BTreeMap::new();
+    for class in map["classes"].as_array_mut().unwrap() {
+        let index = class["index"].as_u64().unwrap() as u8;
+        if class["name"] == "sky" {
+            let c = class.as_object_mut().unwrap();
+            c.remove("tier");
+            c.insert("ignore".into(), Value::Bool(true));
+            tiers.insert(index, None);
+        } else {
+            tiers.insert(index, Some(class["tier"].as_u64().unwrap() as u8));
+        }
+    }
+    std::fs::write(out, serde_json::to_vec_pretty(&map).unwrap()).unwrap();
+    tiers
+}
+
+/// The four metrics from a confusion matrix, computed here from their definitions.
+fn metrics(c: &[[u64; 4]; 4]) -> [Option<f64>; 4] {
+    let total: u64 = c.iter().flatten().sum();
+    let (mut ious, mut accs, mut fw_iou, mut fw_acc) = (vec![], vec![], 0.0, 0.0);
+    for k in 0..4 {
+        let gt: u64 = c[k].iter().sum();
+        let pred: u64 = (0..4).map(|i| c[i][k]).sum();
+        let hit = c[k][k] as f64;
+        if gt + pred > 0 {
+            let iou = hit / ((gt + pred) as f64 - hit);
+            ious.push(iou);
+            fw_iou += gt as f64 / total as f64 * iou;
+        }
+        if gt > 0 {
+            let acc = hit / gt as f64;
+            accs.push(acc);
+            fw_acc += gt as f64 / total as f64 * acc;
+        }
+    }
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    [mean(&ious), Some(fw_iou), mean(&accs), Some(fw_acc)]
+}
+
+#[test]
+fn table_iv_matches_the_saved_maps() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let synth = d.join("synth");
+    ok(&[
+        "synth", "-o", s(&synth), "--count", "8", "--size", "48x32", "--seed", "3",
+    ]);
+    let map = d.join("map.json");
+    let tiers = map_with_ignored_sky(&synth, &map);
+    let (train, test) = (d.join("train"), d.join("test"));
+    copy_scenes(&synth, &train, 0..5);
+    copy_scenes(&synth, &test, 5..8);
+    let (train_images, train_masks) = (train.join("images"), train.join("masks"));
+
+    // The segmentation baseline.
+    let seg = d.join("seg");
+    let mut args = vec![
+        "train", "--task", "segment", "--images", s(&train_images), "--masks",
+        s(&train_masks), "--tiers", s(&map), "--out", s(&seg), "--epochs", "2",
+        "--val-fraction", "0.2",
+    ];
+    args.extend_from_slice(TINY);
+    let out = ok(&args);
+    assert!(out.contains("epoch 2/2") && out.contains("val mIoU"), "{out}");
+    let side: Value =
+        serde_json::from_slice(&std::fs::read(seg.join("best.json")).unwrap()).unwrap();
+    assert_eq!(side["variant"], "segment");
+    assert_eq!(side["segment"]["classes"].as_array().unwrap().len(), tiers.len());
+
+    // W-RIZZ on automatic labels, initialised from the segmentation run but its head (MT+PT).
+    let labels = d.join("labels.json");
+    ok(&[
+        "autolabel", "--images", s(&train_images), "--masks", s(&train_masks), "--tiers",
+        s(&map), "-o", s(&labels), "--seed", "2",
+    ]);
+    let mt = d.join("mt");
+    let mut args = vec![
+        "train", "--images", s(&train_images), "--labels", s(&labels), "--out", s(&mt),
+        "--epochs", "1", "--no-mean-teacher", "--init", s(&seg),
+    ];
+    args.extend_from_slice(TINY);
+    let out = ok(&args);
+    assert!(out.contains("(2 ignored)"), "the head alone is left out: {out}");
+
+    // A segmentation model cannot be scored by HDR, nor a W-RIZZ one on tiers without cutoffs.
+    let err = fails(&[
+        "eval", "--model", s(&seg), "--images", s(&train_images), "--labels", s(&labels),
+    ]);
+    assert!(err.contains("segmentation model"), "{err}");
+    let (test_images, test_masks) = (test.join("images"), test.join("masks"));
+    let err = fails(&[
+        "eval", "--tiers", s(&map), "--images", s(&test_images), "--masks", s(&test_masks),
+        "--model", s(&mt),
+    ]);
+    assert!(err.contains("--train-images"), "{err}");
+
+    let maps = d.join("maps");
+    let base = [
+        "eval", "--tiers", s(&map), "--train-images", s(&train_images), "--train-masks",
+        s(&train_masks), "--images", s(&test_images), "--masks", s(&test_masks), "--model",
+        s(&seg), s(&mt),
+    ];
+    let mut args = base.to_vec();
+    args.extend(["--json", "--save-maps", s(&maps)]);
+    let json: Value = serde_json::from_str(&ok(&args)).unwrap();
+    let models = json["models"].as_array().unwrap();
+    assert_eq!(models.len(), 2);
+    for (m, name, kind) in [(&models[0], "seg", "segment"), (&models[1], "mt", "wrizz")] {
+        assert_eq!(m["kind"], kind);
+        let cutoffs = m["cutoffs"].as_array().unwrap();
+        assert_eq!(cutoffs.len(), if kind == "wrizz" { 3 } else { 0 });
+        let mut c = [[0u64; 4]; 4];
+        let mut ignored = 0;
+        for i in 5..8 {
+            let stem = format!("scene_{i:04}");
+            let saved = image::open(maps.join(name).join(format!("{stem}.png"))).unwrap();
+            let saved = saved.as_luma8().expect("8-bit grey").clone();
+            let mask = image::open(test_masks.join(format!("{stem}.png"))).unwrap().into_luma8();
+            assert_eq!(saved.dimensions(), mask.dimensions());
+            for (p, g) in saved.pixels().zip(mask.pixels()) {
+                match tiers[&g[0]] {
+                    None => {
+                        assert_eq!(p[0], 255, "an ignored pixel is 255");
+                        ignored += 1;
+                    }
+                    Some(t) => {
+                        assert!(p[0] < 4, "a tier, got {}", p[0]);
+                        c[t as usize][p[0] as usize] += 1;
+                    }
+                }
+            }
+        }
+        assert!(ignored > 0, "the test scenes show sky");
+        let want = metrics(&c);
+        for (key, w) in ["miou", "fw_miou", "macc", "fw_macc"].iter().zip(want) {
+            let got = m[key].as_f64();
+            assert!(
+                got.zip(w).is_some_and(|(g, w)| (g - w).abs() < 1e-9),
+                "{name} {key}: printed {got:?}, recomputed {w:?}"
+            );
+        }
+        let gt_pixels: u64 = (0..4).map(|k| m["per_tier"][k.to_string()]["pixels"].as_u64().unwrap()).sum();
+        assert_eq!(gt_pixels, c.iter().flatten().sum::<u64>());
+    }
+
+    // The text table: cutoffs printed first, then Table IV and its footnote.
+    let text = ok(&base);
+    assert!(text.contains(&format!("cutoffs of {}", s(&mt))), "{text}");
+    assert!(text.contains("Table IV") && text.contains("fw-mIoU"), "{text}");
+    assert!(text.contains("Means run over the tiers that occur"), "{text}");
+}
