@@ -6,7 +6,8 @@
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::Arc;
 
-use crate::labels::format::{Answer, PairLabel, PlannedPair, Record, Retraction};
+use crate::labels::format::{Answer, PairId, PairLabel, PlannedPair, Record, Retraction};
+use crate::tui::claims::{claim_key, ClaimOutcome};
 use crate::tui::graphics::detect::Setup;
 use crate::tui::graphics::encode::ProtoSlot;
 use crate::tui::graphics::markers::ProtoKey;
@@ -42,6 +43,8 @@ pub enum Event {
     ShardsRefreshed(Vec<Vec<Record>>),
     /// Time passes (the rate and ETA on the status line).
     Tick,
+    /// What claiming the pair `State::to_claim` named found (team hand-out, `claims`).
+    Claimed(PairId, ClaimOutcome),
 }
 
 impl From<Action> for Event {
@@ -57,6 +60,10 @@ impl From<Action> for Event {
 pub enum Effect {
     /// Append and fsync this record to the session's shard before anything else is shown.
     Append(Record),
+    /// The label of the pair with this claim key is appended: its claim becomes a done marker.
+    FinishClaim(String),
+    /// An undo brought the pair with this claim key back: claim it again.
+    ReopenClaim(String),
     Quit,
 }
 
@@ -66,6 +73,21 @@ pub enum Effect {
 pub struct Pending {
     pub pair: PlannedPair,
     pub previous: Option<Answer>,
+    /// This session holds the pair's claim (always true without claims).
+    pub claimed: bool,
+    /// The second showing of a repeat pair (self-agreement): its label says `repeat: true`.
+    pub repeat: bool,
+}
+
+impl Pending {
+    fn new(pair: PlannedPair, repeat: bool) -> Self {
+        Pending {
+            pair,
+            previous: None,
+            claimed: false,
+            repeat,
+        }
+    }
 }
 
 /// One of this session's effective labels.
@@ -73,6 +95,8 @@ pub struct Pending {
 pub struct Done {
     pub pair: PlannedPair,
     pub answer: Answer,
+    /// A repeat answer: not a new pair done.
+    pub repeat: bool,
 }
 
 /// Which pair is on screen.
@@ -106,6 +130,11 @@ pub struct Shown<'a> {
 pub struct State {
     pub annotator: String,
     pending: VecDeque<Pending>,
+    /// Pairs another live session holds: tried again by `retry_held`.
+    held_elsewhere: Vec<Pending>,
+    /// Whether pairs are claimed before they are shown (the run loop's sessions; tests may
+    /// leave it off).
+    claims: bool,
     history: Vec<Done>,
     view: View,
     /// When the pair on screen appeared (Clock::ms).
@@ -151,11 +180,10 @@ impl State {
             annotator: annotator.to_string(),
             pending: pending
                 .into_iter()
-                .map(|pair| Pending {
-                    pair,
-                    previous: None,
-                })
+                .map(|pair| Pending::new(pair, false))
                 .collect(),
+            held_elsewhere: Vec::new(),
+            claims: false,
             history: Vec::new(),
             view: View::Next,
             shown_at_ms: clock.ms,
@@ -181,6 +209,20 @@ impl State {
     pub fn drawn_with(mut self, color_mode: ColorMode, graphics: Option<Setup>) -> Self {
         self.color_mode = color_mode;
         self.graphics = graphics;
+        self
+    }
+
+    /// The same state, claiming each pair before it is shown (`to_claim`, `Event::Claimed`).
+    pub fn claiming(mut self) -> Self {
+        self.claims = true;
+        self
+    }
+
+    /// The same state, with second showings of repeat pairs answered once in an earlier
+    /// session queued at the end.
+    pub fn with_repeats(mut self, repeats: Vec<PlannedPair>) -> Self {
+        self.pending
+            .extend(repeats.into_iter().map(|p| Pending::new(p, true)));
         self
     }
 
@@ -210,15 +252,27 @@ impl State {
         self.pending.iter()
     }
 
-    /// Plan pairs done for this annotator, this session included.
+    /// Plan pairs done for this annotator, this session included (repeat answers are not
+    /// new pairs).
     pub fn done(&self) -> usize {
-        self.done_before + self.history.len()
+        self.done_before + self.new_labels()
     }
 
-    /// Labels per minute this session, once there is something to measure.
+    /// This session's labels of pairs new to this annotator.
+    pub fn new_labels(&self) -> usize {
+        self.history.iter().filter(|d| !d.repeat).count()
+    }
+
+    /// Pairs waiting because another session holds them.
+    pub fn held_elsewhere(&self) -> usize {
+        self.held_elsewhere.len()
+    }
+
+    /// New pairs labeled per minute this session, once there is something to measure.
     pub fn rate_per_min(&self, now_ms: u64) -> Option<f64> {
         let minutes = now_ms.saturating_sub(self.started_ms) as f64 / 60_000.0;
-        (!self.history.is_empty() && minutes > 0.0).then(|| self.history.len() as f64 / minutes)
+        let labels = self.new_labels();
+        (labels > 0 && minutes > 0.0).then(|| labels as f64 / minutes)
     }
 
     /// Minutes left at this session's rate.
@@ -232,7 +286,7 @@ impl State {
     /// The pair on screen, or None when every pair is done and nothing is under review.
     pub fn shown(&self) -> Option<Shown<'_>> {
         match self.view {
-            View::Next => self.pending.front().map(|p| Shown {
+            View::Next => self.front().map(|p| Shown {
                 pair: &p.pair,
                 answer: p.previous,
                 reviewing: None,
@@ -243,6 +297,64 @@ impl State {
                 reviewing: Some(i),
             }),
         }
+    }
+
+    /// The front pending pair once it may be shown: claimed, or claims are off.
+    fn front(&self) -> Option<&Pending> {
+        self.pending.front().filter(|p| p.claimed || !self.claims)
+    }
+
+    /// The pair to claim before anything else is shown, with its claim key: the front pending
+    /// pair when it is the next on screen and not yet claimed. Only what is shown is claimed;
+    /// the look-ahead decodes images of unclaimed pairs.
+    pub fn to_claim(&self) -> Option<(PairId, String)> {
+        if !self.claims || self.view != View::Next {
+            return None;
+        }
+        let p = self.pending.front().filter(|p| !p.claimed)?;
+        Some((p.pair.id.clone(), self.key_of(&p.pair, p.repeat)))
+    }
+
+    fn key_of(&self, pair: &PlannedPair, repeat: bool) -> String {
+        claim_key(pair, &self.annotator, repeat)
+    }
+
+    /// Puts the pairs other sessions held back at the end of the queue, to be claimed again
+    /// (a session that quit without labeling them released them). False if there were none.
+    pub fn retry_held(&mut self) -> bool {
+        if self.held_elsewhere.is_empty() {
+            return false;
+        }
+        self.pending.extend(self.held_elsewhere.drain(..));
+        true
+    }
+
+    fn claimed(&mut self, id: PairId, outcome: ClaimOutcome, clock: &Clock) -> bool {
+        if self
+            .pending
+            .front()
+            .is_none_or(|p| p.pair.id != id || p.claimed)
+        {
+            return false;
+        }
+        match outcome {
+            ClaimOutcome::Mine => {
+                self.pending[0].claimed = true;
+                // The pair appears now: its time on screen starts here.
+                self.shown_at_ms = clock.ms;
+            }
+            ClaimOutcome::Held => {
+                let p = self.pending.pop_front().expect("front exists");
+                self.held_elsewhere.push(p);
+            }
+            ClaimOutcome::Done => {
+                let p = self.pending.pop_front().expect("front exists");
+                if !p.repeat {
+                    self.done_before += 1;
+                }
+            }
+        }
+        true
     }
 
     /// Images to have decoded: the pair on screen first, then the next `lookahead` pending pairs.
@@ -258,7 +370,7 @@ impl State {
         if let Some(s) = self.shown() {
             add(s.pair);
         }
-        let skip_front = usize::from(self.view == View::Next);
+        let skip_front = usize::from(self.view == View::Next && self.front().is_some());
         for p in self.pending.iter().skip(skip_front).take(lookahead) {
             add(&p.pair);
         }
@@ -267,16 +379,22 @@ impl State {
 
     /// Drops pending pairs that `done_elsewhere` says need not be shown any more (another
     /// annotator labeled them meanwhile in the same shard directory). The pair on screen and
-    /// pairs brought back by undo stay. Returns how many were dropped.
+    /// pairs brought back by undo stay, and so do repeats (this annotator's own second
+    /// showings). Returns how many were dropped.
     pub fn drop_pending(&mut self, done_elsewhere: impl Fn(&PlannedPair) -> bool) -> usize {
         let keep_front = self.view == View::Next;
-        let before = self.pending.len();
+        let before = self.pending.len() + self.held_elsewhere.len();
         let mut index = 0;
         self.pending.retain(|p| {
             index += 1;
-            (keep_front && index == 1) || p.previous.is_some() || !done_elsewhere(&p.pair)
+            (keep_front && index == 1)
+                || p.previous.is_some()
+                || p.repeat
+                || !done_elsewhere(&p.pair)
         });
-        let dropped = before - self.pending.len();
+        self.held_elsewhere
+            .retain(|p| p.repeat || !done_elsewhere(&p.pair));
+        let dropped = before - self.pending.len() - self.held_elsewhere.len();
         self.done_before += dropped;
         dropped
     }
@@ -294,7 +412,13 @@ impl State {
         self.images.retain(|k, _| keep.contains(k));
     }
 
-    fn label_record(&self, pair: &PlannedPair, answer: Answer, clock: &Clock) -> Record {
+    fn label_record(
+        &self,
+        pair: &PlannedPair,
+        answer: Answer,
+        repeat: bool,
+        clock: &Clock,
+    ) -> Record {
         Record::Label(PairLabel {
             pair: pair.id.clone(),
             kind: pair.kind,
@@ -304,7 +428,7 @@ impl State {
             annotator: self.annotator.clone(),
             time: clock.utc.clone(),
             shown_ms: clock.ms.saturating_sub(self.shown_at_ms),
-            repeat: false,
+            repeat,
         })
     }
 
@@ -357,6 +481,7 @@ impl State {
                 self.now_ms = clock.ms;
                 false
             }
+            Event::Claimed(id, outcome) => self.claimed(id, outcome, clock),
         };
         if changed {
             self.revision += 1;
@@ -419,28 +544,39 @@ impl State {
         }
         match self.view {
             View::Next => {
-                let Some(front) = self.pending.front() else {
-                    self.message = Some("all pairs are labeled: q quits".into());
+                let Some(front) = self.front() else {
+                    self.message = Some(match self.held_elsewhere.len() {
+                        0 => "all pairs are labeled: q quits".into(),
+                        n => format!("{n} pairs are held by other sessions: wait, or q quits"),
+                    });
                     return vec![];
                 };
-                let record = self.label_record(&front.pair, answer, clock);
+                let record = self.label_record(&front.pair, answer, front.repeat, clock);
                 let done = self.pending.pop_front().expect("front exists");
+                let mut effects = vec![Effect::Append(record)];
+                if self.claims {
+                    effects.push(Effect::FinishClaim(self.key_of(&done.pair, done.repeat)));
+                }
+                if done.pair.repeat && !done.repeat {
+                    self.schedule_repeat(&done.pair);
+                }
                 self.history.push(Done {
                     pair: done.pair,
                     answer,
+                    repeat: done.repeat,
                 });
                 self.show(View::Next, clock);
-                vec![Effect::Append(record)]
+                effects
             }
             View::Review(i) => {
                 let old = &self.history[i];
                 let effects = if old.answer == answer {
                     vec![]
                 } else {
-                    let pair = old.pair.clone();
+                    let (pair, repeat) = (old.pair.clone(), old.repeat);
                     vec![
                         Effect::Append(self.retraction(&pair, clock)),
-                        Effect::Append(self.label_record(&pair, answer, clock)),
+                        Effect::Append(self.label_record(&pair, answer, repeat, clock)),
                     ]
                 };
                 self.history[i].answer = answer;
@@ -461,13 +597,46 @@ impl State {
             return vec![];
         };
         let record = self.retraction(&last.pair, clock);
+        let mut effects = vec![Effect::Append(record)];
+        if self.claims {
+            effects.push(Effect::ReopenClaim(self.key_of(&last.pair, last.repeat)));
+        }
+        if last.pair.repeat && !last.repeat {
+            // Its second showing waits for the answer given again.
+            let id = last.pair.id.clone();
+            self.pending.retain(|p| !(p.repeat && p.pair.id == id));
+        }
         self.pending.push_front(Pending {
             pair: last.pair,
             previous: Some(last.answer),
+            claimed: true,
+            repeat: last.repeat,
         });
         self.show(View::Next, clock);
-        vec![Effect::Append(record)]
+        effects
     }
+
+    /// Queues the second showing of a repeat pair just answered, `repeat_gap` pairs later or
+    /// at the end; with nothing else left it waits for a later session (resume), as back to
+    /// back would be no test.
+    fn schedule_repeat(&mut self, pair: &PlannedPair) {
+        if self.pending.is_empty() {
+            return;
+        }
+        let at = repeat_gap(pair).min(self.pending.len());
+        self.pending.insert(at, Pending::new(pair.clone(), true));
+    }
+}
+
+/// How many pairs come between a repeat pair's two showings: 5 to 15, fixed per pair (from its
+/// id) so a session is reproducible.
+pub fn repeat_gap(pair: &PlannedPair) -> usize {
+    let seed = pair
+        .id
+        .0
+        .bytes()
+        .fold(0u64, |h, b| h.wrapping_mul(31).wrapping_add(u64::from(b)));
+    5 + (seed % 11) as usize
 }
 
 #[cfg(test)]

@@ -2,6 +2,7 @@
 
 use super::*;
 use crate::labels::format::Ordinal;
+use crate::tui::claims::ClaimOutcome;
 use crate::tui::resume::tests::pair;
 
 fn at(ms: u64) -> Clock {
@@ -211,4 +212,112 @@ fn background_results_shard_refreshes_and_ticks_arrive_as_events() {
     // After an answer the old pair's image is no longer wanted and is dropped.
     s.update(A, &at(9_200));
     assert!(s.picture("img0.png").is_none());
+}
+
+fn claimed_ids(fx: &[Effect]) -> Vec<String> {
+    fx.iter()
+        .filter_map(|e| match e {
+            Effect::FinishClaim(k) | Effect::ReopenClaim(k) => Some(k.clone()),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn with_claims_only_a_claimed_pair_is_shown_and_held_ones_wait_their_turn() {
+    let mut s = state(3).claiming();
+    let ids: Vec<_> = s.pending().map(|p| p.pair.id.clone()).collect();
+    // Nothing is on screen, and answers do nothing, until the front is claimed.
+    assert!(s.shown().is_none());
+    assert!(s.update(A, &at(1)).is_empty());
+    let (id, key) = s.to_claim().unwrap();
+    assert_eq!(
+        (id.clone(), key.as_str()),
+        (ids[0].clone(), ids[0].0.as_str())
+    );
+    // Someone else holds pair 0; pair 1 was labeled already: both leave the front.
+    s.update(Event::Claimed(id, ClaimOutcome::Held), &at(2));
+    let (id, _) = s.to_claim().unwrap();
+    assert_eq!(id, ids[1]);
+    s.update(Event::Claimed(id, ClaimOutcome::Done), &at(3));
+    assert_eq!(s.done(), 3);
+    let (id, _) = s.to_claim().unwrap();
+    s.update(Event::Claimed(id, ClaimOutcome::Mine), &at(1000));
+    assert_eq!(s.shown().unwrap().pair.id, ids[2]);
+    assert!(s.to_claim().is_none(), "the look-ahead claims nothing");
+    // The label says how long the pair was on screen since its claim; the claim is finished.
+    let fx = s.update(B, &at(1400));
+    assert!(matches!(appended(&fx)[..], [Record::Label(l)] if l.shown_ms == 400));
+    assert_eq!(claimed_ids(&fx), vec![ids[2].0.clone()]);
+    // Undo reopens the claim and shows the pair again, claimed.
+    let fx = s.update(Action::Undo, &at(1500));
+    assert_eq!(claimed_ids(&fx), vec![ids[2].0.clone()]);
+    assert_eq!(s.shown().unwrap().pair.id, ids[2]);
+    s.update(B, &at(1600));
+    // Pair 0 is held elsewhere: the screen says so, and a retry claims it again.
+    assert!(s.shown().is_none());
+    assert_eq!(s.held_elsewhere(), 1);
+    s.update(A, &at(1700));
+    assert!(s
+        .message
+        .as_deref()
+        .unwrap()
+        .contains("held by other sessions"));
+    assert!(s.retry_held());
+    let (id, _) = s.to_claim().unwrap();
+    assert_eq!(id, ids[0]);
+    s.update(Event::Claimed(id, ClaimOutcome::Done), &at(1800));
+    assert_eq!((s.done(), s.total), (5, 5));
+}
+
+#[test]
+fn a_repeat_pair_comes_back_later_marked_and_does_not_count_twice() {
+    let mut pairs: Vec<PlannedPair> = (0..30).map(|i| pair(i, false)).collect();
+    pairs[0].repeat = true;
+    let gap = repeat_gap(&pairs[0]);
+    assert!((5..=15).contains(&gap));
+    let mut s = State::new("me", pairs.clone(), 0, &at(0));
+    let fx = s.update(A, &at(10));
+    assert!(matches!(appended(&fx)[..], [Record::Label(l)] if !l.repeat));
+    let mut shown_after = None;
+    for i in 1..30 {
+        let front = s.shown().unwrap();
+        if front.pair.id == pairs[0].id {
+            shown_after = Some(i);
+            let fx = s.update(EQ, &at(100 + i as u64));
+            assert!(matches!(appended(&fx)[..], [Record::Label(l)] if l.repeat));
+            break;
+        }
+        s.update(B, &at(100 + i as u64));
+    }
+    assert_eq!(shown_after, Some(gap + 1), "{gap} pairs come between");
+    assert_eq!(s.done(), gap + 1, "the repeat answer is no new pair");
+    // Undo of the repeat retracts it and shows it again as a repeat.
+    s.update(Action::Undo, &at(500));
+    assert_eq!(s.shown().unwrap().pair.id, pairs[0].id);
+    let fx = s.update(A, &at(510));
+    assert!(matches!(appended(&fx)[..], [Record::Label(l)] if l.repeat));
+    // The last pair of a session is not repeated back to back; a later session does it.
+    let mut last = vec![pair(40, false)];
+    last[0].repeat = true;
+    let mut s = State::new("me", last.clone(), 0, &at(0));
+    s.update(A, &at(1));
+    assert!(s.shown().is_none());
+    let mut later = State::new("me", vec![], 1, &at(0)).with_repeats(last.clone());
+    assert_eq!(later.shown().unwrap().pair.id, last[0].id);
+    let fx = later.update(B, &at(5));
+    assert!(matches!(appended(&fx)[..], [Record::Label(l)] if l.repeat));
+    assert_eq!((later.done(), later.total), (1, 1));
+}
+
+#[test]
+fn undoing_a_repeat_pairs_first_answer_unschedules_its_second_showing() {
+    let mut pairs: Vec<PlannedPair> = (0..20).map(|i| pair(i, false)).collect();
+    pairs[0].repeat = true;
+    let mut s = State::new("me", pairs.clone(), 0, &at(0));
+    s.update(A, &at(1));
+    s.update(Action::Undo, &at(2));
+    s.update(A, &at(3));
+    let repeats = s.pending().filter(|p| p.pair.id == pairs[0].id).count();
+    assert_eq!(repeats, 1);
 }

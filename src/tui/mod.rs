@@ -5,6 +5,7 @@
 
 pub mod app;
 pub mod background;
+pub mod claims;
 pub mod graphics;
 pub mod halfblock;
 pub mod hangup;

@@ -41,10 +41,15 @@ pub fn draw(state: &State, frame: &mut Frame) {
     match shown {
         Some(s) => draw_pair(state, s, frame, &lay),
         None => {
-            let text = format!(
-                "All {} pairs are done. [ reviews this session's labels, u undoes the last, q quits.",
-                state.total
-            );
+            let text = match state.held_elsewhere() {
+                0 => format!(
+                    "All {} pairs are done. [ reviews this session's labels, u undoes the last, q quits.",
+                    state.total
+                ),
+                n => format!(
+                    "{n} pairs left, held by other sessions: they come here if a session quits without them. q quits."
+                ),
+            };
             let mid = Rect::new(
                 lay.body.x,
                 lay.body.y + lay.body.height / 2,

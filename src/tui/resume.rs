@@ -40,6 +40,9 @@ pub struct Resume {
     pub pending: Vec<PlannedPair>,
     /// Plan pairs this annotator need not see again.
     pub done: usize,
+    /// Repeat pairs this annotator answered once but not yet a second time (the earlier
+    /// session ended before their second showing): shown at the end of this one.
+    pub repeats: Vec<PlannedPair>,
 }
 
 /// The resume rule: a pair labeled by this annotator is never shown again; a pair labeled by
@@ -47,6 +50,8 @@ pub struct Resume {
 /// who has not labeled them yet, for agreement statistics).
 pub fn resume(plan: &[PlannedPair], shards: &[Vec<Record>], annotator: &str) -> Resume {
     let by = labeled_by(shards);
+    let repeated = repeat_answers(shards, annotator);
+    let mut repeats = Vec::new();
     let mut pending = Vec::new();
     let mut done = 0;
     let mut seen = HashSet::new();
@@ -57,11 +62,34 @@ pub fn resume(plan: &[PlannedPair], shards: &[Vec<Record>], annotator: &str) -> 
         }
         if is_done_for(&by, pair, annotator) {
             done += 1;
+            let answered = by.get(&pair.id).is_some_and(|who| who.contains(annotator));
+            if pair.repeat && answered && !repeated.contains(&pair.id) {
+                repeats.push(pair.clone());
+            }
         } else {
             pending.push(pair.clone());
         }
     }
-    Resume { pending, done }
+    Resume {
+        pending,
+        done,
+        repeats,
+    }
+}
+
+/// The pairs `annotator` has an effective repeat answer for.
+fn repeat_answers(shards: &[Vec<Record>], annotator: &str) -> HashSet<PairId> {
+    let mut out = HashSet::new();
+    for shard in shards {
+        let (labels, _unmatched) = apply_retractions(shard.iter().cloned());
+        out.extend(
+            labels
+                .into_iter()
+                .filter(|l| l.repeat && l.annotator == annotator)
+                .map(|l| l.pair),
+        );
+    }
+    out
 }
 
 #[cfg(test)]
@@ -141,10 +169,34 @@ pub(crate) mod tests {
         // 0: mine; 1: other's, not overlap; 2: other's but overlap -> shown; 3: mine (overlap);
         // 4: retracted -> shown.
         assert_eq!(ids, vec![plan[2].id.clone(), plan[4].id.clone()]);
+        assert!(r.repeats.is_empty());
         assert_eq!(r.done, 3);
         // The other annotator sees the overlap pair 3 but not 2, which they labeled.
         let r2 = resume(&plan, &shards, "other");
         let ids2: Vec<_> = r2.pending.iter().map(|p| p.id.clone()).collect();
         assert_eq!(ids2, vec![plan[3].id.clone(), plan[4].id.clone()]);
+    }
+
+    #[test]
+    fn a_repeat_answered_once_is_queued_again_and_one_answered_twice_is_not() {
+        let mut plan: Vec<PlannedPair> = (0..3).map(|n| pair(n, false)).collect();
+        for p in &mut plan {
+            p.repeat = true;
+        }
+        let mut second = label(&plan[1], "me", 1);
+        if let Record::Label(l) = &mut second {
+            l.repeat = true;
+        }
+        let shards = vec![vec![
+            label(&plan[0], "me", 1),
+            label(&plan[1], "me", 1),
+            second,
+            label(&plan[2], "other", 0),
+        ]];
+        let r = resume(&plan, &shards, "me");
+        // 0: once -> again at the end; 1: twice -> done; 2: someone else's -> not mine to repeat.
+        assert_eq!(r.repeats, vec![plan[0].clone()]);
+        assert_eq!(r.done, 3);
+        assert!(r.pending.is_empty());
     }
 }

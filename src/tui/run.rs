@@ -21,6 +21,8 @@ use crate::labels::format::{now_utc, PlannedPair, Record};
 use crate::labels::shard::{read_shard_dir, ShardWriter};
 use crate::tui::app::{Clock, Effect, Event, State};
 use crate::tui::background::Background;
+use crate::tui::claims::store::ClaimStore;
+use crate::tui::claims::RENEW_EVERY_S;
 use crate::tui::graphics::{self, Graphics};
 use crate::tui::halfblock::ColorMode;
 use crate::tui::hangup;
@@ -32,6 +34,8 @@ use crate::tui::watchdog::Watchdog;
 
 /// How often the shard directory is re-read for other sessions' labels.
 pub const REFRESH_EVERY: Duration = Duration::from_secs(20);
+/// How often pairs held by other sessions are tried again once nothing else is left.
+const RETRY_HELD_EVERY: Duration = Duration::from_secs(1);
 
 /// What a labeling session needs.
 pub struct Session {
@@ -172,6 +176,57 @@ impl PanicAfter {
     }
 }
 
+/// A hook for tests/tui_team.rs: `WRIZZ_TEST_DISK_FULL_AFTER=n` makes every shard append after
+/// the first `n` fail as a full disk does (ENOSPC). Debug builds only, as `PanicAfter`.
+#[cfg(debug_assertions)]
+struct DiskFullAfter(Option<usize>);
+
+#[cfg(debug_assertions)]
+impl DiskFullAfter {
+    fn from_env() -> Self {
+        DiskFullAfter(
+            std::env::var("WRIZZ_TEST_DISK_FULL_AFTER")
+                .ok()
+                .and_then(|v| v.parse().ok()),
+        )
+    }
+
+    fn check(&self, appended: usize) -> Result<()> {
+        match self.0 {
+            Some(n) if appended >= n => Err(io::Error::from_raw_os_error(libc::ENOSPC))
+                .context("WRIZZ_TEST_DISK_FULL_AFTER: appending to the shard"),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Claims pairs until the next one is this session's or none is left (`State::to_claim`).
+fn settle_claims(state: &mut State, claims: &mut ClaimStore, clock: &Clock) -> Result<()> {
+    while let Some((id, key)) = state.to_claim() {
+        let outcome = claims.claim(&key)?;
+        state.update(Event::Claimed(id, outcome), clock);
+    }
+    Ok(())
+}
+
+/// The shard directory, created if only its last part is missing. A missing parent is more
+/// likely a typo or an unmounted share than a wish for a new tree: an error before any pair.
+fn prepare_shard_dir(dir: &std::path::Path) -> Result<()> {
+    if dir.is_dir() {
+        return Ok(());
+    }
+    let parent = crate::fsio::parent_dir(dir);
+    if !parent.is_dir() {
+        anyhow::bail!(
+            "shard directory {} is missing and so is {}: create it (mkdir -p) or fix --shard-dir",
+            dir.display(),
+            parent.display()
+        );
+    }
+    std::fs::create_dir(dir)
+        .with_context(|| format!("cannot create shard directory {}", dir.display()))
+}
+
 /// Runs a labeling session in the terminal until the annotator quits, every pair is done and
 /// they quit, or a signal arrives.
 pub fn run(session: Session) -> Result<Summary> {
@@ -180,7 +235,7 @@ pub fn run(session: Session) -> Result<Summary> {
     let records: Vec<_> = shards.into_iter().map(|s| s.records).collect();
     let start = resume(&session.pairs, &records, &session.annotator);
     let total = start.done + start.pending.len();
-    if start.pending.is_empty() {
+    if start.pending.is_empty() && start.repeats.is_empty() {
         return Ok(Summary {
             labels: 0,
             records: 0,
@@ -193,15 +248,20 @@ pub fn run(session: Session) -> Result<Summary> {
         });
     }
     // The shard is created at the first record, so a session that labels nothing leaves no
-    // empty file; the directory is checked now so a bad path fails before the screen opens.
-    std::fs::create_dir_all(&session.shard_dir).with_context(|| {
-        format!(
-            "cannot create shard directory {}",
-            session.shard_dir.display()
-        )
-    })?;
+    // empty file; the directory is checked (and this session's claims file written) now, so a
+    // bad path fails before the screen opens.
+    prepare_shard_dir(&session.shard_dir)?;
+    let mut claims = ClaimStore::open(&session.shard_dir, &session.annotator)?;
+    let mut warnings = warnings;
+    warnings.extend(claims.take_warnings());
     let mut writer: Option<ShardWriter> = None;
-    let expected = Expected::for_pairs(&start.pending, &session.images_root);
+    let every_pair: Vec<PlannedPair> = start
+        .pending
+        .iter()
+        .chain(&start.repeats)
+        .cloned()
+        .collect();
+    let expected = Expected::for_pairs(&every_pair, &session.images_root);
     let t0 = Instant::now();
     let clock = || Clock {
         ms: t0.elapsed().as_millis() as u64,
@@ -210,6 +270,8 @@ pub fn run(session: Session) -> Result<Summary> {
     let flags = signal_flags()?;
     #[cfg(debug_assertions)]
     let panic_after = PanicAfter::from_env();
+    #[cfg(debug_assertions)]
+    let disk_full = DiskFullAfter::from_env();
     // Before raw mode and before any event is read: auto may query the terminal (<= 200 ms).
     let graphics::Selected {
         choice,
@@ -217,6 +279,8 @@ pub fn run(session: Session) -> Result<Summary> {
         ..
     } = graphics::select(session.graphics);
     let mut state = State::new(&session.annotator, start.pending, start.done, &clock())
+        .claiming()
+        .with_repeats(start.repeats)
         .drawn_with(ColorMode::from_env(), choice.setup());
     let threads = std::thread::available_parallelism().map_or(2, |n| n.get().clamp(1, 3));
     let mut background = Background::new(expected, state.graphics, threads);
@@ -255,10 +319,39 @@ pub fn run(session: Session) -> Result<Summary> {
     let mut resized = true;
     let mut drawn = state.revision();
     let mut last_draw = Instant::now();
+    let mut last_renew = Instant::now();
+    let mut last_retry = Instant::now();
+    let mut appended = 0usize;
     'session: loop {
         if let Some((name, _)) = flags.iter().find(|(_, f)| f.load(Ordering::Relaxed)) {
             signal = Some(*name);
             break;
+        }
+        // Nothing is shown before it is claimed: claim the next pair now, before the draw.
+        if let Err(e) = settle_claims(&mut state, &mut claims, &clock()) {
+            failure = Some(e.context(
+                "cannot claim the next pair; every acknowledged label is saved".to_string(),
+            ));
+            break;
+        }
+        let news = claims.take_warnings();
+        if let Some(last) = news.last() {
+            state.message = Some(last.clone());
+        }
+        warnings.extend(news);
+        if last_renew.elapsed() >= Duration::from_secs(RENEW_EVERY_S) {
+            last_renew = Instant::now();
+            if let Err(e) = claims.renew() {
+                state.message = Some(format!("{e:#}"));
+            }
+        }
+        if state.shown().is_none()
+            && state.held_elsewhere() > 0
+            && last_retry.elapsed() >= RETRY_HELD_EVERY
+        {
+            last_retry = Instant::now();
+            state.retry_held();
+            continue;
         }
         if hangup.gone.load(Ordering::SeqCst) {
             signal = Some("a hangup (the terminal is gone)");
@@ -283,6 +376,7 @@ pub fn run(session: Session) -> Result<Summary> {
             match rx.try_recv() {
                 Ok(records) => {
                     state.update(Event::ShardsRefreshed(records), &clock());
+                    state.retry_held();
                     refresh = None;
                     last_refresh = Instant::now();
                 }
@@ -329,14 +423,29 @@ pub fn run(session: Session) -> Result<Summary> {
                             // The hangup watcher never ends the process mid-append.
                             let _appending =
                                 hangup.append.lock().unwrap_or_else(|e| e.into_inner());
-                            let appended = match &mut writer {
+                            #[cfg(debug_assertions)]
+                            let result = disk_full.check(appended);
+                            #[cfg(not(debug_assertions))]
+                            let result = Ok(());
+                            let result = result.and_then(|_| match &mut writer {
                                 Some(w) => w.append(&record),
                                 None => ShardWriter::create(&session.shard_dir, &session.annotator)
                                     .and_then(|w| writer.insert(w).append(&record)),
-                            };
-                            if let Err(e) = appended {
+                            });
+                            if let Err(e) = result {
                                 failure = Some(e);
                                 break 'session;
+                            }
+                            appended += 1;
+                        }
+                        Effect::FinishClaim(key) => {
+                            if let Err(e) = claims.finish(&key) {
+                                state.message = Some(format!("{e:#}"));
+                            }
+                        }
+                        Effect::ReopenClaim(key) => {
+                            if let Err(e) = claims.reopen(&key) {
+                                state.message = Some(format!("{e:#}"));
                             }
                         }
                         Effect::Quit => break 'session,
@@ -359,10 +468,16 @@ pub fn run(session: Session) -> Result<Summary> {
     }
     drop(term);
     drop(guard);
+    // Claims with no label go back to the team, on every way out.
+    claims.close();
     if let Some(e) = failure {
-        return Err(
-            e.context("the last label could not be saved; every label before it is in the shard")
-        );
+        let saved = match writer.as_ref() {
+            Some(w) => format!("every label before it is in {}", w.path().display()),
+            None => "no label was written this session".to_string(),
+        };
+        return Err(e.context(format!(
+            "the session stopped: the last label could not be saved; {saved} ({appended} records this session)"
+        )));
     }
     Ok(Summary {
         labels: state.history().len(),
