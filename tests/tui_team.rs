@@ -36,7 +36,7 @@ fn write_dataset(dir: &Path, overlap: f64) -> Plan {
 /// to `name.pid` in `dir`.
 fn start(tmux: &Tmux, name: &str, dir: &Path, annotator: &str, extra_env: &str) {
     let script = format!(
-        "echo $$ > '{name}.pid'; env TERM=xterm-256color {extra_env} '{BIN}' label plan.json --annotator {annotator} --shard-dir labels --graphics halfblocks; echo WRIZZ-EXIT=$?; sleep 120"
+        "echo $$ > '{name}.pid'; env TERM=xterm-256color {extra_env} '{BIN}' label plan.json --annotator {annotator} --shard-dir labels --graphics halfblocks; echo WRIZZ-EXIT=$?; sleep 300"
     );
     tmux.start(name, (80, 24), dir, &script);
 }
@@ -66,6 +66,20 @@ fn label_counts(dir: &Path) -> HashMap<(PairId, String), usize> {
         }
     }
     counts
+}
+
+/// The claims folder, `.claim` files with their holders: what a stuck team was waiting for.
+fn claims_listing(dir: &Path) -> String {
+    let mut out = String::new();
+    for e in std::fs::read_dir(dir.join("labels/.claims")).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        if !name.ends_with(".done") {
+            let text = std::fs::read_to_string(&p).unwrap_or_default();
+            out.push_str(&format!("{name}: {text}\n"));
+        }
+    }
+    out
 }
 
 /// The screen with wrapped lines joined back.
@@ -116,16 +130,22 @@ fn six_sessions_label_a_plan_once_over_with_one_killed_and_restarted() {
     let started = Instant::now();
     while !live.is_empty() {
         assert!(
-            started.elapsed() < Duration::from_secs(240),
-            "the team did not finish; screens:\n{}",
+            started.elapsed() < Duration::from_secs(90),
+            "the team did not finish; screens:\n{}\nclaims:\n{}",
             live.iter()
                 .map(|(n, _)| tmux.screen(n))
                 .collect::<Vec<_>>()
-                .join("\n")
+                .join("\n"),
+            claims_listing(dir)
         );
         let mut finished = Vec::new();
         for (i, (name, who)) in live.iter().enumerate() {
             let screen = tmux.screen(name);
+            assert!(
+                !screen.contains("WRIZZ-EXIT="),
+                "session {name} ended early:\n{}",
+                joined(&tmux, name)
+            );
             if screen.contains(&done_text) {
                 tmux.keys(name, "q");
                 let end = tmux.wait_text(name, "WRIZZ-EXIT=");
@@ -143,7 +163,8 @@ fn six_sessions_label_a_plan_once_over_with_one_killed_and_restarted() {
                         .status()
                         .unwrap()
                         .success());
-                    tmux.wait_text(name, "WRIZZ-EXIT=137");
+                    // The watchdog repaints once the labeler is gone (after the shell's exit line).
+                    tmux.wait_text(name, "the watchdog restore");
                     finished.push(i);
                     let again = format!("{name}-again");
                     start(&tmux, &again, dir, who, "");
@@ -163,7 +184,10 @@ fn six_sessions_label_a_plan_once_over_with_one_killed_and_restarted() {
     assert!(killed);
     let counts = label_counts(&dir.join("labels"));
     let twice: Vec<_> = counts.iter().filter(|(_, n)| **n > 1).collect();
-    assert!(twice.len() <= 1 && twice.iter().all(|(_, n)| **n == 2), "{twice:?}");
+    assert!(
+        twice.len() <= 1 && twice.iter().all(|(_, n)| **n == 2),
+        "{twice:?}"
+    );
     for p in &plan.pairs {
         let by: Vec<&String> = counts
             .keys()

@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::Arc;
 
 use crate::labels::format::{Answer, PairId, PairLabel, PlannedPair, Record, Retraction};
-use crate::tui::claims::{claim_key, ClaimOutcome};
+use crate::tui::claims::ClaimOutcome;
 use crate::tui::graphics::detect::Setup;
 use crate::tui::graphics::encode::ProtoSlot;
 use crate::tui::graphics::markers::ProtoKey;
@@ -212,20 +212,6 @@ impl State {
         self
     }
 
-    /// The same state, claiming each pair before it is shown (`to_claim`, `Event::Claimed`).
-    pub fn claiming(mut self) -> Self {
-        self.claims = true;
-        self
-    }
-
-    /// The same state, with second showings of repeat pairs answered once in an earlier
-    /// session queued at the end.
-    pub fn with_repeats(mut self, repeats: Vec<PlannedPair>) -> Self {
-        self.pending
-            .extend(repeats.into_iter().map(|p| Pending::new(p, true)));
-        self
-    }
-
     /// Changes whenever an update changed what is drawn: the run loop redraws then.
     pub fn revision(&self) -> u64 {
         self.revision
@@ -263,11 +249,6 @@ impl State {
         self.history.iter().filter(|d| !d.repeat).count()
     }
 
-    /// Pairs waiting because another session holds them.
-    pub fn held_elsewhere(&self) -> usize {
-        self.held_elsewhere.len()
-    }
-
     /// New pairs labeled per minute this session, once there is something to measure.
     pub fn rate_per_min(&self, now_ms: u64) -> Option<f64> {
         let minutes = now_ms.saturating_sub(self.started_ms) as f64 / 60_000.0;
@@ -302,59 +283,6 @@ impl State {
     /// The front pending pair once it may be shown: claimed, or claims are off.
     fn front(&self) -> Option<&Pending> {
         self.pending.front().filter(|p| p.claimed || !self.claims)
-    }
-
-    /// The pair to claim before anything else is shown, with its claim key: the front pending
-    /// pair when it is the next on screen and not yet claimed. Only what is shown is claimed;
-    /// the look-ahead decodes images of unclaimed pairs.
-    pub fn to_claim(&self) -> Option<(PairId, String)> {
-        if !self.claims || self.view != View::Next {
-            return None;
-        }
-        let p = self.pending.front().filter(|p| !p.claimed)?;
-        Some((p.pair.id.clone(), self.key_of(&p.pair, p.repeat)))
-    }
-
-    fn key_of(&self, pair: &PlannedPair, repeat: bool) -> String {
-        claim_key(pair, &self.annotator, repeat)
-    }
-
-    /// Puts the pairs other sessions held back at the end of the queue, to be claimed again
-    /// (a session that quit without labeling them released them). False if there were none.
-    pub fn retry_held(&mut self) -> bool {
-        if self.held_elsewhere.is_empty() {
-            return false;
-        }
-        self.pending.extend(self.held_elsewhere.drain(..));
-        true
-    }
-
-    fn claimed(&mut self, id: PairId, outcome: ClaimOutcome, clock: &Clock) -> bool {
-        if self
-            .pending
-            .front()
-            .is_none_or(|p| p.pair.id != id || p.claimed)
-        {
-            return false;
-        }
-        match outcome {
-            ClaimOutcome::Mine => {
-                self.pending[0].claimed = true;
-                // The pair appears now: its time on screen starts here.
-                self.shown_at_ms = clock.ms;
-            }
-            ClaimOutcome::Held => {
-                let p = self.pending.pop_front().expect("front exists");
-                self.held_elsewhere.push(p);
-            }
-            ClaimOutcome::Done => {
-                let p = self.pending.pop_front().expect("front exists");
-                if !p.repeat {
-                    self.done_before += 1;
-                }
-            }
-        }
-        true
     }
 
     /// Images to have decoded: the pair on screen first, then the next `lookahead` pending pairs.
@@ -615,29 +543,10 @@ impl State {
         self.show(View::Next, clock);
         effects
     }
-
-    /// Queues the second showing of a repeat pair just answered, `repeat_gap` pairs later or
-    /// at the end; with nothing else left it waits for a later session (resume), as back to
-    /// back would be no test.
-    fn schedule_repeat(&mut self, pair: &PlannedPair) {
-        if self.pending.is_empty() {
-            return;
-        }
-        let at = repeat_gap(pair).min(self.pending.len());
-        self.pending.insert(at, Pending::new(pair.clone(), true));
-    }
 }
 
-/// How many pairs come between a repeat pair's two showings: 5 to 15, fixed per pair (from its
-/// id) so a session is reproducible.
-pub fn repeat_gap(pair: &PlannedPair) -> usize {
-    let seed = pair
-        .id
-        .0
-        .bytes()
-        .fold(0u64, |h, b| h.wrapping_mul(31).wrapping_add(u64::from(b)));
-    5 + (seed % 11) as usize
-}
+mod hand_out;
+pub use hand_out::repeat_gap;
 
 #[cfg(test)]
 #[path = "app_tests.rs"]

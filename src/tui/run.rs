@@ -223,8 +223,11 @@ fn prepare_shard_dir(dir: &std::path::Path) -> Result<()> {
             parent.display()
         );
     }
-    std::fs::create_dir(dir)
-        .with_context(|| format!("cannot create shard directory {}", dir.display()))
+    match std::fs::create_dir(dir) {
+        // Another session of the team, starting at the same moment, made it.
+        Err(e) if e.kind() == io::ErrorKind::AlreadyExists && dir.is_dir() => Ok(()),
+        r => r.with_context(|| format!("cannot create shard directory {}", dir.display())),
+    }
 }
 
 /// Runs a labeling session in the terminal until the annotator quits, every pair is done and
