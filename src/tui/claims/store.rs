@@ -19,6 +19,9 @@ pub struct ClaimStore {
     me: Holder,
     session_path: PathBuf,
     session_file: File,
+    /// Earlier session files, full of links (a file system caps links per inode, 65,000 on
+    /// ext4): renewed along with the current one, removed at the end.
+    older: Vec<(PathBuf, File)>,
     held: HashSet<String>,
     /// The shared clock at the last renewal (the session file's mtime), and when that was here.
     renewed: (i64, Instant),
@@ -62,6 +65,7 @@ impl ClaimStore {
             me,
             session_path,
             session_file,
+            older: Vec::new(),
             held: HashSet::new(),
             renewed: (0, Instant::now()),
             warnings: Vec::new(),
@@ -90,7 +94,7 @@ impl ClaimStore {
         let claim = self.dir.join(format!("{key}.claim"));
         // Two rounds: a stale claim taken over is tried once more.
         for _ in 0..2 {
-            match std::fs::hard_link(&self.session_path, &claim) {
+            match self.link(&claim) {
                 Ok(()) => return self.won(key, &claim),
                 Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {}
                 Err(e) => {
@@ -151,12 +155,15 @@ impl ClaimStore {
     /// Touches the session file, which renews every claim (they are links to it).
     pub fn renew(&mut self) -> Result<()> {
         use std::os::fd::AsRawFd;
-        // SAFETY: a valid open descriptor; null times mean "now", in the file system's clock
-        // (NFS sets the server's time).
-        let rc = unsafe { libc::futimens(self.session_file.as_raw_fd(), std::ptr::null()) };
-        if rc != 0 {
-            return Err(io::Error::last_os_error())
-                .with_context(|| format!("cannot renew {}", self.session_path.display()));
+        let files = self.older.iter().map(|(p, f)| (p, f));
+        for (path, file) in files.chain([(&self.session_path, &self.session_file)]) {
+            // SAFETY: a valid open descriptor; null times mean "now", in the file system's
+            // clock (NFS sets the server's time).
+            let rc = unsafe { libc::futimens(file.as_raw_fd(), std::ptr::null()) };
+            if rc != 0 {
+                return Err(io::Error::last_os_error())
+                    .with_context(|| format!("cannot renew {}", path.display()));
+            }
         }
         let mtime = self
             .session_file
@@ -178,6 +185,28 @@ impl ClaimStore {
             let _ = std::fs::remove_file(self.dir.join(format!("{key}.claim")));
         }
         let _ = std::fs::remove_file(&self.session_path);
+        for (path, _) in self.older.drain(..) {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+
+    /// Links `claim` to the session file; a file with as many links as the file system allows
+    /// is followed by a fresh copy.
+    fn link(&mut self, claim: &Path) -> io::Result<()> {
+        match std::fs::hard_link(&self.session_path, claim) {
+            Err(e) if e.raw_os_error() == Some(libc::EMLINK) => {
+                let n = self.older.len() + 1;
+                let path = self.dir.join(format!("{}.{n}.session", self.me.session));
+                let text = serde_json::to_vec(&self.me).expect("a holder serializes");
+                crate::fsio::write_atomic(&path, &text).map_err(io::Error::other)?;
+                let file = File::open(&path)?;
+                let old_path = std::mem::replace(&mut self.session_path, path);
+                let old_file = std::mem::replace(&mut self.session_file, file);
+                self.older.push((old_path, old_file));
+                std::fs::hard_link(&self.session_path, claim)
+            }
+            r => r,
+        }
     }
 
     fn names(&self, key: &str) -> (PathBuf, PathBuf) {
