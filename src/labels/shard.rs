@@ -338,7 +338,13 @@ fn effective_indices(records: &[Record]) -> (Vec<bool>, Vec<usize>) {
 /// The shard files in `dir` and its subdirectories (`*.jsonl`), sorted.
 pub fn list_shards(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut found = Vec::new();
-    for entry in walkdir::WalkDir::new(dir).follow_links(true) {
+    // Hidden folders are not walked: the labeler's `.claims/` holds thousands of names and no
+    // shard.
+    let walk = walkdir::WalkDir::new(dir)
+        .follow_links(true)
+        .into_iter()
+        .filter_entry(|e| e.depth() == 0 || !e.file_name().to_string_lossy().starts_with('.'));
+    for entry in walk {
         let entry = entry.with_context(|| format!("listing {}", dir.display()))?;
         let p = entry.path();
         if entry.file_type().is_file()
@@ -549,6 +555,9 @@ mod tests {
         a.append(&Record::Label(label(2, 1, "ann"))).unwrap();
         a.append(&retract(&label(2, 1, "ann"))).unwrap();
         b.append(&Record::Label(label(3, 1, "bob"))).unwrap();
+        // Hidden folders (the labeler's .claims/) are not walked, even if a shard is there.
+        let mut hidden = ShardWriter::create(&dir.path().join(".claims"), "eve").unwrap();
+        hidden.append(&Record::Label(label(4, 1, "eve"))).unwrap();
         assert_eq!(read_shard_dir(dir.path()).unwrap().len(), 2);
         let ann = done_pairs(dir.path(), Some("ann")).unwrap();
         assert_eq!(ann.len(), 1);
