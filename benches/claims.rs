@@ -27,7 +27,7 @@ fn pair_changes(dir: &Path) -> Vec<f64> {
         .map(|i| ClaimStore::open(dir, &format!("ann{i}")).unwrap())
         .collect();
     let keys: Vec<String> = (0..PAIRS).map(|i| format!("{i:016x}")).collect();
-    let mut next = vec![0usize; SESSIONS];
+    let mut next = [0usize; SESSIONS];
     let mut current: Vec<Option<String>> = vec![None; SESSIONS];
     let mut times = Vec::new();
     loop {

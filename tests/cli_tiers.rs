@@ -48,10 +48,10 @@ fn map_with_ignored_sky(synth: &Path, out: &Path) -> BTreeMap<u8, Option<u8>> {
 fn metrics(c: &[[u64; 4]; 4]) -> [Option<f64>; 4] {
     let total: u64 = c.iter().flatten().sum();
     let (mut ious, mut accs, mut fw_iou, mut fw_acc) = (vec![], vec![], 0.0, 0.0);
-    for k in 0..4 {
-        let gt: u64 = c[k].iter().sum();
-        let pred: u64 = (0..4).map(|i| c[i][k]).sum();
-        let hit = c[k][k] as f64;
+    for (k, row) in c.iter().enumerate() {
+        let gt: u64 = row.iter().sum();
+        let pred: u64 = c.iter().map(|r| r[k]).sum();
+        let hit = row[k] as f64;
         if gt + pred > 0 {
             let iou = hit / ((gt + pred) as f64 - hit);
             ious.push(iou);
@@ -73,7 +73,15 @@ fn table_iv_matches_the_saved_maps() {
     let d = dir.path();
     let synth = d.join("synth");
     ok(&[
-        "synth", "-o", s(&synth), "--count", "8", "--size", "48x32", "--seed", "3",
+        "synth",
+        "-o",
+        s(&synth),
+        "--count",
+        "8",
+        "--size",
+        "48x32",
+        "--seed",
+        "3",
     ]);
     let map = d.join("map.json");
     let tiers = map_with_ignored_sky(&synth, &map);
@@ -85,50 +93,114 @@ fn table_iv_matches_the_saved_maps() {
     // The segmentation baseline.
     let seg = d.join("seg");
     let mut args = vec![
-        "train", "--task", "segment", "--images", s(&train_images), "--masks",
-        s(&train_masks), "--tiers", s(&map), "--out", s(&seg), "--epochs", "2",
-        "--val-fraction", "0.2",
+        "train",
+        "--task",
+        "segment",
+        "--images",
+        s(&train_images),
+        "--masks",
+        s(&train_masks),
+        "--tiers",
+        s(&map),
+        "--out",
+        s(&seg),
+        "--epochs",
+        "2",
+        "--val-fraction",
+        "0.2",
     ];
     args.extend_from_slice(TINY);
     let out = ok(&args);
-    assert!(out.contains("epoch 2/2") && out.contains("val mIoU"), "{out}");
+    assert!(
+        out.contains("epoch 2/2") && out.contains("val mIoU"),
+        "{out}"
+    );
     let side: Value =
         serde_json::from_slice(&std::fs::read(seg.join("best.json")).unwrap()).unwrap();
     assert_eq!(side["variant"], "segment");
-    assert_eq!(side["segment"]["classes"].as_array().unwrap().len(), tiers.len());
+    assert_eq!(
+        side["segment"]["classes"].as_array().unwrap().len(),
+        tiers.len()
+    );
 
     // W-RIZZ on automatic labels, initialised from the segmentation run but its head (MT+PT).
     let labels = d.join("labels.json");
     ok(&[
-        "autolabel", "--images", s(&train_images), "--masks", s(&train_masks), "--tiers",
-        s(&map), "-o", s(&labels), "--seed", "2",
+        "autolabel",
+        "--images",
+        s(&train_images),
+        "--masks",
+        s(&train_masks),
+        "--tiers",
+        s(&map),
+        "-o",
+        s(&labels),
+        "--seed",
+        "2",
     ]);
     let mt = d.join("mt");
     let mut args = vec![
-        "train", "--images", s(&train_images), "--labels", s(&labels), "--out", s(&mt),
-        "--epochs", "1", "--no-mean-teacher", "--init", s(&seg),
+        "train",
+        "--images",
+        s(&train_images),
+        "--labels",
+        s(&labels),
+        "--out",
+        s(&mt),
+        "--epochs",
+        "1",
+        "--no-mean-teacher",
+        "--init",
+        s(&seg),
     ];
     args.extend_from_slice(TINY);
     let out = ok(&args);
-    assert!(out.contains("(2 ignored)"), "the head alone is left out: {out}");
+    assert!(
+        out.contains("(2 ignored)"),
+        "the head alone is left out: {out}"
+    );
 
     // A segmentation model cannot be scored by HDR, nor a W-RIZZ one on tiers without cutoffs.
     let err = fails(&[
-        "eval", "--model", s(&seg), "--images", s(&train_images), "--labels", s(&labels),
+        "eval",
+        "--model",
+        s(&seg),
+        "--images",
+        s(&train_images),
+        "--labels",
+        s(&labels),
     ]);
     assert!(err.contains("segmentation model"), "{err}");
     let (test_images, test_masks) = (test.join("images"), test.join("masks"));
     let err = fails(&[
-        "eval", "--tiers", s(&map), "--images", s(&test_images), "--masks", s(&test_masks),
-        "--model", s(&mt),
+        "eval",
+        "--tiers",
+        s(&map),
+        "--images",
+        s(&test_images),
+        "--masks",
+        s(&test_masks),
+        "--model",
+        s(&mt),
     ]);
     assert!(err.contains("--train-images"), "{err}");
 
     let maps = d.join("maps");
     let base = [
-        "eval", "--tiers", s(&map), "--train-images", s(&train_images), "--train-masks",
-        s(&train_masks), "--images", s(&test_images), "--masks", s(&test_masks), "--model",
-        s(&seg), s(&mt),
+        "eval",
+        "--tiers",
+        s(&map),
+        "--train-images",
+        s(&train_images),
+        "--train-masks",
+        s(&train_masks),
+        "--images",
+        s(&test_images),
+        "--masks",
+        s(&test_masks),
+        "--model",
+        s(&seg),
+        s(&mt),
     ];
     let mut args = base.to_vec();
     args.extend(["--json", "--save-maps", s(&maps)]);
@@ -145,7 +217,9 @@ fn table_iv_matches_the_saved_maps() {
             let stem = format!("scene_{i:04}");
             let saved = image::open(maps.join(name).join(format!("{stem}.png"))).unwrap();
             let saved = saved.as_luma8().expect("8-bit grey").clone();
-            let mask = image::open(test_masks.join(format!("{stem}.png"))).unwrap().into_luma8();
+            let mask = image::open(test_masks.join(format!("{stem}.png")))
+                .unwrap()
+                .into_luma8();
             assert_eq!(saved.dimensions(), mask.dimensions());
             for (p, g) in saved.pixels().zip(mask.pixels()) {
                 match tiers[&g[0]] {
@@ -169,13 +243,21 @@ fn table_iv_matches_the_saved_maps() {
                 "{name} {key}: printed {got:?}, recomputed {w:?}"
             );
         }
-        let gt_pixels: u64 = (0..4).map(|k| m["per_tier"][k.to_string()]["pixels"].as_u64().unwrap()).sum();
+        let gt_pixels: u64 = (0..4)
+            .map(|k| m["per_tier"][k.to_string()]["pixels"].as_u64().unwrap())
+            .sum();
         assert_eq!(gt_pixels, c.iter().flatten().sum::<u64>());
     }
 
     // The text table: cutoffs printed first, then Table IV and its footnote.
     let text = ok(&base);
     assert!(text.contains(&format!("cutoffs of {}", s(&mt))), "{text}");
-    assert!(text.contains("Table IV") && text.contains("fw-mIoU"), "{text}");
-    assert!(text.contains("Means run over the tiers that occur"), "{text}");
+    assert!(
+        text.contains("Table IV") && text.contains("fw-mIoU"),
+        "{text}"
+    );
+    assert!(
+        text.contains("Means run over the tiers that occur"),
+        "{text}"
+    );
 }

@@ -483,8 +483,15 @@ fn dry_run_prints_the_plan_without_training() {
     assert!(n("rows_after") >= n("rows"), "{plan}");
     // The reference's rebalancing: the minority class is oversampled up to the majority's count.
     let majority = n("rows_equal_before").max(n("rows_inequal_before"));
-    assert!(n("rows_equal_before") > 0 && n("rows_inequal_before") > 0, "{plan}");
-    assert_eq!((n("rows_equal"), n("rows_inequal")), (majority, majority), "{plan}");
+    assert!(
+        n("rows_equal_before") > 0 && n("rows_inequal_before") > 0,
+        "{plan}"
+    );
+    assert_eq!(
+        (n("rows_equal"), n("rows_inequal")),
+        (majority, majority),
+        "{plan}"
+    );
     assert_eq!(n("steps_per_epoch"), n("rows_after").div_ceil(2));
     assert!(n("val_pairs") > 0, "{plan}");
 

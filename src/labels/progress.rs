@@ -142,9 +142,12 @@ fn pace_of(mut spans: Vec<(i64, i64)>, seconds: &mut [f64]) -> Pace {
     }
 }
 
+/// An annotator's answers as (shown, answered) epoch-ms spans, and their seconds on screen.
+type AnswerTimes = (Vec<(i64, i64)>, Vec<f64>);
+
 /// Each annotator's pace and the team's, from effective labels of any sources.
 pub fn team_pace(labels: &[&PairLabel]) -> TeamPace {
-    let mut per: BTreeMap<&str, (Vec<(i64, i64)>, Vec<f64>)> = BTreeMap::new();
+    let mut per: BTreeMap<&str, AnswerTimes> = BTreeMap::new();
     let mut untimed = 0;
     for l in distinct(labels) {
         let Some(answered) = epoch_ms(&l.time) else {

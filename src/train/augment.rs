@@ -470,11 +470,11 @@ mod tests {
             cropped += 1;
             let (x1, y1) = (x0 + w - 1, y0 + h - 1);
             assert!(
-                x0 <= 53 && x1 >= 371 && x1 <= 423,
+                x0 <= 53 && (371..=423).contains(&x1),
                 "case {i}: x {x0}..={x1}"
             );
             assert!(
-                y0 <= 30 && y1 >= 210 && y1 <= 239,
+                y0 <= 30 && (210..=239).contains(&y1),
                 "case {i}: y {y0}..={y1}"
             );
             for p in &pts {

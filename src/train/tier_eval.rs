@@ -197,6 +197,9 @@ struct Net<'a> {
     size: Size,
 }
 
+/// What `for_each_output` hands each image to: (relative path, output, mask tiers, mask size).
+type OutputSink<'a> = dyn FnMut(&str, Vec<f32>, &[u8], (u32, u32)) -> Result<()> + 'a;
+
 /// Runs `net` on every image of `set`; `f` gets the image's relative path, the output at the
 /// mask's resolution (W-RIZZ: scores; segmentation: tiers) and the mask's tiers
 /// (`IGNORED_TIER` on ignored pixels), and the mask's width and height. Returns the number of
@@ -205,7 +208,7 @@ fn for_each_output(
     net: &Net,
     set: &MaskedImages,
     eval: &TierEval,
-    f: &mut dyn FnMut(&str, Vec<f32>, &[u8], (u32, u32)) -> Result<()>,
+    f: &mut OutputSink<'_>,
 ) -> Result<usize> {
     let names = crate::images::find_images(&set.images)?;
     if names.is_empty() {
