@@ -126,17 +126,7 @@ impl<'a> RunWriter<'a> {
         }
         let info = ResumeInfo {
             file: RESUME.into(),
-            optimizer: OptimizerInfo {
-                kind: "adam".into(),
-                lr: cfg.lr,
-                lr_step: cfg.lr_step,
-                lr_gamma: cfg.lr_gamma,
-                beta1: adam::BETA1,
-                beta2: adam::BETA2,
-                eps: adam::EPS,
-                weight_decay: 0.0,
-                step: adam.step_count(),
-            },
+            optimizer: adam_info(cfg, adam),
             steps_done: pos.steps_done,
             settings: run_settings(cfg),
         };
@@ -194,5 +184,20 @@ fn run_settings(cfg: &TrainConfig) -> RunSettings {
         rebalance: cfg.rebalance,
         augment: cfg.augment,
         precision: cfg.precision.name().into(),
+    }
+}
+
+/// How the resume file describes the optimizer of a run with `cfg` (W-RIZZ and segment runs alike).
+pub fn adam_info(cfg: &TrainConfig, adam: &Adam) -> OptimizerInfo {
+    OptimizerInfo {
+        kind: "adam".into(),
+        lr: cfg.lr,
+        lr_step: cfg.lr_step,
+        lr_gamma: cfg.lr_gamma,
+        beta1: adam::BETA1,
+        beta2: adam::BETA2,
+        eps: adam::EPS,
+        weight_decay: 0.0,
+        step: adam.step_count(),
     }
 }

@@ -8,7 +8,6 @@
 //! what it loads and `--init` of a W-RIZZ run takes everything but the head (the paper's PT).
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -18,15 +17,15 @@ use std::sync::Arc;
 use std::time::Instant;
 use tch::{nn, Device, Kind, Reduction, Tensor};
 
-use super::adam::{self, Adam};
+use super::adam::Adam;
 use super::checkpoint::{
-    self, Normalization, OptimizerInfo, Position, ResumeInfo, RunSettings, SegmentInfo, Sidecar,
+    self, Normalization, Position, ResumeInfo, RunSettings, SegmentInfo, Sidecar,
 };
 use super::config::TrainConfig;
 use super::fold::FoldedNet;
 use super::infer;
 use super::model::{self, prepare_input, Precision, TravNet};
-use super::run_dir::{RunDir, RESUME};
+use super::run_dir::{adam_info, RunDir, RESUME};
 use super::seeds::{self, derive_seed};
 use super::segment_data::{self, SegmentBatch, SegmentData, IGNORED, IGNORE_INDEX};
 use crate::tiers::metrics::ConfusionMatrix;
@@ -235,7 +234,7 @@ impl SegmentRun<'_> {
             let mut order = self.data.train.clone();
             let seed = derive_seed(cfg.seed, &[seeds::SHUFFLE, epoch as u64]);
             order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
-            let bar = progress_bar(cfg, epoch, steps_per_epoch, skip);
+            let bar = super::trainer::epoch_bar(cfg, epoch, steps_per_epoch, skip);
             let started = Instant::now();
             let (mut steps, mut loss_sum, mut images) = (skip, carried, 0usize);
             for (k, chunk) in order.chunks(cfg.batch).enumerate().skip(skip) {
@@ -383,17 +382,7 @@ impl SegmentRun<'_> {
         checkpoint::save_resume(&self.dir.resume_file(), &self.vs, None, adam, &pos)?;
         let info = ResumeInfo {
             file: RESUME.into(),
-            optimizer: OptimizerInfo {
-                kind: "adam".into(),
-                lr: cfg.lr,
-                lr_step: cfg.lr_step,
-                lr_gamma: cfg.lr_gamma,
-                beta1: adam::BETA1,
-                beta2: adam::BETA2,
-                eps: adam::EPS,
-                weight_decay: 0.0,
-                step: adam.step_count(),
-            },
+            optimizer: adam_info(cfg, adam),
             steps_done: pos.steps_done,
             settings: RunSettings {
                 batch: cfg.batch,
@@ -486,24 +475,6 @@ fn val_text(score: ValScore, images: usize, map: &TierMap) -> String {
         ),
         None => "no validation images".into(),
     }
-}
-
-fn progress_bar(cfg: &TrainConfig, epoch: usize, steps: usize, position: usize) -> ProgressBar {
-    let bar = if cfg.progress {
-        ProgressBar::new(steps as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
-        )
-        .expect("a valid template")
-        .progress_chars("=> "),
-    );
-    bar.set_prefix(format!("{}/{}", epoch + 1, cfg.epochs));
-    bar.set_position(position as u64);
-    bar
 }
 
 #[cfg(test)]

@@ -412,22 +412,33 @@ impl EpochRun<'_> {
     }
 
     fn progress_bar(&self, position: usize) -> ProgressBar {
-        let bar = if self.cfg.progress {
-            ProgressBar::new(self.steps_per_epoch as u64)
-        } else {
-            ProgressBar::hidden()
-        };
-        bar.set_style(
-            ProgressStyle::with_template(
-                "epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
-            )
-            .expect("a valid template")
-            .progress_chars("=> "),
-        );
-        bar.set_prefix(format!("{}/{}", self.epoch + 1, self.cfg.epochs));
-        bar.set_position(position as u64);
-        bar
+        epoch_bar(self.cfg, self.epoch, self.steps_per_epoch, position)
     }
+}
+
+/// The bar of epoch `epoch` (0-based) of `steps` steps, at `position`; hidden without progress.
+/// Shared by the W-RIZZ and segment loops.
+pub(super) fn epoch_bar(
+    cfg: &TrainConfig,
+    epoch: usize,
+    steps: usize,
+    position: usize,
+) -> ProgressBar {
+    let bar = if cfg.progress {
+        ProgressBar::new(steps as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(format!("{}/{}", epoch + 1, cfg.epochs));
+    bar.set_position(position as u64);
+    bar
 }
 
 /// Sends the batches of epoch `epoch` (`order` chunked) from batch `skip` on, until the end,
