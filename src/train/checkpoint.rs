@@ -132,6 +132,17 @@ pub struct RunSettings {
     pub augment: bool,
     /// "fp32" or "bf16" (a note on resume, not an error: it changes rounding, not the run).
     pub precision: String,
+    /// The mean teacher's schedule and rules and the best-checkpoint rule (`--ramp-epochs`,
+    /// `--teacher-norm`, `--no-ema-warmup`, `--best-by`). Absent in runs made before those
+    /// flags existed: such a resume checks them no further.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ramp_epochs: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher_norm: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ema_warmup: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best_by: Option<String>,
 }
 
 /// Where a run stands: the epoch in progress (0-based) and the steps done in it, the loss summed

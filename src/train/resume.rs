@@ -7,7 +7,7 @@ use super::adam::Adam;
 use super::checkpoint::{self, LabelFile, Position, Sidecar};
 use super::config::{LossKind, TrainConfig};
 use super::mean_teacher::Networks;
-use super::run_dir::RunDir;
+use super::run_dir::{value_name, RunDir};
 
 /// With `--resume`: the run's `last` sidecar, once the flags are known to match it.
 pub fn check(cfg: &TrainConfig, dir: &RunDir) -> Result<Option<Sidecar>> {
@@ -110,6 +110,30 @@ pub fn mismatches(side: &Sidecar, cfg: &TrainConfig) -> Vec<String> {
                 on_off(s.augment),
             ),
         ]);
+        // Recorded since issue 10; older runs have none of these, so they are not compared.
+        let recorded = [
+            (
+                "--ramp-epochs",
+                cfg.ramp_epochs.to_string(),
+                s.ramp_epochs.map(|r| r.to_string()),
+            ),
+            (
+                "--teacher-norm",
+                value_name(cfg.teacher_norm),
+                s.teacher_norm.clone(),
+            ),
+            (
+                "EMA warm-up (--no-ema-warmup)",
+                on_off(cfg.ema_warmup),
+                s.ema_warmup.map(on_off),
+            ),
+            ("--best-by", value_name(cfg.best_by), s.best_by.clone()),
+        ];
+        compared.extend(
+            recorded
+                .into_iter()
+                .filter_map(|(flag, now, then)| then.map(|then| (flag, now, then))),
+        );
         if cfg.val_labels.is_empty() && side.val_labels.is_empty() {
             compared.push((
                 "--val-fraction",
@@ -208,7 +232,7 @@ fn legacy(
 mod tests {
     use super::*;
     use crate::train::adam;
-    use crate::train::config::Size;
+    use crate::train::config::{BestBy, Size, TeacherNorm};
     use crate::train::run_dir::{LAST, RESUME};
     use crate::train::test_support::{copy_dir, max_diff, only, tensors, tiny_run};
     use crate::train::trainer::{train, train_observed};
@@ -341,6 +365,10 @@ mod tests {
         other.mean_teacher = true;
         other.batch = 4;
         other.augment = false;
+        other.ramp_epochs = 3;
+        other.teacher_norm = TeacherNorm::Running;
+        other.ema_warmup = false;
+        other.best_by = BestBy::Hdr025;
         let err = format!(
             "{:#}",
             train(&other, Arc::new(AtomicBool::new(false)), &|_| {}).unwrap_err()
@@ -351,11 +379,25 @@ mod tests {
             "mean teacher on (the run: init; add --no-mean-teacher)",
             "--batch 4 (the run: 2)",
             "augmentation (--no-augment) off (the run: on)",
+            "--ramp-epochs 3 (the run: 10)",
+            "--teacher-norm running (the run: batch)",
+            "EMA warm-up (--no-ema-warmup) off (the run: on)",
+            "--best-by hdr0.25 (the run: reference)",
             "--out",
         ] {
             assert!(err.contains(part), "missing {part:?} in: {err}");
         }
         assert!(!err.contains("--epochs"), "{err}");
+        // A run made before those four flags were recorded is not held to them.
+        let mut old_side = side.clone();
+        let settings = &mut old_side.resume.as_mut().unwrap().settings;
+        (settings.ramp_epochs, settings.teacher_norm) = (None, None);
+        (settings.ema_warmup, settings.best_by) = (None, None);
+        let mut flags_of_today = cfg.clone();
+        flags_of_today.ramp_epochs = 3;
+        flags_of_today.best_by = BestBy::Hdr025;
+        assert!(mismatches(&old_side, &flags_of_today).is_empty());
+        assert_eq!(mismatches(&side, &flags_of_today).len(), 2);
         // More epochs alone is a continuation.
         let mut longer = cfg.clone();
         longer.resume = true;

@@ -173,8 +173,8 @@ impl<'a> RunWriter<'a> {
     }
 }
 
-/// The flags a resume must repeat, as `last.json` records them.
-fn run_settings(cfg: &TrainConfig) -> RunSettings {
+/// The flags a resume must repeat, as `last.json` records them (W-RIZZ and segment runs alike).
+pub fn run_settings(cfg: &TrainConfig) -> RunSettings {
     RunSettings {
         batch: cfg.batch,
         margin: cfg.margin,
@@ -184,7 +184,19 @@ fn run_settings(cfg: &TrainConfig) -> RunSettings {
         rebalance: cfg.rebalance,
         augment: cfg.augment,
         precision: cfg.precision.name().into(),
+        ramp_epochs: Some(cfg.ramp_epochs),
+        teacher_norm: Some(value_name(cfg.teacher_norm)),
+        ema_warmup: Some(cfg.ema_warmup),
+        best_by: Some(value_name(cfg.best_by)),
     }
+}
+
+/// A flag value as the command line spells it (`hdr0.25`, `batch`).
+pub fn value_name(value: impl clap::ValueEnum) -> String {
+    value
+        .to_possible_value()
+        .map(|v| v.get_name().to_string())
+        .unwrap_or_default()
 }
 
 /// How the resume file describes the optimizer of a run with `cfg` (W-RIZZ and segment runs alike).

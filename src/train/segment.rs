@@ -18,14 +18,12 @@ use std::time::Instant;
 use tch::{nn, Device, Kind, Reduction, Tensor};
 
 use super::adam::Adam;
-use super::checkpoint::{
-    self, Normalization, Position, ResumeInfo, RunSettings, SegmentInfo, Sidecar,
-};
+use super::checkpoint::{self, Normalization, Position, ResumeInfo, SegmentInfo, Sidecar};
 use super::config::TrainConfig;
 use super::fold::FoldedNet;
 use super::infer;
 use super::model::{self, prepare_input, Precision, TravNet};
-use super::run_dir::{adam_info, RunDir, RESUME};
+use super::run_dir::{adam_info, run_settings, RunDir, RESUME};
 use super::seeds::{self, derive_seed};
 use super::segment_data::{self, SegmentBatch, SegmentData, IGNORED, IGNORE_INDEX};
 use crate::tiers::metrics::ConfusionMatrix;
@@ -237,29 +235,50 @@ impl SegmentRun<'_> {
             let bar = super::trainer::epoch_bar(cfg, epoch, steps_per_epoch, skip);
             let started = Instant::now();
             let (mut steps, mut loss_sum, mut images) = (skip, carried, 0usize);
-            for (k, chunk) in order.chunks(cfg.batch).enumerate().skip(skip) {
-                if stop.load(Ordering::Relaxed) && k > skip {
-                    break;
-                }
-                let seed = derive_seed(cfg.seed, &[seeds::BATCH, epoch as u64, k as u64]);
-                let batch = segment_data::make_batch(&self.data, chunk, cfg.augment, seed);
-                let value = self.step(&mut adam, &batch);
-                if !value.is_finite() {
-                    return Err(super::trainer::non_finite_loss(
-                        value,
-                        epoch + 1,
-                        k + 1,
-                        &cfg.out,
+            // A producer thread augments the next batches while this one trains on the current,
+            // as the W-RIZZ loop does; batch k's draws depend on k alone, so resume is exact.
+            let result: Result<()> = std::thread::scope(|scope| {
+                let (tx, rx) = std::sync::mpsc::sync_channel::<SegmentBatch>(2);
+                let (data, order) = (&self.data, &order[..]);
+                scope.spawn(move || {
+                    for (k, chunk) in order.chunks(cfg.batch).enumerate().skip(skip) {
+                        // At least one step per start, as the W-RIZZ loop.
+                        if stop.load(Ordering::Relaxed) && k > skip {
+                            break;
+                        }
+                        let seed = derive_seed(cfg.seed, &[seeds::BATCH, epoch as u64, k as u64]);
+                        let batch = segment_data::make_batch(data, chunk, cfg.augment, seed);
+                        if tx.send(batch).is_err() {
+                            break;
+                        }
+                    }
+                });
+                for batch in rx.iter() {
+                    let value = self.step(&mut adam, &batch);
+                    if !value.is_finite() {
+                        let out = &cfg.out;
+                        return Err(super::trainer::non_finite_loss(
+                            value,
+                            epoch + 1,
+                            steps + 1,
+                            out,
+                        ));
+                    }
+                    (steps, loss_sum, images) =
+                        (steps + 1, loss_sum + value, images + batch.images);
+                    let rate = images as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                    bar.set_message(format!(
+                        "loss {:.4} {rate:.1} img/s",
+                        loss_sum / steps as f64
                     ));
+                    bar.inc(1);
+                    if stop.load(Ordering::Relaxed) {
+                        break;
+                    }
                 }
-                (steps, loss_sum, images) = (steps + 1, loss_sum + value, images + chunk.len());
-                let rate = images as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                bar.set_message(format!(
-                    "loss {:.4} {rate:.1} img/s",
-                    loss_sum / steps as f64
-                ));
-                bar.inc(1);
-            }
+                Ok(())
+            });
+            result?;
             bar.finish_and_clear();
             let mean_loss = (steps > 0).then(|| loss_sum / steps as f64);
             if steps < steps_per_epoch {
@@ -384,16 +403,7 @@ impl SegmentRun<'_> {
             file: RESUME.into(),
             optimizer: adam_info(cfg, adam),
             steps_done: pos.steps_done,
-            settings: RunSettings {
-                batch: cfg.batch,
-                margin: cfg.margin,
-                alpha: cfg.alpha,
-                beta: cfg.beta,
-                val_fraction: cfg.val_fraction,
-                rebalance: cfg.rebalance,
-                augment: cfg.augment,
-                precision: cfg.precision.name().into(),
-            },
+            settings: run_settings(cfg),
         };
         let epoch = if interrupted {
             pos.epoch + 1
