@@ -1,7 +1,19 @@
 //! `wrizz bench-train` (hidden): trainer and inference throughput, and the bf16-vs-fp32 HDR
-//! comparison, for docs/benchmarks.md.
+//! comparison, for docs/benchmarks.md. Every figure comes with its share of a bf16 GEMM ceiling
+//! measured in the same run, so figures from a loaded machine stay comparable.
 
 use std::path::PathBuf;
+
+/// What `--profile-loop` repeats, for a profiler (`perf`) to sample with nothing else around it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProfileLoop {
+    /// Batch-1 inference through the BatchNorm-folded net.
+    Infer,
+    /// The pure mean-teacher step on 16 images.
+    Step,
+    /// Not a loop: the median time of each phase of a step (forwards, backward, Adam, EMA).
+    Phases,
+}
 
 /// Arguments of `wrizz bench-train`.
 #[derive(clap::Args, Debug)]
@@ -44,6 +56,23 @@ pub struct Args {
     /// --compare-precision: train the student alone (INIT) instead of with a mean teacher.
     #[arg(long)]
     pub no_mean_teacher: bool,
+    /// Measure only this precision (default: fp32, then bf16).
+    #[arg(long, value_enum)]
+    pub precision: Option<crate::train::config::Precision>,
+    /// Print the figures as one JSON object on stdout (gemm_bf16_gflops, net_gflop, infer_ms,
+    /// train_img_s, ...); the progress lines go to stderr.
+    #[arg(long)]
+    pub json: bool,
+    /// Instead of the figures: repeat one batch-1 inference (folded) or one training step
+    /// `--runs` times and nothing else, for `perf record` (docs/benchmarks.md, profiles).
+    #[arg(long, value_enum, value_name = "WHAT")]
+    pub profile_loop: Option<ProfileLoop>,
+    /// Instead of the figures: train on these images (with --stream-labels) once with the image
+    /// cache and once streaming, --steps steps each: start-up time and images/s of both.
+    #[arg(long, value_name = "DIR", requires = "stream_labels")]
+    pub stream_images: Option<PathBuf>,
+    #[arg(long, value_name = "FILE")]
+    pub stream_labels: Option<PathBuf>,
     /// --compare-precision: keep scenes, labels and runs here (default: a temporary directory).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -67,35 +96,47 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         crate::train::config::TrainConfig::default().size
     };
     let size = args.size.unwrap_or(default_size);
-    println!("threads: {}", tch::get_num_threads());
+    let json = args.json;
+    // With --json stdout carries only the JSON object; the lines go to stderr.
+    let say = |line: String| {
+        if json {
+            eprintln!("{line}")
+        } else {
+            println!("{line}")
+        }
+    };
+    say(format!("threads: {}", tch::get_num_threads()));
     if args.compare_precision {
         return compare_precision(&args, size);
     }
-    for (p, name) in [
-        (Precision::Fp32, "fp32 NCHW"),
-        (Precision::Bf16, "bf16 channels-last"),
-    ] {
-        let (plain, folded) = bench::inference_ms(size, args.runs, p);
-        println!(
-            "batch-1 inference {name} {size}: unfolded {plain:.1} ms, BatchNorm folded {folded:.1} ms ({:.2}x; medians of {}, alternating)",
-            plain / folded,
-            args.runs
-        );
-        if args.steps == 0 {
-            continue;
-        }
-        let pure = bench::pure_step(size, 16, args.steps, p)?;
-        println!(
-            "pure training step {name} {size}, 16 images: {pure:.2} img/s (median of {})",
-            args.steps
-        );
-        if args.scenes > 0 {
-            let e2e = bench::end_to_end(size, args.scenes, 1, p)?;
-            println!(
-                "end-to-end trainer {name}, mean teacher, {size}: {e2e:.2} img/s ({:.0}% of pure)",
-                100.0 * e2e / pure
-            );
-        }
+    if let Some(what) = args.profile_loop {
+        let p = args.precision.unwrap_or(Precision::Bf16);
+        return bench::profile_loop(what, size, args.runs, p);
+    }
+    if let (Some(images), Some(labels)) = (&args.stream_images, &args.stream_labels) {
+        let p = args.precision.unwrap_or(Precision::Bf16);
+        let (cached, streamed) = bench::cache_vs_stream(images, labels, size, args.steps, p, &say)?;
+        say(format!(
+            "streamed / cached: {:.2} of the images/s; start-up {:.1} s vs {:.1} s",
+            streamed.img_s / cached.img_s,
+            streamed.start_up_s,
+            cached.start_up_s
+        ));
+        return Ok(());
+    }
+    let opts = bench::Options {
+        size,
+        runs: args.runs,
+        steps: args.steps,
+        scenes: args.scenes,
+        precisions: match args.precision {
+            Some(p) => vec![p],
+            None => vec![Precision::Fp32, Precision::Bf16],
+        },
+    };
+    let report = bench::measure(&opts, &say)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
     }
     Ok(())
 }

@@ -137,6 +137,10 @@ pub struct Args {
     /// loss. Default: bf16 where the CPU has AMX-BF16, else fp32. Evaluation is always fp32.
     #[arg(long, value_enum)]
     pub precision: Option<Precision>,
+    /// Memory the image cache may take (e.g. 2G, 512M); past it, training images are decoded
+    /// per batch from disk on worker threads instead. Default: half the available memory.
+    #[arg(long, value_name = "BYTES", value_parser = crate::train::budget::parse_bytes)]
+    pub cache_budget: Option<u64>,
     /// Do not oversample image pairs holding inequality labels.
     #[arg(long)]
     pub no_rebalance: bool,
@@ -198,6 +202,7 @@ impl Args {
             augment: !self.no_augment,
             precision: self.precision.unwrap_or_else(Precision::default_for_cpu),
             progress: true,
+            cache_budget: self.cache_budget,
         })
     }
 }

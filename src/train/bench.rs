@@ -1,7 +1,7 @@
 //! Throughput measurements behind the hidden `wrizz bench-train` (figures go to
 //! docs/benchmarks.md): the pure training step on ready-made tensors, the end-to-end trainer
 //! (data, augmentation, mean teacher), and batch-1 inference latency with and without BatchNorm
-//! folding.
+//! folding, all beside a bf16 GEMM ceiling measured in the same run (`measure`).
 
 use anyhow::Result;
 use std::sync::atomic::AtomicBool;
@@ -16,8 +16,9 @@ use super::fold::{FoldedNet, Infer};
 use super::loss::{LossConfig, DEFAULT_SNOW_CLAMP};
 use super::mean_teacher::{self, Networks, StepInput, StepLoss};
 use super::model::{prepare_input, Precision, TravNet};
+pub use crate::cli::bench_train::ProfileLoop;
 
-fn median(mut v: Vec<f64>) -> f64 {
+pub(super) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
@@ -122,4 +123,398 @@ pub fn end_to_end(size: Size, scenes: u64, epochs: usize, precision: Precision) 
         eprintln!("{m}")
     })?;
     Ok(median(s.images_per_second))
+}
+
+/// Runs `what` `runs` times at `size` in `precision` after one warm-up, printing only a line at
+/// the start and the end (so a profiler's samples between them are the loop's).
+pub fn profile_loop(
+    what: ProfileLoop,
+    size: Size,
+    runs: usize,
+    precision: Precision,
+) -> Result<()> {
+    tch::manual_seed(0);
+    let (h, w) = (size.height as i64, size.width as i64);
+    let started = Instant::now();
+    match what {
+        ProfileLoop::Infer => {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let folded = FoldedNet::new(&TravNet::new(&vs.root()), precision);
+            let x = Tensor::randn([1, 3, h, w], (Kind::Float, Device::Cpu));
+            let _ = folded.infer(&x);
+            eprintln!("profile loop: {runs} folded batch-1 inferences");
+            for _ in 0..runs {
+                let _ = folded.infer(&x).double_value(&[0, 0, 0, 0]);
+            }
+        }
+        ProfileLoop::Step => {
+            eprintln!("profile loop: {runs} + 1 mean-teacher steps of 16 images");
+            pure_step(size, 16, runs, precision)?;
+        }
+        ProfileLoop::Phases => {
+            for (phase, ms) in step_phases(size, 16, runs, precision)? {
+                println!("{phase}: {ms:.0} ms (median of {runs}, 16 images)");
+            }
+        }
+    }
+    eprintln!(
+        "profile loop done in {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Median milliseconds of each phase of a mean-teacher step on `images` random images, timed
+/// one after another (the CPU runs libtorch ops synchronously, so each phase's time is its own):
+/// student forward, teacher forward, losses, backward, Adam, EMA. The same calls as
+/// `mean_teacher::step`, taken apart; a profile by phase rather than by operator.
+pub fn step_phases(
+    size: Size,
+    images: i64,
+    steps: usize,
+    precision: Precision,
+) -> Result<Vec<(&'static str, f64)>> {
+    tch::manual_seed(0);
+    let mut nets = Networks::new(Device::Cpu);
+    nets.copy_student_to_teacher()?;
+    let mut opt = super::adam::Adam::new(&nets.student_vs, 1e-3);
+    let (h, w) = (size.height as i64, size.width as i64);
+    let x = Tensor::randn([images, 3, h, w], (Kind::Float, Device::Cpu));
+    let (ia, ib) = (
+        Tensor::randint(images * h * w, [64], (Kind::Int64, Device::Cpu)),
+        Tensor::randint(images * h * w, [64], (Kind::Int64, Device::Cpu)),
+    );
+    let t = Tensor::randint(3, [64], (Kind::Int64, Device::Cpu)) - 1;
+    let pairwise = LossConfig {
+        kind: LossKind::Rizz,
+        margin: 0.5,
+        snow_clamp: DEFAULT_SNOW_CLAMP,
+    };
+    let names = [
+        "student forward",
+        "teacher forward",
+        "losses",
+        "backward",
+        "Adam",
+        "EMA",
+    ];
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    for k in 0..steps + 1 {
+        let mut lap = Vec::new();
+        let mut clock = Instant::now();
+        let mut mark = |lap: &mut Vec<f64>| {
+            lap.push(clock.elapsed().as_secs_f64() * 1000.0);
+            clock = Instant::now();
+        };
+        let pred = nets
+            .student
+            .forward_t(&prepare_input(&x, precision), true)
+            .to_kind(Kind::Float);
+        mark(&mut lap);
+        let target = tch::no_grad(|| {
+            nets.teacher
+                .forward_t(&prepare_input(&x, precision), true)
+                .to_kind(Kind::Float)
+        });
+        mark(&mut lap);
+        let flat = pred.view([-1]);
+        let rank = pairwise.pairwise(&flat.index_select(0, &ia), &flat.index_select(0, &ib), &t);
+        let total = rank + pred.mse_loss(&target, tch::Reduction::Mean) * 10.0;
+        let _ = total.double_value(&[]);
+        mark(&mut lap);
+        let grads = Tensor::run_backward(&[&total], opt.params(), false, false);
+        mark(&mut lap);
+        opt.step(&grads);
+        mark(&mut lap);
+        let norm = TrainConfig::default().teacher_norm;
+        mean_teacher::ema_update(&nets.teacher_vs, &nets.student_vs, 0.99, norm);
+        mark(&mut lap);
+        if k > 0 {
+            for (i, ms) in lap.into_iter().enumerate() {
+                times[i].push(ms);
+            }
+        }
+    }
+    Ok(names
+        .into_iter()
+        .zip(times.into_iter().map(median))
+        .collect())
+}
+
+/// One path of `cache_vs_stream`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PathFigures {
+    /// Seconds from the start until the images were cached (or, streamed, their headers read
+    /// and the validation images decoded).
+    pub start_up_s: f64,
+    /// Training images per second over the timed steps.
+    pub img_s: f64,
+}
+
+/// The trainer on `images` and `labels` at `size`, first with every image cached, then streamed
+/// (a zero budget): start-up time and images/s over `steps` steps after two warm-up steps, the
+/// run stopped there (mean teacher, default settings otherwise).
+pub fn cache_vs_stream(
+    images: &std::path::Path,
+    labels: &std::path::Path,
+    size: Size,
+    steps: usize,
+    precision: Precision,
+    say: &dyn Fn(String),
+) -> Result<(PathFigures, PathFigures)> {
+    let dir = tempfile::tempdir()?;
+    let run = |budget: u64, name: &str| -> Result<PathFigures> {
+        let mut cfg = TrainConfig::new(
+            images.to_path_buf(),
+            vec![labels.to_path_buf()],
+            dir.path().join(name),
+        );
+        cfg.size = size;
+        cfg.epochs = 1;
+        cfg.precision = precision;
+        cfg.progress = false;
+        cfg.cache_budget = Some(budget);
+        let stop = Arc::new(AtomicBool::new(false));
+        let started = Instant::now();
+        let ready = std::sync::Mutex::new(None);
+        let stamps = std::sync::Mutex::new(Vec::new());
+        super::trainer::train_observed(
+            &cfg,
+            stop.clone(),
+            &|line| {
+                if line.starts_with("cached ") || line.starts_with("streaming ") {
+                    *ready.lock().unwrap() = Some(started.elapsed().as_secs_f64());
+                }
+                say(line)
+            },
+            &|n| {
+                stamps.lock().unwrap().push(Instant::now());
+                if n == steps + 2 {
+                    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+            },
+        )?;
+        let stamps = stamps.into_inner().unwrap();
+        anyhow::ensure!(
+            stamps.len() == steps + 2,
+            "the run ended after {} steps",
+            stamps.len()
+        );
+        let seconds = (stamps[steps + 1] - stamps[1]).as_secs_f64();
+        let figures = PathFigures {
+            start_up_s: ready.into_inner().unwrap().unwrap_or(f64::NAN),
+            img_s: (steps * 2 * cfg.batch) as f64 / seconds,
+        };
+        say(format!(
+            "{name}: start-up {:.1} s, {:.2} img/s over {steps} steps",
+            figures.start_up_s, figures.img_s
+        ));
+        Ok(figures)
+    };
+    Ok((run(u64::MAX, "cached")?, run(0, "streamed")?))
+}
+
+/// GFLOP/s of `runs` n x n x n bf16 matrix products through libtorch (oneDNN, AMX where the CPU
+/// has it), one per sample after a warm-up: the machine's practical ceiling for the convolutions,
+/// which are GEMMs underneath.
+pub fn gemm_bf16_samples(n: i64, runs: usize) -> Vec<f64> {
+    let opts = (Kind::BFloat16, Device::Cpu);
+    let (a, b) = (Tensor::randn([n, n], opts), Tensor::randn([n, n], opts));
+    let flop = 2.0 * (n as f64).powi(3);
+    let _ = a.matmul(&b);
+    (0..runs)
+        .map(|_| {
+            let start = Instant::now();
+            let c = a.matmul(&b);
+            let seconds = start.elapsed().as_secs_f64();
+            drop(c);
+            flop / seconds / 1e9
+        })
+        .collect()
+}
+
+/// What `measure` runs.
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub size: Size,
+    /// Timed batch-1 inference runs of each network.
+    pub runs: usize,
+    /// Timed pure training steps (0 skips them and the end-to-end run).
+    pub steps: usize,
+    /// Synthetic scenes of the end-to-end run (0 skips it).
+    pub scenes: u64,
+    pub precisions: Vec<Precision>,
+}
+
+/// Batch-1 inference medians of one precision.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct InferenceRow {
+    pub precision: String,
+    pub unfolded_ms: f64,
+    pub folded_ms: f64,
+}
+
+/// Training throughput of one precision.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TrainingRow {
+    pub precision: String,
+    pub pure_img_s: f64,
+    pub end_to_end_img_s: Option<f64>,
+}
+
+/// One run of `bench-train`; `--json` prints it. Ratios are to the same run's GEMM ceiling.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Report {
+    pub size: String,
+    pub threads: i64,
+    /// Median of every GEMM sample taken through the run (before, between and after the rest).
+    pub gemm_bf16_gflops: f64,
+    /// Convolution GFLOP of one forward pass of one image at `size`.
+    pub net_gflop: f64,
+    /// The fastest batch-1 path (all are held to fp32 by tests), and which it was.
+    pub infer_ms: f64,
+    pub infer_path: String,
+    /// net_gflop / infer_ms as a fraction of gemm_bf16_gflops.
+    pub infer_of_ceiling: f64,
+    /// End-to-end mean-teacher trainer images/s, the fastest precision (none if not run).
+    pub train_img_s: Option<f64>,
+    /// train_img_s x 4 forward passes' work per image (student forward and backward, teacher
+    /// forward) as a fraction of gemm_bf16_gflops.
+    pub train_of_ceiling: Option<f64>,
+    pub inference: Vec<InferenceRow>,
+    pub training: Vec<TrainingRow>,
+}
+
+/// Forward passes' worth of arithmetic per image in a mean-teacher step: the student's forward,
+/// its backward (about twice a forward: gradients for inputs and weights) and the teacher's
+/// forward.
+pub const TRAIN_PASSES_PER_IMAGE: f64 = 4.0;
+
+/// How a precision computes, for the printed lines.
+fn layout(p: Precision) -> &'static str {
+    match p {
+        Precision::Fp32 => "fp32 NCHW",
+        Precision::Bf16 => "bf16 channels-last",
+    }
+}
+
+/// Runs the measurements of `opts`, telling `say` each figure as it comes.
+pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
+    let size = opts.size;
+    let net_gflop = {
+        let vs = nn::VarStore::new(Device::Cpu);
+        TravNet::new(&vs.root()).forward_gflop(size.height as i64, size.width as i64)
+    };
+    let mut gemm = gemm_bf16_samples(2048, 5);
+    say(format!(
+        "bf16 GEMM ceiling (2048^3 matmul): {:.0} GFLOP/s; TravNet forward at {size}: {net_gflop:.2} GFLOP",
+        median(gemm.clone())
+    ));
+    let mut inference = Vec::new();
+    let mut training = Vec::new();
+    for &p in &opts.precisions {
+        let (plain, folded) = inference_ms(size, opts.runs, p);
+        gemm.extend(gemm_bf16_samples(2048, 3));
+        let ceiling = median(gemm.clone());
+        say(format!(
+            "batch-1 inference {} {size}: unfolded {plain:.1} ms, BatchNorm folded {folded:.1} ms ({:.2}x; medians of {}, alternating); folded at {:.0}% of the GEMM ceiling",
+            layout(p),
+            plain / folded,
+            opts.runs,
+            100.0 * net_gflop / (folded / 1000.0) / ceiling
+        ));
+        inference.push(InferenceRow {
+            precision: p.name().into(),
+            unfolded_ms: plain,
+            folded_ms: folded,
+        });
+        if opts.steps == 0 {
+            continue;
+        }
+        let pure = pure_step(size, 16, opts.steps, p)?;
+        gemm.extend(gemm_bf16_samples(2048, 3));
+        let of_ceiling = |img_s: f64, gemm: &[f64]| {
+            img_s * TRAIN_PASSES_PER_IMAGE * net_gflop / median(gemm.to_vec())
+        };
+        say(format!(
+            "pure training step {} {size}, 16 images: {pure:.2} img/s (median of {}; {:.0}% of the GEMM ceiling)",
+            layout(p),
+            opts.steps,
+            100.0 * of_ceiling(pure, &gemm)
+        ));
+        let mut e2e = None;
+        if opts.scenes > 0 {
+            let rate = end_to_end(size, opts.scenes, 1, p)?;
+            gemm.extend(gemm_bf16_samples(2048, 3));
+            say(format!(
+                "end-to-end trainer {}, mean teacher, {size}: {rate:.2} img/s ({:.0}% of pure, {:.0}% of the GEMM ceiling)",
+                layout(p),
+                100.0 * rate / pure,
+                100.0 * of_ceiling(rate, &gemm)
+            ));
+            e2e = Some(rate);
+        }
+        training.push(TrainingRow {
+            precision: p.name().into(),
+            pure_img_s: pure,
+            end_to_end_img_s: e2e,
+        });
+    }
+    let ceiling = median(gemm);
+    let fastest = inference
+        .iter()
+        .min_by(|a, b| a.folded_ms.total_cmp(&b.folded_ms));
+    let (infer_ms, infer_path) = fastest.map_or((f64::NAN, String::new()), |r| {
+        (r.folded_ms, format!("{} BatchNorm folded", r.precision))
+    });
+    let train_img_s = training
+        .iter()
+        .filter_map(|r| r.end_to_end_img_s)
+        .max_by(f64::total_cmp);
+    say(format!(
+        "GEMM ceiling over the whole run: {ceiling:.0} GFLOP/s (median of all samples)"
+    ));
+    Ok(Report {
+        size: size.to_string(),
+        threads: tch::get_num_threads() as i64,
+        gemm_bf16_gflops: ceiling,
+        net_gflop,
+        infer_ms,
+        infer_path,
+        infer_of_ceiling: net_gflop / (infer_ms / 1000.0) / ceiling,
+        train_img_s,
+        train_of_ceiling: train_img_s.map(|r| r * TRAIN_PASSES_PER_IMAGE * net_gflop / ceiling),
+        inference,
+        training,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_tiny_run_reports_every_key() {
+        let opts = Options {
+            size: Size {
+                height: 32,
+                width: 48,
+            },
+            runs: 1,
+            steps: 1,
+            scenes: 2,
+            precisions: vec![Precision::Fp32],
+        };
+        let report = measure(&opts, &|_| {}).unwrap();
+        let json = serde_json::to_value(&report).unwrap();
+        for key in ["gemm_bf16_gflops", "net_gflop", "infer_ms", "train_img_s"] {
+            let v = json[key].as_f64();
+            assert!(v.is_some_and(|v| v > 0.0), "{key}: {:?}", json[key]);
+        }
+        let vs = nn::VarStore::new(Device::Cpu);
+        let want = TravNet::new(&vs.root()).forward_gflop(32, 48);
+        assert_eq!(json["net_gflop"].as_f64(), Some(want));
+        assert_eq!(json["size"], "32x48");
+        assert_eq!(json["inference"][0]["precision"], "fp32");
+    }
 }

@@ -218,6 +218,9 @@ pub struct TrainConfig {
     pub precision: Precision,
     /// Show progress bars (off in tests and when stderr is not a terminal: indicatif hides them).
     pub progress: bool,
+    /// Bytes the image cache may take before training images are streamed instead
+    /// (`--cache-budget`); none: `stream::default_budget`.
+    pub cache_budget: Option<u64>,
 }
 
 impl Default for TrainConfig {
@@ -256,6 +259,7 @@ impl Default for TrainConfig {
             augment: true,
             precision: Precision::Fp32,
             progress: true,
+            cache_budget: None,
         }
     }
 }

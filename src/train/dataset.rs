@@ -1,5 +1,6 @@
 //! A run's data: its label files loaded and resolved, the images decoded once, the validation
 //! split, and the training items with the rebalanced order of an epoch (drawn once, at load).
+//! Past the cache budget the training images are streamed instead (`stream`).
 
 use anyhow::{bail, Result};
 use std::collections::HashMap;
@@ -8,10 +9,16 @@ use super::checkpoint::{self, LabelFile};
 use super::config::TrainConfig;
 use super::data::{self, ImageCache, ImageSplit, Item, Pair, RebalanceCounts, Rebalanced};
 use super::seeds::{self, derive_seed};
+use super::stream::{self, Source};
 use crate::labels::format::PairLabel;
 
 pub struct Dataset {
+    /// Every image the labels name, decoded at network size; when `source` is `Streamed`, only
+    /// the validation images are decoded here (the others are 0x0 placeholders), but every
+    /// image's source size is known.
     pub cache: ImageCache,
+    /// Where the training batches' images come from.
+    pub source: Source,
     pub train_items: Vec<Item>,
     /// `train_items` rebalanced as the reference does (whether or not the run rebalances).
     pub rebalanced: Rebalanced,
@@ -52,7 +59,19 @@ impl Dataset {
             cfg.size,
             labels.len()
         ));
-        let cache = ImageCache::load(&cfg.images, names, cfg.size)?;
+        let budget = cfg.cache_budget.unwrap_or_else(stream::default_budget);
+        let need = stream::cache_bytes(names.len(), cfg.size);
+        let streamed = need > budget;
+        let started = std::time::Instant::now();
+        let paths: Vec<_> = names
+            .iter()
+            .map(|n| crate::images::resolve(&cfg.images, n))
+            .collect();
+        let mut cache = if streamed {
+            headers_only(&paths, names, cfg.size)?
+        } else {
+            ImageCache::load_paths(&paths, names, cfg.size)?
+        };
         data::check_sizes(&cache, &train)?;
         data::check_sizes(&cache, &val)?;
         let mut train_pairs: Vec<Pair> = train.iter().map(|t| t.0).collect();
@@ -77,10 +96,34 @@ impl Dataset {
             train_pairs = split.train;
             val_pairs = split.val;
         }
+        let mb = |b: u64| b as f64 / (1 << 20) as f64;
+        let source = if streamed {
+            let held = decode_validation(&mut cache, &paths, &val_pairs)?;
+            say(format!(
+                "streaming training images from disk (decoded per batch on worker threads, {} batches ahead): caching all {} at {} would take {:.0} MB, over the {:.0} MB budget (--cache-budget); the {held} validation images are cached",
+                stream::DECODE_AHEAD,
+                cache.names.len(),
+                cfg.size,
+                mb(need),
+                mb(budget)
+            ));
+            Source::Streamed(paths)
+        } else {
+            say(format!(
+                "cached {} images at {} in {:.1} s ({:.0} MB of the {:.0} MB budget, --cache-budget)",
+                cache.names.len(),
+                cfg.size,
+                started.elapsed().as_secs_f64(),
+                mb(need),
+                mb(budget)
+            ));
+            Source::Cached
+        };
         let train_items = data::make_items(&train_pairs);
         let rebalanced = data::rebalance(&train_items, derive_seed(cfg.seed, &[seeds::REBALANCE]));
         Ok(Dataset {
             cache,
+            source,
             train_items,
             rebalanced,
             val_pairs,
@@ -112,6 +155,47 @@ impl Dataset {
             }
         }
     }
+}
+
+/// A cache of 0x0 placeholders with every image's source size read from its header, for the
+/// streamed path (read in parallel; an unreadable file is an error naming it).
+fn headers_only(
+    paths: &[std::path::PathBuf],
+    names: Vec<String>,
+    size: data::Size,
+) -> Result<ImageCache> {
+    use rayon::prelude::*;
+    let source_sizes = paths
+        .par_iter()
+        .map(|p| crate::images::image_size(p))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(ImageCache {
+        images: vec![image::RgbImage::new(0, 0); names.len()],
+        names,
+        source_sizes,
+        size,
+    })
+}
+
+/// Decodes the images of `val_pairs` into the placeholder cache; returns how many.
+fn decode_validation(
+    cache: &mut ImageCache,
+    paths: &[std::path::PathBuf],
+    val_pairs: &[Pair],
+) -> Result<usize> {
+    let mut wanted: Vec<usize> = val_pairs
+        .iter()
+        .flat_map(|p| [p.a_image, p.b_image])
+        .collect();
+    wanted.sort_unstable();
+    wanted.dedup();
+    let chosen: Vec<_> = wanted.iter().map(|&i| paths[i].clone()).collect();
+    let names = wanted.iter().map(|&i| cache.names[i].clone()).collect();
+    let decoded = ImageCache::load_paths(&chosen, names, cache.size)?;
+    for (image, &i) in decoded.images.into_iter().zip(&wanted) {
+        cache.images[i] = image;
+    }
+    Ok(wanted.len())
 }
 
 /// The start-up lines about a `--val-fraction` split: what was held out, what was left out, and

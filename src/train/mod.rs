@@ -5,11 +5,13 @@
 //! items and `augment` items into batches; `mean_teacher` is one training step, `trainer` the
 //! loop, `resume` continues a stopped run, `run_dir` names and writes a run's files and
 //! `checkpoint` saves and loads them (`pth` reads PyTorch files safely, `names` maps their
-//! tensor names). `infer` predicts maps and scores labels. `adam` is the optimizer, in plain
+//! tensor names). `stream` decodes batches from disk when the image cache would pass its
+//! `budget`. `infer` predicts maps and scores labels. `adam` is the optimizer, in plain
 //! tensor ops so that `--resume` can save and restore its state. `segment` (with
 //! `segment_data`) trains the segmentation baseline on class masks; `tier_eval` scores either
 //! kind of model on tiers (Table IV).
 
+pub mod budget;
 pub mod config;
 
 #[cfg(feature = "train")]
@@ -56,6 +58,8 @@ pub mod seeds;
 pub mod segment;
 #[cfg(feature = "train")]
 pub mod segment_data;
+#[cfg(feature = "train")]
+pub mod stream;
 #[cfg(all(test, feature = "train"))]
 mod test_support;
 #[cfg(feature = "train")]

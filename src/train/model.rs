@@ -319,6 +319,56 @@ impl TravNet {
     }
 }
 
+/// Multiply-adds of one convolution per output pixel, and its output size for an `h` x `w` input.
+fn conv_cost(c: &Conv, (h, w): (i64, i64)) -> (f64, (i64, i64)) {
+    let s = c.inner.ws.size();
+    let k = (s[2], s[3]);
+    let out = |n: i64, k: i64| (n + 2 * c.padding - k) / c.stride + 1;
+    let (ho, wo) = (out(h, k.0), out(w, k.1));
+    ((s[0] * s[1] * k.0 * k.1 * ho * wo) as f64, (ho, wo))
+}
+
+impl TravNet {
+    /// GFLOP of one forward pass of one `height` x `width` image through the convolutions
+    /// (2 FLOP per multiply-add), from the layers' own weight shapes, strides and paddings,
+    /// following the wiring of `forward_t`. BatchNorm, ReLU, pooling, upsampling and concat are
+    /// left out: they are memory traffic, well under 1% of the arithmetic.
+    pub fn forward_gflop(&self, height: i64, width: i64) -> f64 {
+        let mut macs = 0.0;
+        let mut run = |c: &Conv, at: (i64, i64)| {
+            let (m, out) = conv_cost(c, at);
+            macs += m;
+            out
+        };
+        let c1 = run(&self.conv1, (height, width));
+        // max_pool2d 3x3, stride 2, padding 1.
+        let mut x = ((c1.0 - 1) / 2 + 1, (c1.1 - 1) / 2 + 1);
+        let mut skips = Vec::new();
+        for blocks in &self.layers {
+            for b in blocks {
+                let input = x;
+                x = run(&b.conv1, input);
+                run(&b.conv2, x);
+                if let Some((d, _)) = &b.downsample {
+                    run(d, input);
+                }
+            }
+            skips.push(x);
+        }
+        skips.reverse();
+        skips.push(c1);
+        run(&self.bottleneck[0], x);
+        run(&self.bottleneck[1], x);
+        for (i, stage) in self.stages.iter().enumerate() {
+            run(&stage.before.conv, x);
+            x = skips.get(i + 1).copied().unwrap_or((height, width));
+            run(&stage.after.conv, x);
+        }
+        run(&self.head, x);
+        2.0 * macs / 1e9
+    }
+}
+
 pub use super::config::Precision;
 
 /// Casts a float input batch for `precision`: bf16 and channels-last for Bf16.
@@ -479,5 +529,43 @@ mod tests {
         let lo = y.min().double_value(&[]);
         let hi = y.max().double_value(&[]);
         assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi));
+    }
+
+    #[test]
+    fn forward_gflop_matches_a_hand_count() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::new(&vs.root());
+        // 32x64 input: conv1 16x32, pool 8x16, layer1..4 at 8x16, 4x8, 2x4, 1x2. Terms are
+        // c_out x c_in x k x k x output pixels.
+        let px = |h: i64, w: i64| (h * w) as f64;
+        let k3 = |ci: i64, co: i64, p: f64| (co * ci * 9) as f64 * p;
+        let mut macs = (64 * 3 * 49) as f64 * px(16, 32);
+        macs += 4.0 * k3(64, 64, px(8, 16));
+        for (ci, co, p) in [
+            (64, 128, px(4, 8)),
+            (128, 256, px(2, 4)),
+            (256, 512, px(1, 2)),
+        ] {
+            // First block: strided conv1, conv2 and a 1x1 downsample; second block: two convs.
+            macs += k3(ci, co, p) + 3.0 * k3(co, co, p) + (co * ci) as f64 * p;
+        }
+        macs += k3(512, 256, px(1, 2)) + k3(256, 256, px(1, 2));
+        // Decoder: (in, mid, out, size before upsampling, size after).
+        for (ci, cm, co, before, after) in [
+            (768, 256, 128, px(1, 2), px(2, 4)),
+            (384, 128, 64, px(2, 4), px(4, 8)),
+            (192, 64, 32, px(4, 8), px(8, 16)),
+            (96, 32, 32, px(8, 16), px(16, 32)),
+            (96, 32, 32, px(16, 32), px(32, 64)),
+        ] {
+            macs += k3(ci, cm, before) + k3(cm, co, after);
+        }
+        macs += 32.0 * px(32, 64);
+        let want = 2.0 * macs / 1e9;
+        let got = net.forward_gflop(32, 64);
+        assert!((got - want).abs() < 1e-9, "{got} vs hand count {want}");
+        // The figure for the paper's size.
+        let full = net.forward_gflop(240, 424);
+        assert!((13.0..15.0).contains(&full), "{full} GFLOP at 240x424");
     }
 }

@@ -17,7 +17,7 @@ use super::adam::Adam;
 use super::augment::{self, Batch};
 use super::checkpoint::{self, Position};
 use super::config::TrainConfig;
-use super::data::Item;
+use super::data::{ImageCache, Item};
 use super::dataset::Dataset;
 use super::infer;
 use super::loss::LossConfig;
@@ -25,6 +25,7 @@ use super::mean_teacher::{self, Networks, StepInput, StepLoss};
 use super::resume;
 use super::run_dir::{RunDir, RunWriter};
 use super::seeds::{self, derive_seed};
+use super::stream::{self, Source};
 use crate::metrics::{self, HdrReport, ScoredPair};
 
 /// How a run ended.
@@ -381,10 +382,11 @@ impl EpochRun<'_> {
             seconds: 0.0,
         };
         let result: Result<()> = std::thread::scope(|scope| {
-            let (tx, rx) = std::sync::mpsc::sync_channel::<Batch>(2);
+            let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Batch>>(2);
             let (ds, order, stop) = (self.ds, &self.order[..], self.stop);
             scope.spawn(move || produce(cfg, ds, order, epoch, skip, stop, tx));
             for b in rx.iter() {
+                let b = b?;
                 let step = done.steps;
                 let input = StepInput::from_batch(&b, self.device);
                 let weights = mean_teacher::ramp(epoch + 1, cfg.ramp_epochs, cfg.beta);
@@ -442,7 +444,8 @@ pub(super) fn epoch_bar(
 }
 
 /// Sends the batches of epoch `epoch` (`order` chunked) from batch `skip` on, until the end,
-/// `stop`, or the receiver is gone.
+/// `stop`, an error, or the receiver is gone. Streamed images are decoded on another thread
+/// (and rayon's), `stream::DECODE_AHEAD` batches ahead.
 fn produce(
     cfg: &TrainConfig,
     ds: &Dataset,
@@ -450,18 +453,39 @@ fn produce(
     epoch: usize,
     skip: usize,
     stop: &AtomicBool,
-    tx: std::sync::mpsc::SyncSender<Batch>,
+    tx: std::sync::mpsc::SyncSender<Result<Batch>>,
 ) {
-    for (k, chunk) in order.chunks(cfg.batch).enumerate().skip(skip) {
-        if stop.load(Ordering::Relaxed) {
-            break;
+    let batches: Vec<&[usize]> = order.chunks(cfg.batch).skip(skip).collect();
+    let make = |k: usize, cache: &ImageCache, items: &[&Item]| {
+        let seed = derive_seed(cfg.seed, &[seeds::BATCH, epoch as u64, (skip + k) as u64]);
+        augment::make_batch(cache, items, cfg.augment, cfg.mean_teacher, seed)
+    };
+    match &ds.source {
+        Source::Cached => {
+            for (k, chunk) in batches.iter().enumerate() {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                let items: Vec<&Item> = chunk.iter().map(|&i| &ds.train_items[i]).collect();
+                if tx.send(Ok(make(k, &ds.cache, &items))).is_err() {
+                    break;
+                }
+            }
         }
-        let items: Vec<&Item> = chunk.iter().map(|&i| &ds.train_items[i]).collect();
-        let seed = derive_seed(cfg.seed, &[seeds::BATCH, epoch as u64, k as u64]);
-        let batch = augment::make_batch(&ds.cache, &items, cfg.augment, cfg.mean_teacher, seed);
-        if tx.send(batch).is_err() {
-            break;
-        }
+        Source::Streamed(paths) => std::thread::scope(|scope| {
+            let (decoded_tx, decoded) = stream::queue();
+            let items = &ds.train_items[..];
+            let batches = &batches[..];
+            scope.spawn(move || {
+                stream::decode_batches(paths, &ds.cache, items, batches, stop, decoded_tx)
+            });
+            for (k, d) in decoded.into_iter().enumerate() {
+                let batch = d.map(|d| make(k, &d.cache, &d.items.iter().collect::<Vec<_>>()));
+                if tx.send(batch).is_err() {
+                    break;
+                }
+            }
+        }),
     }
 }
 
@@ -575,5 +599,39 @@ mod tests {
             .to_string();
         assert!(err.contains("training loss became"), "{err}");
         assert!(err.contains("--lr"), "{err}");
+    }
+
+    #[test]
+    fn streamed_images_train_exactly_like_the_cache() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = crate::train::test_support::tiny_run(dir.path());
+        let mut run = |budget: u64, out: &str| {
+            cfg.cache_budget = Some(budget);
+            cfg.out = dir.path().join(out);
+            let lines = std::sync::Mutex::new(Vec::new());
+            let s = train(&cfg, Arc::new(AtomicBool::new(false)), &|m| {
+                lines.lock().unwrap().push(m)
+            })
+            .unwrap();
+            (s, lines.into_inner().unwrap().join("\n"))
+        };
+        let (cached, said_cached) = run(u64::MAX, "cached");
+        let (streamed, said_streamed) = run(0, "streamed");
+        assert!(said_cached.contains("cached 6 images"), "{said_cached}");
+        assert!(
+            said_streamed.contains("streaming training images"),
+            "{said_streamed}"
+        );
+        assert_eq!(cached.epoch_losses.len(), 2);
+        assert_eq!(cached.epoch_losses, streamed.epoch_losses);
+        assert_eq!(cached.best, streamed.best);
+        let (a, b) = (
+            crate::train::test_support::tensors(&cached.best_path),
+            crate::train::test_support::tensors(&streamed.best_path),
+        );
+        assert_eq!(a.len(), b.len());
+        for (name, t) in &a {
+            assert!(t.equal(&b[name]), "{name} differs");
+        }
     }
 }
