@@ -21,9 +21,14 @@ use super::format::{PairKind, PlannedPair, SCHEMA_VERSION};
 use super::io;
 
 mod location;
+mod rounds;
 mod sampling;
 
 pub use location::resolve_images_dir;
+pub use rounds::{
+    pick_round, random_round, round_candidates, round_quotas, DEFAULT_RANDOM_MIX,
+    MAX_CROSS_PER_IMAGE_PAIR, MAX_INTRA_PER_IMAGE,
+};
 use sampling::sample_pairs;
 pub use sampling::PointFilter;
 
@@ -215,31 +220,8 @@ impl Plan {
     /// know, with `self`'s settings. New images are paired among themselves and with any old
     /// image that has no cross pair yet (an odd one out).
     pub fn extend(&self, images: Vec<PlanImage>) -> Result<(Plan, ExtendReport)> {
-        let mut report = ExtendReport::default();
-        let old: BTreeMap<&str, &PlanImage> =
-            self.images.iter().map(|i| (i.path.as_str(), i)).collect();
-        let scanned: BTreeMap<String, PlanImage> =
-            images.into_iter().map(|i| (i.path.clone(), i)).collect();
-        for (path, im) in &old {
-            match scanned.get(*path) {
-                None => report.missing_images.push(path.to_string()),
-                Some(now) if now != *im => report.changed_images.push(path.to_string()),
-                _ => {}
-            }
-        }
-        let fresh: Vec<PlanImage> = scanned
-            .values()
-            .filter(|i| !old.contains_key(i.path.as_str()))
-            .cloned()
-            .collect();
-        for im in &fresh {
-            check_image_size(im)?;
-        }
-        report.new_images = fresh.iter().map(|i| i.path.clone()).collect();
-
-        let mut all_images: Vec<PlanImage> = self.images.clone();
-        all_images.extend(fresh.iter().cloned());
-        all_images.sort_by(|a, b| a.path.cmp(&b.path));
+        let (with_images, mut report, fresh, scanned) = self.merge_images(images)?;
+        let all_images = with_images.images;
 
         // Old images still present without a cross pair join the new ones in the pairing pool.
         let crossed: HashSet<&str> = self
@@ -276,6 +258,73 @@ impl Plan {
             },
             report,
         ))
+    }
+
+    /// A plan of `images` with `settings` and no pairs yet: what rounds (`random_round`,
+    /// `train::active::select_round`) start from.
+    pub fn without_pairs(images: Vec<PlanImage>, settings: PlanSettings) -> Result<Plan> {
+        settings.check()?;
+        let mut plan = Plan {
+            schema: SCHEMA_VERSION,
+            kind: PLAN_KIND.to_string(),
+            settings,
+            images_dir: None,
+            images: Vec::new(),
+            pairs: Vec::new(),
+        };
+        plan.images = plan.merge_images(images)?.0.images;
+        Ok(plan)
+    }
+
+    /// `self` with the images of `images` it does not know added (no pairs planned on them),
+    /// and what changed; `.1.new_pairs` is 0. Rounds choose from the images this returns.
+    pub fn with_images(&self, images: Vec<PlanImage>) -> Result<(Plan, ExtendReport)> {
+        let (plan, report, _, _) = self.merge_images(images)?;
+        Ok((plan, report))
+    }
+
+    /// The image lists of an extension: `self` (pairs kept) with the new images, the report,
+    /// the new images and everything scanned by path.
+    #[allow(clippy::type_complexity)]
+    fn merge_images(
+        &self,
+        images: Vec<PlanImage>,
+    ) -> Result<(
+        Plan,
+        ExtendReport,
+        Vec<PlanImage>,
+        BTreeMap<String, PlanImage>,
+    )> {
+        let mut report = ExtendReport::default();
+        let old: BTreeMap<&str, &PlanImage> =
+            self.images.iter().map(|i| (i.path.as_str(), i)).collect();
+        let scanned: BTreeMap<String, PlanImage> =
+            images.into_iter().map(|i| (i.path.clone(), i)).collect();
+        for (path, im) in &old {
+            match scanned.get(*path) {
+                None => report.missing_images.push(path.to_string()),
+                Some(now) if now != *im => report.changed_images.push(path.to_string()),
+                _ => {}
+            }
+        }
+        let fresh: Vec<PlanImage> = scanned
+            .values()
+            .filter(|i| !old.contains_key(i.path.as_str()))
+            .cloned()
+            .collect();
+        for im in &fresh {
+            check_image_size(im)?;
+        }
+        report.new_images = fresh.iter().map(|i| i.path.clone()).collect();
+
+        let mut all_images: Vec<PlanImage> = self.images.clone();
+        all_images.extend(fresh.iter().cloned());
+        all_images.sort_by(|a, b| a.path.cmp(&b.path));
+        let plan = Plan {
+            images: all_images,
+            ..self.clone()
+        };
+        Ok((plan, report, fresh, scanned))
     }
 
     /// Reads and checks a plan file: schema, kind, every pair valid and on a listed image of the

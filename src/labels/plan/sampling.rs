@@ -14,7 +14,7 @@ use crate::labels::format::{Endpoint, PairKind, PlannedPair};
 
 /// A ChaCha8 stream for one purpose: seeded by SHA-256 over the plan seed and the names involved,
 /// so streams are independent of each other and of the order images are visited.
-fn stream(seed: u64, parts: &[&str]) -> ChaCha8Rng {
+pub(super) fn stream(seed: u64, parts: &[&str]) -> ChaCha8Rng {
     let mut h = Sha256::new();
     h.update(b"wrizz-plan\n");
     h.update(seed.to_le_bytes());
@@ -31,7 +31,7 @@ pub type PointFilter<'a> = &'a (dyn Fn(&str, u32, u32) -> bool + Sync);
 
 /// `sample_point` drawn again until `allowed` accepts it (the first draw when all are allowed,
 /// so unfiltered plans are unchanged).
-fn sample_allowed(
+pub(super) fn sample_allowed(
     rng: &mut ChaCha8Rng,
     im: &PlanImage,
     bottom_bias: f64,
@@ -49,7 +49,7 @@ fn sample_allowed(
     )
 }
 
-fn sample_point(rng: &mut ChaCha8Rng, w: u32, h: u32, bottom_bias: f64) -> (u32, u32) {
+pub(super) fn sample_point(rng: &mut ChaCha8Rng, w: u32, h: u32, bottom_bias: f64) -> (u32, u32) {
     let forced = rng.random::<f64>() < bottom_bias;
     let x = rng.random_range(0..w);
     let y = if forced {
@@ -60,7 +60,7 @@ fn sample_point(rng: &mut ChaCha8Rng, w: u32, h: u32, bottom_bias: f64) -> (u32,
     (x, y)
 }
 
-fn endpoint(im: &PlanImage, (x, y): (u32, u32)) -> Endpoint {
+pub(super) fn endpoint(im: &PlanImage, (x, y): (u32, u32)) -> Endpoint {
     Endpoint {
         image: im.path.clone(),
         x,
@@ -71,30 +71,44 @@ fn endpoint(im: &PlanImage, (x, y): (u32, u32)) -> Endpoint {
     }
 }
 
+/// Two points of `im` at least the plan's separation apart (and at least one pixel). `tries`
+/// counts draws across calls, so one image's pairs give up together after 10000.
+pub(super) fn separated_points(
+    rng: &mut ChaCha8Rng,
+    im: &PlanImage,
+    s: &PlanSettings,
+    allowed: PointFilter,
+    tries: &mut u32,
+) -> Result<((u32, u32), (u32, u32))> {
+    // At least one pixel apart: a pair of identical points asks nothing.
+    let min_sep = (s.min_separation * im.w.min(im.h) as f64).max(1.0);
+    loop {
+        let p = sample_allowed(rng, im, s.bottom_bias, allowed)?;
+        let q = sample_allowed(rng, im, s.bottom_bias, allowed)?;
+        let (dx, dy) = (p.0 as f64 - q.0 as f64, p.1 as f64 - q.1 as f64);
+        *tries += 1;
+        if (dx * dx + dy * dy).sqrt() >= min_sep {
+            return Ok((p, q));
+        }
+        if *tries > 10_000 {
+            bail!(
+                "image {} ({}x{}): cannot place two points {:.1} px apart; lower --min-separation",
+                im.path,
+                im.w,
+                im.h,
+                min_sep
+            );
+        }
+    }
+}
+
 /// The intra pairs of one image, from that image's own stream.
 fn intra_pairs(im: &PlanImage, s: &PlanSettings, allowed: PointFilter) -> Result<Vec<PlannedPair>> {
     let mut rng = stream(s.seed, &["intra", &im.path]);
-    // At least one pixel apart: a pair of identical points asks nothing.
-    let min_sep = (s.min_separation * im.w.min(im.h) as f64).max(1.0);
     let mut out = Vec::with_capacity(s.intra_per_image as usize);
     let mut tries = 0u32;
     while out.len() < s.intra_per_image as usize {
-        let p = sample_allowed(&mut rng, im, s.bottom_bias, allowed)?;
-        let q = sample_allowed(&mut rng, im, s.bottom_bias, allowed)?;
-        let (dx, dy) = (p.0 as f64 - q.0 as f64, p.1 as f64 - q.1 as f64);
-        tries += 1;
-        if (dx * dx + dy * dy).sqrt() < min_sep {
-            if tries > 10_000 {
-                bail!(
-                    "image {} ({}x{}): cannot place two points {:.1} px apart; lower --min-separation",
-                    im.path,
-                    im.w,
-                    im.h,
-                    min_sep
-                );
-            }
-            continue;
-        }
+        let (p, q) = separated_points(&mut rng, im, s, allowed, &mut tries)?;
         let mut pair = PlannedPair::new(PairKind::Intra, endpoint(im, p), endpoint(im, q));
         pair.overlap = rng.random::<f64>() < s.overlap;
         if out.iter().all(|o: &PlannedPair| o.id != pair.id) {
@@ -168,7 +182,7 @@ pub(super) fn sample_pairs(
 /// Marks each pair `repeat` with probability `s.repeat`, from a stream of its own (seed and
 /// pair id): no other draw moves, so plans made before the setting existed keep their bytes,
 /// and an extension marks its new pairs as a fresh plan would.
-fn mark_repeats(pairs: &mut [PlannedPair], s: &PlanSettings) {
+pub(super) fn mark_repeats(pairs: &mut [PlannedPair], s: &PlanSettings) {
     if s.repeat <= 0.0 {
         return;
     }
