@@ -358,3 +358,157 @@ fn repeat_marks_a_seeded_fraction_and_extension_keeps_it() {
     ok(&["plan", s(&images), "-o", s(&plain)]);
     assert!(!std::fs::read_to_string(&plain).unwrap().contains("repeat"));
 }
+
+/// Per-round rules of `plan --select`: returns (intra, cross) of the round.
+fn check_round(old: &Plan, new: &Plan) -> (usize, usize) {
+    // The old pairs, byte for byte, then the round.
+    let bytes = |p: &[wrizz::labels::format::PlannedPair]| serde_json::to_string(p).unwrap();
+    assert_eq!(bytes(&new.pairs[..old.pairs.len()]), bytes(&old.pairs));
+    let round = &new.pairs[old.pairs.len()..];
+    let mut per_image = std::collections::HashMap::new();
+    let mut couples = std::collections::HashSet::new();
+    for p in round {
+        assert!(!old.pairs.iter().any(|o| o.id == p.id), "{} repeats", p.id);
+        match p.kind {
+            PairKind::Intra => {
+                let n = per_image.entry(p.a.image.clone()).or_insert(0);
+                *n += 1;
+                assert!(*n <= 2, "{} has {n} intra pairs in one round", p.a.image);
+            }
+            PairKind::Cross => {
+                let mut c = [p.a.image.clone(), p.b.image.clone()];
+                c.sort();
+                assert!(couples.insert(c.clone()), "couple {c:?} twice in one round");
+            }
+        }
+    }
+    let intra = round.iter().filter(|p| p.kind == PairKind::Intra).count();
+    (intra, round.len() - intra)
+}
+
+#[test]
+fn select_random_adds_a_round_within_the_limits() {
+    let t = tempfile::tempdir().unwrap();
+    let images = t.path().join("images");
+    write_pngs(&images, 12, 40, 30);
+    let plan_path = t.path().join("plan.json");
+    // A new plan: its first round is random.
+    let out = ok(&[
+        "plan",
+        s(&images),
+        "-o",
+        s(&plan_path),
+        "--select",
+        "random",
+        "--budget",
+        "12",
+        "--bottom-bias",
+        "1",
+    ]);
+    assert!(out.contains("round of 12 pairs (8 intra, 4 cross)"), "{out}");
+    let first = Plan::load(&plan_path).unwrap();
+    assert_eq!(first.images.len(), 12);
+    let empty = Plan {
+        pairs: vec![],
+        ..first.clone()
+    };
+    assert_eq!(check_round(&empty, &first), (8, 4));
+    assert!(first.pairs.iter().all(|p| p.a.y >= 15 && p.b.y >= 15));
+    ok(&["validate", s(&plan_path), "--images", s(&images)]);
+
+    // A second round keeps the first byte for byte, another seed gives another round.
+    let copy = t.path().join("copy.json");
+    std::fs::copy(&plan_path, &copy).unwrap();
+    let round = ["--select", "random", "--budget", "30"];
+    let mut args = vec!["plan", s(&images), "-o", s(&plan_path)];
+    args.extend(round);
+    let out = ok(&args);
+    assert!(out.contains("kept 12 pairs"), "{out}");
+    let second = Plan::load(&plan_path).unwrap();
+    assert_eq!(check_round(&first, &second), (20, 10));
+    let mut other = vec!["plan", s(&images), "-o", s(&copy), "--seed", "9"];
+    other.extend(round);
+    ok(&other);
+    assert_ne!(Plan::load(&copy).unwrap().pairs, second.pairs);
+
+    // Mistakes are named before anything is written.
+    let before = std::fs::read(&plan_path).unwrap();
+    let plan_flag = ["plan", s(&images), "-o", s(&plan_path)];
+    let with = |extra: &[&str]| [&plan_flag[..], extra].concat();
+    let e = fails(&with(&["--select", "random", "--budget", "0"]));
+    assert!(e.contains("--budget must be at least 1"), "{e}");
+    let e = fails(&with(&["--select", "random", "--budget", "1000"]));
+    assert!(e.contains("1000 pairs on 12 images") && e.contains("lower --budget"), "{e}");
+    let e = fails(&with(&["--select", "active", "--budget", "5"]));
+    assert!(e.contains("--select active needs --model RUN") && e.contains("--select random"), "{e}");
+    let missing = t.path().join("no-such-run");
+    let e = fails(&with(&["--select", "active", "--budget", "5", "--model", s(&missing)]));
+    assert!(e.contains("no-such-run") && e.contains("no such run directory"), "{e}");
+    let e = fails(&with(&["--select", "random", "--budget", "5", "--random-mix", "2"]));
+    assert!(e.contains("--random-mix"), "{e}");
+    let e = fails(&with(&["--budget", "5"]));
+    assert!(e.contains("--select"), "{e}");
+    assert_eq!(std::fs::read(&plan_path).unwrap(), before);
+}
+
+#[cfg(feature = "train")]
+#[test]
+fn select_active_scores_with_a_trained_run_and_differs_from_random() {
+    let t = tempfile::tempdir().unwrap();
+    let labels = t.path().join("labels.json");
+    let settings = wrizz::labels::plan::PlanSettings {
+        seed: 3,
+        intra_per_image: 6,
+        cross_per_image_pair: 3,
+        ..Default::default()
+    };
+    let (images, _) = wrizz::train::demo::make_labeled_set(
+        &t.path().join("set"),
+        &labels,
+        10,
+        (48, 32),
+        3,
+        settings,
+    )
+    .unwrap();
+    let run = t.path().join("run");
+    ok(&[
+        "train", "--images", s(&images), "--labels", s(&labels), "--out", s(&run), "--epochs",
+        "2", "--size", "32x48", "--batch", "2",
+    ]);
+    let base = t.path().join("base.json");
+    ok(&["plan", s(&images), "-o", s(&base), "--seed", "4"]);
+    let old = Plan::load(&base).unwrap();
+    let (active, random) = (t.path().join("active.json"), t.path().join("random.json"));
+    for p in [&active, &random] {
+        std::fs::copy(&base, p).unwrap();
+    }
+    let out = ok(&[
+        "plan", s(&images), "-o", s(&active), "--select", "active", "--budget", "20", "--model",
+        s(&run), "--labels", s(&labels),
+    ]);
+    assert!(out.contains("active round of 20 pairs"), "{out}");
+    ok(&["plan", s(&images), "-o", s(&random), "--select", "random", "--budget", "20"]);
+    let (a, r) = (Plan::load(&active).unwrap(), Plan::load(&random).unwrap());
+    // 10 images: 2:1 is 14 intra and 6 cross.
+    assert_eq!(check_round(&old, &a), (14, 6));
+    assert_eq!(check_round(&old, &r), (14, 6));
+    assert_ne!(a.pairs[old.pairs.len()..], r.pairs[old.pairs.len()..]);
+    ok(&["validate", s(&active), "--images", s(&images)]);
+    // The same request gives the same round; without --labels the run's own labels are used.
+    let again = t.path().join("again.json");
+    std::fs::copy(&base, &again).unwrap();
+    ok(&[
+        "plan", s(&images), "-o", s(&again), "--select", "active", "--budget", "20", "--model",
+        s(&run),
+    ]);
+    assert_eq!(Plan::load(&again).unwrap(), a);
+    // A file that is not a checkpoint is named.
+    let bogus = t.path().join("bogus.safetensors");
+    std::fs::write(&bogus, b"not a model").unwrap();
+    let e = fails(&[
+        "plan", s(&images), "-o", s(&again), "--select", "active", "--budget", "20", "--model",
+        s(&bogus),
+    ]);
+    assert!(e.contains("bogus.safetensors"), "{e}");
+}

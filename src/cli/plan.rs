@@ -1,9 +1,20 @@
-//! `wrizz plan`: sample point pairs on a folder of images into a plan file.
+//! `wrizz plan`: sample point pairs on a folder of images into a plan file, or add one round of
+//! pairs to a plan (`--select random|active --budget N`).
 
 use anyhow::{bail, Result};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use crate::labels::plan::{scan_images_with, Plan, PlanSettings};
+use crate::labels::format::{PairKind, PairLabel, PlannedPair};
+use crate::labels::plan::{random_round, scan_images_with, Plan, PlanSettings};
+
+/// How `--select` picks a round's pairs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Select {
+    /// At random (the paper's protocol); the first round, before any model exists.
+    Random,
+    /// Where the --model run's committee (student, teacher, flipped images) disagrees most.
+    Active,
+}
 
 /// Arguments of `wrizz plan`.
 #[derive(clap::Args, Debug)]
@@ -11,7 +22,18 @@ use crate::labels::plan::{scan_images_with, Plan, PlanSettings};
 Defaults follow the paper: per image one intra-image pair (points at least 5% of min(W, H) \
 apart), per two images one cross-image pair: 3 pairs per 2 images. The same seed and images give \
 a byte-identical plan. If -o already exists (or with --extend OLD), its pairs are kept exactly \
-and only images it does not have are planned, with its settings.")]
+and only images it does not have are planned, with its settings.
+
+Rounds: with --select and --budget N, the plan (-o, or --extend OLD; a new one when neither \
+exists) keeps its pairs exactly and gets N new pairs, 2 intra : 1 cross, at most 2 intra pairs \
+per image and 1 cross pair per image pair, with its separation and bottom bias. --select random \
+draws them at random; --select active --model RUN scores random candidates by how much RUN's \
+predictions disagree (ordinal BALD) and takes the best, with a --random-mix share at random. \
+New images are added to the plan's list without pairs. The loop, in docs/labeling.md:
+  wrizz plan images -o plan.json --select random --budget 200
+  wrizz label plan.json -n alice --shard-dir labels
+  wrizz train --plan plan.json --labels labels --out runs/r1
+  wrizz plan images -o plan.json --select active --budget 200 --model runs/r1 --labels labels")]
 pub struct Args {
     /// Folder of images (searched recursively for png, jpg, jpeg, tif, tiff).
     pub images: PathBuf,
@@ -50,6 +72,23 @@ pub struct Args {
     /// annotator later in the session, and `wrizz stats` reports self-agreement [default: 0].
     #[arg(long, value_name = "F")]
     pub repeat: Option<f64>,
+    /// Add one round of --budget pairs to the plan instead of planning new images: random, or
+    /// active (needs --model). --seed then seeds the round [default: the plan's seed].
+    #[arg(long, value_enum, requires = "budget")]
+    pub select: Option<Select>,
+    /// Pairs to add in the round (with --select).
+    #[arg(long, value_name = "N", requires = "select")]
+    pub budget: Option<usize>,
+    /// A trained run directory (or checkpoint) from `wrizz train`, for --select active.
+    #[arg(long, value_name = "RUN")]
+    pub model: Option<PathBuf>,
+    /// Share of an active round drawn at random, so the labels stay representative.
+    #[arg(long, value_name = "F", default_value_t = crate::labels::plan::DEFAULT_RANDOM_MIX)]
+    pub random_mix: f64,
+    /// Labels so far, to fit how sharply the annotators answer (shards, folders of shards,
+    /// labels files) [default: the label files the --model run trained on, if still there].
+    #[arg(long, value_name = "FILE", num_args = 1..)]
+    pub labels: Vec<PathBuf>,
 }
 
 impl Args {
@@ -67,7 +106,7 @@ impl Args {
     }
 
     // Flags given that differ from the plan being extended: extending keeps its settings.
-    fn clashes(&self, old: &PlanSettings) -> Vec<String> {
+    fn clashes(&self, old: &PlanSettings, with_seed: bool) -> Vec<String> {
         let mut out = Vec::new();
         let mut check = |flag: &str, given: Option<String>, had: String| {
             if let Some(g) = given {
@@ -78,7 +117,7 @@ impl Args {
         };
         check(
             "--seed",
-            self.seed.map(|v| v.to_string()),
+            self.seed.filter(|_| with_seed).map(|v| v.to_string()),
             old.seed.to_string(),
         );
         check(
@@ -126,7 +165,8 @@ pub fn run(args: Args) -> Result<()> {
         None => None,
     };
     if let (Some(old), Some(p)) = (&old, &base) {
-        let clashes = args.clashes(&old.settings);
+        // A round's --seed seeds the round, not the plan.
+        let clashes = args.clashes(&old.settings, args.select.is_none());
         if !clashes.is_empty() {
             bail!(
                 "{} already exists and extending it keeps its settings, but you asked for {}; \
@@ -138,11 +178,17 @@ pub fn run(args: Args) -> Result<()> {
     } else {
         args.settings().check()?;
     }
+    if let Some(select) = args.select {
+        check_round_flags(&args, select)?;
+    }
 
     let bar = crate::cli::progress::bar("reading images");
     let images = scan_images_with(&args.images, &|n| bar.set_length(n as u64), &|| bar.inc(1))?;
     bar.finish_and_clear();
 
+    if let Some(select) = args.select {
+        return run_round(&args, select, old, base.as_deref(), images);
+    }
     let mut plan = match (old, &base) {
         (Some(old), Some(p)) => {
             let kept = old.pairs.len();
@@ -153,24 +199,32 @@ pub fn run(args: Args) -> Result<()> {
                 report.new_images.len(),
                 report.new_pairs
             );
-            for m in &report.missing_images {
-                eprintln!(
-                    "warning: {m} is in the plan but not in {} (its pairs are kept)",
-                    args.images.display()
-                );
-            }
-            for c in &report.changed_images {
-                eprintln!(
-                    "warning: {c} changed since it was planned (its pairs are kept; run `wrizz validate` on your labels)"
-                );
-            }
+            warn_about(&report, &args.images);
             plan
         }
         _ => Plan::new(images, args.settings())?,
     };
+    save_and_summarise(&mut plan, &args.images, &args.output)
+}
+
+fn warn_about(report: &crate::labels::plan::ExtendReport, images: &Path) {
+    for m in &report.missing_images {
+        eprintln!(
+            "warning: {m} is in the plan but not in {} (its pairs are kept)",
+            images.display()
+        );
+    }
+    for c in &report.changed_images {
+        eprintln!(
+            "warning: {c} changed since it was planned (its pairs are kept; run `wrizz validate` on your labels)"
+        );
+    }
+}
+
+fn save_and_summarise(plan: &mut Plan, images: &Path, output: &Path) -> Result<()> {
     // Remembered so `label`, `validate`, `train --plan` and `eval --plan` need no --images.
-    plan.set_images_dir(&args.images, &args.output)?;
-    plan.save(&args.output)?;
+    plan.set_images_dir(images, output)?;
+    plan.save(output)?;
     let (intra, cross) = plan.counts();
     println!(
         "{} images, {} pairs ({intra} intra, {cross} cross), {} marked overlap",
@@ -184,6 +238,163 @@ pub fn run(args: Args) -> Result<()> {
             plan.repeat_count()
         );
     }
-    println!("wrote {}", args.output.display());
+    println!("wrote {}", output.display());
     Ok(())
+}
+
+/// Flag mistakes of a round, caught before the images are read.
+fn check_round_flags(args: &Args, select: Select) -> Result<()> {
+    if args.budget == Some(0) {
+        bail!("--budget must be at least 1 (the number of pairs to add this round)");
+    }
+    if !(0.0..=1.0).contains(&args.random_mix) {
+        bail!(
+            "--random-mix must be between 0 and 1, got {}",
+            args.random_mix
+        );
+    }
+    match (select, &args.model) {
+        (Select::Active, None) => bail!(
+            "--select active needs --model RUN, a run directory from `wrizz train` on the labels \
+             so far; for a first round, before any model exists, use --select random"
+        ),
+        (Select::Active, Some(m)) if !m.exists() => bail!(
+            "--model {}: no such run directory or checkpoint (give a run directory from \
+             `wrizz train`, or its best.safetensors)",
+            m.display()
+        ),
+        (Select::Random, Some(_)) => {
+            bail!("--model is only used by --select active; drop it, or use --select active")
+        }
+        _ => Ok(()),
+    }
+}
+
+/// `--select`: the plan (or a new one) with one more round of pairs.
+fn run_round(
+    args: &Args,
+    select: Select,
+    old: Option<Plan>,
+    base: Option<&Path>,
+    images: Vec<crate::labels::plan::PlanImage>,
+) -> Result<()> {
+    let budget = args.budget.expect("clap: --select requires --budget");
+    let (mut plan, report) = match old {
+        Some(old) => old.with_images(images)?,
+        None => (
+            Plan::without_pairs(images, args.settings())?,
+            Default::default(),
+        ),
+    };
+    warn_about(&report, &args.images);
+    let seed = args.seed.unwrap_or(plan.settings.seed);
+    let kept = plan.pairs.len();
+    let round = match select {
+        Select::Random => random_round(&selectable(&plan, &report), budget, seed)?,
+        Select::Active => {
+            let model = args.model.as_deref().expect("checked: active has --model");
+            let labels = if args.labels.is_empty() {
+                model_label_files(model)
+            } else {
+                args.labels.clone()
+            };
+            let labels = if labels.is_empty() {
+                eprintln!(
+                    "note: no labels to fit the answer scale on (pass --labels); using the default"
+                );
+                Vec::new()
+            } else {
+                crate::labels::files::load_labels(&labels)?
+            };
+            active_round(
+                &selectable(&plan, &report),
+                &args.images,
+                model,
+                &labels,
+                budget,
+                args.random_mix,
+                seed,
+            )?
+        }
+    };
+    let (intra, cross) = kinds(&round);
+    let what = format!(
+        "{} round of {} pairs ({intra} intra, {cross} cross)",
+        match select {
+            Select::Active => "an active",
+            Select::Random => "a random",
+        },
+        intra + cross
+    );
+    plan.pairs.extend(round);
+    plan.check()?;
+    match base {
+        Some(p) => println!("extending {}: kept {kept} pairs, added {what}", p.display()),
+        None => println!("a new plan with {what}"),
+    }
+    save_and_summarise(&mut plan, &args.images, &args.output)
+}
+
+fn kinds(pairs: &[PlannedPair]) -> (usize, usize) {
+    let intra = pairs.iter().filter(|p| p.kind == PairKind::Intra).count();
+    (intra, pairs.len() - intra)
+}
+
+/// The plan a round picks from: only images found unchanged on disk (new pairs on a missing or
+/// changed image could not be labeled as planned).
+fn selectable(plan: &Plan, report: &crate::labels::plan::ExtendReport) -> Plan {
+    let mut out = plan.clone();
+    out.images.retain(|i| {
+        !report.missing_images.contains(&i.path) && !report.changed_images.contains(&i.path)
+    });
+    out
+}
+
+#[cfg(feature = "train")]
+fn model_label_files(model: &Path) -> Vec<PathBuf> {
+    crate::train::active::training_label_files(model)
+}
+
+#[cfg(not(feature = "train"))]
+fn model_label_files(_model: &Path) -> Vec<PathBuf> {
+    Vec::new()
+}
+
+/// One active round for `plan` (shared with `wrizz label --model`).
+#[cfg(feature = "train")]
+pub fn active_round(
+    plan: &Plan,
+    images_dir: &Path,
+    model: &Path,
+    labels: &[PairLabel],
+    budget: usize,
+    random_mix: f64,
+    seed: u64,
+) -> Result<Vec<PlannedPair>> {
+    crate::train::active::select_round(&crate::train::active::RoundRequest {
+        model,
+        plan,
+        images_dir,
+        labels,
+        budget,
+        random_mix,
+        seed,
+    })
+}
+
+/// Without `train` no model can score pairs.
+#[cfg(not(feature = "train"))]
+pub fn active_round(
+    _plan: &Plan,
+    _images_dir: &Path,
+    _model: &Path,
+    _labels: &[PairLabel],
+    _budget: usize,
+    _random_mix: f64,
+    _seed: u64,
+) -> Result<Vec<PlannedPair>> {
+    bail!(
+        "active selection runs the model, and {}; --select random works in this build",
+        super::train::NO_TRAIN_FEATURE
+    )
 }

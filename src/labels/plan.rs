@@ -10,6 +10,7 @@
 //! concerns (one image, one image pair, the pairing pool), so the same seed and images give a
 //! byte-identical plan, and adding images does not move any existing image's intra pairs.
 //! `extend` keeps an old plan's pairs exactly and plans only the new images.
+//! `rounds` adds N pairs at a time instead (`plan --select`), at random or by a model's score.
 
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;

@@ -8,10 +8,13 @@
 //! tensor names). `infer` predicts maps and scores labels. `adam` is the optimizer, in plain
 //! tensor ops so that `--resume` can save and restore its state. `segment` (with
 //! `segment_data`) trains the segmentation baseline on class masks; `tier_eval` scores either
-//! kind of model on tiers (Table IV).
+//! kind of model on tiers (Table IV). `active` picks a plan's next round of pairs where a
+//! committee of the run's predictions disagrees.
 
 pub mod config;
 
+#[cfg(feature = "train")]
+pub mod active;
 #[cfg(feature = "train")]
 pub mod adam;
 #[cfg(feature = "train")]
