@@ -405,7 +405,10 @@ fn select_random_adds_a_round_within_the_limits() {
         "--bottom-bias",
         "1",
     ]);
-    assert!(out.contains("round of 12 pairs (8 intra, 4 cross)"), "{out}");
+    assert!(
+        out.contains("round of 12 pairs (8 intra, 4 cross)"),
+        "{out}"
+    );
     let first = Plan::load(&plan_path).unwrap();
     assert_eq!(first.images.len(), 12);
     let empty = Plan {
@@ -438,13 +441,36 @@ fn select_random_adds_a_round_within_the_limits() {
     let e = fails(&with(&["--select", "random", "--budget", "0"]));
     assert!(e.contains("--budget must be at least 1"), "{e}");
     let e = fails(&with(&["--select", "random", "--budget", "1000"]));
-    assert!(e.contains("1000 pairs on 12 images") && e.contains("lower --budget"), "{e}");
+    assert!(
+        e.contains("1000 pairs on 12 images") && e.contains("lower --budget"),
+        "{e}"
+    );
     let e = fails(&with(&["--select", "active", "--budget", "5"]));
-    assert!(e.contains("--select active needs --model RUN") && e.contains("--select random"), "{e}");
+    assert!(
+        e.contains("--select active needs --model RUN") && e.contains("--select random"),
+        "{e}"
+    );
     let missing = t.path().join("no-such-run");
-    let e = fails(&with(&["--select", "active", "--budget", "5", "--model", s(&missing)]));
-    assert!(e.contains("no-such-run") && e.contains("no such run directory"), "{e}");
-    let e = fails(&with(&["--select", "random", "--budget", "5", "--random-mix", "2"]));
+    let e = fails(&with(&[
+        "--select",
+        "active",
+        "--budget",
+        "5",
+        "--model",
+        s(&missing),
+    ]));
+    assert!(
+        e.contains("no-such-run") && e.contains("no such run directory"),
+        "{e}"
+    );
+    let e = fails(&with(&[
+        "--select",
+        "random",
+        "--budget",
+        "5",
+        "--random-mix",
+        "2",
+    ]));
     assert!(e.contains("--random-mix"), "{e}");
     let e = fails(&with(&["--budget", "5"]));
     assert!(e.contains("--select"), "{e}");
@@ -473,8 +499,19 @@ fn select_active_scores_with_a_trained_run_and_differs_from_random() {
     .unwrap();
     let run = t.path().join("run");
     ok(&[
-        "train", "--images", s(&images), "--labels", s(&labels), "--out", s(&run), "--epochs",
-        "2", "--size", "32x48", "--batch", "2",
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--out",
+        s(&run),
+        "--epochs",
+        "2",
+        "--size",
+        "32x48",
+        "--batch",
+        "2",
     ]);
     let base = t.path().join("base.json");
     ok(&["plan", s(&images), "-o", s(&base), "--seed", "4"]);
@@ -484,11 +521,30 @@ fn select_active_scores_with_a_trained_run_and_differs_from_random() {
         std::fs::copy(&base, p).unwrap();
     }
     let out = ok(&[
-        "plan", s(&images), "-o", s(&active), "--select", "active", "--budget", "20", "--model",
-        s(&run), "--labels", s(&labels),
+        "plan",
+        s(&images),
+        "-o",
+        s(&active),
+        "--select",
+        "active",
+        "--budget",
+        "20",
+        "--model",
+        s(&run),
+        "--labels",
+        s(&labels),
     ]);
     assert!(out.contains("active round of 20 pairs"), "{out}");
-    ok(&["plan", s(&images), "-o", s(&random), "--select", "random", "--budget", "20"]);
+    ok(&[
+        "plan",
+        s(&images),
+        "-o",
+        s(&random),
+        "--select",
+        "random",
+        "--budget",
+        "20",
+    ]);
     let (a, r) = (Plan::load(&active).unwrap(), Plan::load(&random).unwrap());
     // 10 images: 2:1 is 14 intra and 6 cross.
     assert_eq!(check_round(&old, &a), (14, 6));
@@ -499,7 +555,15 @@ fn select_active_scores_with_a_trained_run_and_differs_from_random() {
     let again = t.path().join("again.json");
     std::fs::copy(&base, &again).unwrap();
     ok(&[
-        "plan", s(&images), "-o", s(&again), "--select", "active", "--budget", "20", "--model",
+        "plan",
+        s(&images),
+        "-o",
+        s(&again),
+        "--select",
+        "active",
+        "--budget",
+        "20",
+        "--model",
         s(&run),
     ]);
     assert_eq!(Plan::load(&again).unwrap(), a);
@@ -507,7 +571,15 @@ fn select_active_scores_with_a_trained_run_and_differs_from_random() {
     let bogus = t.path().join("bogus.safetensors");
     std::fs::write(&bogus, b"not a model").unwrap();
     let e = fails(&[
-        "plan", s(&images), "-o", s(&again), "--select", "active", "--budget", "20", "--model",
+        "plan",
+        s(&images),
+        "-o",
+        s(&again),
+        "--select",
+        "active",
+        "--budget",
+        "20",
+        "--model",
         s(&bogus),
     ]);
     assert!(e.contains("bogus.safetensors"), "{e}");

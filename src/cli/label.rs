@@ -232,12 +232,19 @@ mod tests {
         let next = next_round_if_done(plan.clone(), &a, &model, &images).unwrap();
         assert_eq!(next.pairs.len(), plan.pairs.len() + 9);
         assert_eq!(next.pairs[..plan.pairs.len()], plan.pairs[..]);
-        assert_eq!(Plan::load(&plan_path).unwrap(), next, "saved before labeling");
+        assert_eq!(
+            Plan::load(&plan_path).unwrap(),
+            next,
+            "saved before labeling"
+        );
 
         let bad = args(&plan_path, &shards, &t.path().join("nothing-here"));
         let e = next_round_if_done(next, &bad, bad.model.as_deref().unwrap(), &images)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("nothing-here") && e.contains("no such run"), "{e}");
+        assert!(
+            e.contains("nothing-here") && e.contains("no such run"),
+            "{e}"
+        );
     }
 }
