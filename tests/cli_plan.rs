@@ -437,21 +437,27 @@ fn select_random_adds_a_round_within_the_limits() {
     // Mistakes are named before anything is written.
     let before = std::fs::read(&plan_path).unwrap();
     let plan_flag = ["plan", s(&images), "-o", s(&plan_path)];
-    let with = |extra: &[&str]| [&plan_flag[..], extra].concat();
-    let e = fails(&with(&["--select", "random", "--budget", "0"]));
+    let with = |extra: &[&str]| -> Vec<String> {
+        plan_flag
+            .iter()
+            .chain(extra)
+            .map(|a| a.to_string())
+            .collect()
+    };
+    let e = fails_owned(&with(&["--select", "random", "--budget", "0"]));
     assert!(e.contains("--budget must be at least 1"), "{e}");
-    let e = fails(&with(&["--select", "random", "--budget", "1000"]));
+    let e = fails_owned(&with(&["--select", "random", "--budget", "1000"]));
     assert!(
         e.contains("1000 pairs on 12 images") && e.contains("lower --budget"),
         "{e}"
     );
-    let e = fails(&with(&["--select", "active", "--budget", "5"]));
+    let e = fails_owned(&with(&["--select", "active", "--budget", "5"]));
     assert!(
         e.contains("--select active needs --model RUN") && e.contains("--select random"),
         "{e}"
     );
     let missing = t.path().join("no-such-run");
-    let e = fails(&with(&[
+    let e = fails_owned(&with(&[
         "--select",
         "active",
         "--budget",
@@ -463,7 +469,7 @@ fn select_random_adds_a_round_within_the_limits() {
         e.contains("no-such-run") && e.contains("no such run directory"),
         "{e}"
     );
-    let e = fails(&with(&[
+    let e = fails_owned(&with(&[
         "--select",
         "random",
         "--budget",
@@ -472,7 +478,7 @@ fn select_random_adds_a_round_within_the_limits() {
         "2",
     ]));
     assert!(e.contains("--random-mix"), "{e}");
-    let e = fails(&with(&["--budget", "5"]));
+    let e = fails_owned(&with(&["--budget", "5"]));
     assert!(e.contains("--select"), "{e}");
     assert_eq!(std::fs::read(&plan_path).unwrap(), before);
 }
@@ -507,7 +513,7 @@ fn select_active_scores_with_a_trained_run_and_differs_from_random() {
         "--out",
         s(&run),
         "--epochs",
-        "2",
+        "1",
         "--size",
         "32x48",
         "--batch",
@@ -583,4 +589,8 @@ fn select_active_scores_with_a_trained_run_and_differs_from_random() {
         s(&bogus),
     ]);
     assert!(e.contains("bogus.safetensors"), "{e}");
+}
+
+fn fails_owned(args: &[String]) -> String {
+    fails(&args.iter().map(String::as_str).collect::<Vec<_>>())
 }
