@@ -253,6 +253,12 @@ fn check_round_flags(args: &Args, select: Select) -> Result<()> {
             args.random_mix
         );
     }
+    if select == Select::Active && !cfg!(feature = "train") {
+        bail!(
+            "--select active runs the model, and {}; --select random works in this build",
+            super::train::NO_TRAIN_FEATURE
+        );
+    }
     match (select, &args.model) {
         (Select::Active, None) => bail!(
             "--select active needs --model RUN, a run directory from `wrizz train` on the labels \
