@@ -141,10 +141,10 @@ pub fn round_candidates(plan: &Plan, budget: usize, seed: u64) -> Result<Vec<Pla
         if couples <= wanted {
             // Few images: every couple, so a round can use all of them.
             let per = wanted.div_ceil(couples).min(CROSS_CANDIDATES_PER_IMAGE);
-            for i in 0..n {
-                for j in i + 1..n {
+            for (i, a) in chosen.iter().enumerate() {
+                for b in &chosen[i + 1..] {
                     for _ in 0..per {
-                        let pair = draw(chosen[i], chosen[j], &mut rng)?;
+                        let pair = draw(a, b, &mut rng)?;
                         push(pair, &mut out);
                     }
                 }
