@@ -11,6 +11,7 @@ pub mod fsio;
 pub mod images;
 pub mod labels;
 pub mod metrics;
+pub mod simulate;
 pub mod synth;
 pub mod tiers;
 pub mod tui;

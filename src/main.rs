@@ -43,6 +43,10 @@ enum Command {
     Eval(cli::eval::Args),
     /// Write traversability heatmaps for images.
     Predict(cli::predict::Args),
+    /// Answer a plan's pairs from ground truth with a simulated annotator.
+    Simulate(cli::simulate::Args),
+    /// Learning curves with the simulated annotator: HDR against labels, random vs active pairs.
+    Study(cli::study::Args),
     /// Run the built-in demo: synthetic scenes, simulated labels, training, HDR table.
     Demo(cli::demo::Args),
     /// Measure trainer and inference throughput (for docs/benchmarks.md).
@@ -68,6 +72,8 @@ fn main() -> ExitCode {
         Command::Train(a) => cli::train::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Predict(a) => cli::predict::run(a),
+        Command::Simulate(a) => cli::simulate::run(a),
+        Command::Study(a) => cli::study::run(a),
         Command::Demo(a) => cli::demo::run(a),
         Command::BenchTrain(a) => cli::bench_train::run(a),
         Command::TtyWatchdog => wrizz::tui::watchdog::run(),

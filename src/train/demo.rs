@@ -2,8 +2,6 @@
 //! run, and the HDR of the untrained and trained model on held-out scenes.
 
 use anyhow::{Context, Result};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -16,6 +14,7 @@ use super::model::{self, Precision, TravNet};
 use super::trainer;
 use crate::labels::format::{Answer, Ordinal, PairLabel};
 use crate::labels::plan::{Plan, PlanSettings};
+use crate::simulate::{Annotator, GroundTruth, Source};
 
 /// Demo knobs (the CLI exposes them).
 #[derive(Clone, Debug)]
@@ -52,26 +51,13 @@ impl DemoConfig {
     }
 }
 
-/// Differences of ground truth below this are answered "equal".
-pub const EQUAL_BELOW: f32 = 0.1;
-/// The simulated annotator perceives each point's traversability with this much uniform noise.
-pub const PERCEPTION_NOISE: f32 = 0.04;
+/// The demo's simulated annotator (`crate::simulate`): differences up to this are "equal".
+pub const EQUAL_BAND: f64 = 0.1;
+/// Its mistake probability at the equal band's edge.
+pub const NOISE: f64 = 0.1;
 
-/// The simulated annotator's answer for ground-truth values `a` and `b`.
-pub fn annotate(a: f32, b: f32, rng: &mut impl Rng) -> Ordinal {
-    let na = a + rng.random_range(-PERCEPTION_NOISE..=PERCEPTION_NOISE);
-    let nb = b + rng.random_range(-PERCEPTION_NOISE..=PERCEPTION_NOISE);
-    if (nb - na).abs() < EQUAL_BELOW {
-        Ordinal::Equal
-    } else if nb > na {
-        Ordinal::BMore
-    } else {
-        Ordinal::AMore
-    }
-}
-
-/// Synthesises a scene set in `dir`, plans pairs on it and labels them from ground truth into
-/// `labels`. Returns the image directory and the labels.
+/// Synthesises a scene set in `dir`, plans pairs on it and labels them with the simulated
+/// annotator (seeded by `seed`) into `labels`. Returns the image directory and the labels.
 pub fn make_labeled_set(
     dir: &Path,
     labels: &Path,
@@ -82,35 +68,13 @@ pub fn make_labeled_set(
 ) -> Result<(PathBuf, Vec<PairLabel>)> {
     let images = crate::synth::write_dataset(dir, count, scene_size.0, scene_size.1, seed)?;
     let plan = Plan::for_directory(&images, settings)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xA11_07A7E);
-    let mut gt_cache: std::collections::HashMap<String, (u32, Vec<f32>)> = Default::default();
-    let mut gt = |image: &str, x: u32, y: u32| -> Result<f32> {
-        if !gt_cache.contains_key(image) {
-            let path = crate::images::resolve(&dir.join("traversability"), image);
-            let (w, _, v) = crate::synth::load_traversability(&path)?;
-            gt_cache.insert(image.to_string(), (w, v));
-        }
-        let (w, v) = &gt_cache[image];
-        Ok(v[(y * w + x) as usize])
+    let who = Annotator {
+        noise: NOISE,
+        equal_band: EQUAL_BAND,
+        seed,
     };
-    let time = crate::labels::format::now_utc();
-    let mut out = Vec::with_capacity(plan.pairs.len());
-    for p in &plan.pairs {
-        let ga = gt(&p.a.image, p.a.x, p.a.y)?;
-        let gb = gt(&p.b.image, p.b.x, p.b.y)?;
-        out.push(PairLabel {
-            pair: p.id.clone(),
-            kind: p.kind,
-            a: p.a.clone(),
-            b: p.b.clone(),
-            answer: Answer::Ordinal(annotate(ga, gb, &mut rng)),
-            annotator: "simulated".into(),
-            time: time.clone(),
-            shown_ms: 0,
-            repeat: false,
-        });
-    }
-    out.sort_by(|a, b| a.pair.cmp(&b.pair));
+    let mut truth = GroundTruth::new(Source::Scenes(dir.to_path_buf()));
+    let out = crate::simulate::answer_pairs(&plan.pairs, &mut truth, &who)?;
     crate::labels::files::write_labels_file(labels, &out)?;
     Ok((images, out))
 }

@@ -56,6 +56,8 @@ pub mod seeds;
 pub mod segment;
 #[cfg(feature = "train")]
 pub mod segment_data;
+#[cfg(feature = "train")]
+pub mod study;
 #[cfg(all(test, feature = "train"))]
 mod test_support;
 #[cfg(feature = "train")]

@@ -1,0 +1,438 @@
+//! `wrizz study scaling`: learning curves with the simulated annotator (docs/results.md,
+//! "Scaling study").
+//!
+//! Per seed: a pool of scenes to pick pairs on and disjoint test scenes whose pairs are answered
+//! without mistakes and never selected. The first round (random, the smallest budget) is shared by
+//! every arm; each later budget adds the difference as one round of the arm's own choosing
+//! (`rounds`), answered by the simulated annotator, and a model is trained from scratch on the
+//! arm's labels so far through `trainer::train` and scored on the test pairs. `results` writes the
+//! points (`scaling.json`), the table and the label ratio; `plot` the figure.
+
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Instant;
+use tch::Device;
+
+use super::config::{Size, TrainConfig};
+use super::data::{self, ImageCache, Pair};
+use super::fold::FoldedNet;
+use super::model::Precision;
+use super::run_dir::RunDir;
+use crate::labels::format::{PairLabel, PlannedPair};
+use crate::labels::plan::{Plan, PlanImage, PlanSettings};
+use crate::simulate::{self, Annotator, GroundTruth, Source};
+
+mod plot;
+pub mod results;
+pub mod rounds;
+
+pub use results::{LabelRatio, Point, Scaling};
+pub use rounds::Arm;
+
+/// Where the study's images and ground truth come from.
+#[derive(Clone, Debug)]
+pub enum Scenes {
+    /// Fresh synth scenes per seed: `pool` to select from and `test` held out, `size` (W, H).
+    Synth {
+        pool: u64,
+        test: u64,
+        size: (u32, u32),
+    },
+    /// Real images with class masks and a tier map; each seed holds out its own
+    /// `test_fraction` of the images.
+    Masks {
+        images: PathBuf,
+        masks: PathBuf,
+        tiers: PathBuf,
+        test_fraction: f64,
+    },
+}
+
+/// What the study runs (the CLI fills it; `quick` and `full` are its two presets).
+#[derive(Clone, Debug)]
+pub struct StudyConfig {
+    pub out: PathBuf,
+    /// Seeds 1..=seeds.
+    pub seeds: u64,
+    /// Labels per arm at which a model is trained, ascending; the first is the shared round.
+    pub budgets: Vec<usize>,
+    pub arms: Vec<Arm>,
+    pub scenes: Scenes,
+    /// Test pairs per test image (intra; half as many cross pairs per image pair).
+    pub test_pairs_per_image: u32,
+    pub bottom_bias: f64,
+    /// Network input size and training length of every model.
+    pub size: Size,
+    pub epochs: usize,
+    pub noise: f64,
+    pub equal_band: f64,
+    /// The active arm's random share of each round (the interface's `random_mix`).
+    pub random_mix: f64,
+}
+
+impl StudyConfig {
+    /// The full protocol: log2 budgets, five seeds.
+    pub fn full(out: PathBuf) -> StudyConfig {
+        StudyConfig {
+            out,
+            seeds: 5,
+            budgets: vec![32, 64, 128, 256, 512],
+            arms: vec![Arm::Random, Arm::Active],
+            scenes: Scenes::Synth {
+                pool: 64,
+                test: 16,
+                size: (160, 96),
+            },
+            test_pairs_per_image: 16,
+            bottom_bias: 0.5,
+            size: Size {
+                height: 48,
+                width: 80,
+            },
+            epochs: 8,
+            noise: 0.1,
+            equal_band: 0.1,
+            random_mix: 0.25,
+        }
+    }
+
+    /// For tests: one seed, two budgets, tiny scenes and models (under a minute on 2 idle cores;
+    /// its HDR says little, the models barely train).
+    pub fn quick(out: PathBuf) -> StudyConfig {
+        StudyConfig {
+            seeds: 1,
+            budgets: vec![8, 16],
+            scenes: Scenes::Synth {
+                pool: 6,
+                test: 3,
+                size: (64, 40),
+            },
+            test_pairs_per_image: 6,
+            size: Size {
+                height: 32,
+                width: 48,
+            },
+            epochs: 2,
+            ..StudyConfig::full(out)
+        }
+    }
+
+    /// Settings no study can run with, naming the flag.
+    pub fn check(&self) -> Result<()> {
+        if self.seeds == 0 {
+            bail!("--seeds must be at least 1");
+        }
+        if self.budgets.is_empty() || self.budgets.windows(2).any(|w| w[0] >= w[1]) {
+            bail!(
+                "--budgets must be increasing label counts, e.g. 32,64,128; got {:?}",
+                self.budgets
+            );
+        }
+        if self.budgets[0] == 0 {
+            bail!("--budgets must be at least 1 label");
+        }
+        if self.arms.is_empty() {
+            bail!("--arms needs at least one of random, active");
+        }
+        if self.epochs == 0 {
+            bail!("--epochs must be at least 1");
+        }
+        if let Scenes::Masks { test_fraction, .. } = self.scenes {
+            if !(test_fraction > 0.0 && test_fraction < 1.0) {
+                bail!("--test-fraction must be between 0 and 1, got {test_fraction}");
+            }
+        }
+        self.annotator(0).check()
+    }
+
+    fn annotator(&self, seed: u64) -> Annotator {
+        Annotator {
+            noise: self.noise,
+            equal_band: self.equal_band,
+            seed,
+        }
+    }
+}
+
+/// What a study wrote.
+pub struct StudyOutcome {
+    pub scaling: Scaling,
+    pub ratio: Option<LabelRatio>,
+    pub json: PathBuf,
+    pub png: PathBuf,
+    /// Whether the PNG has text (a font was found).
+    pub png_text: bool,
+}
+
+/// One seed's fixed material: the pool plan (no pairs yet), the test pairs and the ground truth.
+struct SeedSetup {
+    images: PathBuf,
+    pool: Plan,
+    truth: GroundTruth,
+    test_cache: ImageCache,
+    test_pairs: Vec<Pair>,
+}
+
+fn empty_plan(images: Vec<PlanImage>, seed: u64, bottom_bias: f64) -> Result<Plan> {
+    Plan::new(
+        images,
+        PlanSettings {
+            seed,
+            intra_per_image: 0,
+            cross_per_image_pair: 0,
+            bottom_bias,
+            ..PlanSettings::default()
+        },
+    )
+}
+
+fn setup(cfg: &StudyConfig, seed: u64, dir: &Path) -> Result<SeedSetup> {
+    let (images, pool_images, test_images, source) = match &cfg.scenes {
+        Scenes::Synth { pool, test, size } => {
+            let pool_dir = dir.join("scenes/pool");
+            let images = crate::synth::write_dataset(&pool_dir, *pool, size.0, size.1, seed)?;
+            // Test scenes of another seed, in the same images/ folder under other names, so
+            // one ImageCache and one ground truth serve both.
+            let test_set = dir.join("scenes/test");
+            crate::synth::write_dataset(
+                &test_set,
+                *test,
+                size.0,
+                size.1,
+                seed.wrapping_add(1_000_003),
+            )?;
+            for sub in ["images", "traversability"] {
+                for i in 0..*test {
+                    let name = crate::synth::scene_name(i);
+                    let to = pool_dir.join(sub).join(format!("test_{name}"));
+                    std::fs::copy(test_set.join(sub).join(&name), &to)
+                        .with_context(|| format!("copying a test scene to {}", to.display()))?;
+                }
+            }
+            std::fs::remove_dir_all(&test_set)
+                .with_context(|| format!("removing {}", test_set.display()))?;
+            let all = crate::labels::plan::scan_images(&images)?;
+            let (test, pool): (Vec<_>, Vec<_>) =
+                all.into_iter().partition(|i| i.path.starts_with("test_"));
+            (images, pool, test, Source::Scenes(pool_dir))
+        }
+        Scenes::Masks {
+            images,
+            masks,
+            tiers,
+            test_fraction,
+        } => {
+            let mut all = crate::labels::plan::scan_images(images)?;
+            use rand::SeedableRng;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7E57);
+            rand::seq::SliceRandom::shuffle(all.as_mut_slice(), &mut rng);
+            let n_test = ((all.len() as f64 * test_fraction).ceil() as usize).max(2);
+            if all.len() < n_test + 2 {
+                bail!(
+                    "{}: {} images are too few to hold out {n_test} for testing",
+                    images.display(),
+                    all.len()
+                );
+            }
+            let pool = all.split_off(n_test);
+            let source = Source::Masks {
+                dir: masks.clone(),
+                map: crate::tiers::TierMap::open(tiers)?,
+            };
+            (images.clone(), pool, all, source)
+        }
+    };
+    let mut truth = GroundTruth::new(source);
+    let test_plan = Plan::new(
+        test_images,
+        PlanSettings {
+            seed: seed ^ 0x7E57,
+            intra_per_image: cfg.test_pairs_per_image,
+            cross_per_image_pair: (cfg.test_pairs_per_image / 2).max(1),
+            bottom_bias: cfg.bottom_bias,
+            ..PlanSettings::default()
+        },
+    )?;
+    // Test answers are ground truth: the band without mistakes.
+    let exact = Annotator {
+        noise: 0.0,
+        ..cfg.annotator(seed)
+    };
+    let test_labels = simulate::answer_pairs(&test_plan.pairs, &mut truth, &exact)?;
+    crate::labels::files::write_labels_file(&dir.join("test.labels.json"), &test_labels)?;
+    let mut names = Vec::new();
+    let mut index = std::collections::HashMap::new();
+    let resolved = data::resolve_pairs(&test_labels, &mut names, &mut index);
+    let test_cache = ImageCache::load(&images, names, cfg.size)?;
+    data::check_sizes(&test_cache, &resolved)?;
+    Ok(SeedSetup {
+        pool: empty_plan(pool_images, seed, cfg.bottom_bias)?,
+        images,
+        truth,
+        test_cache,
+        test_pairs: resolved.iter().map(|r| r.0).collect(),
+    })
+}
+
+/// Trains a model on `labels` in `run` and scores its last checkpoint on the test pairs.
+fn train_and_score(
+    cfg: &StudyConfig,
+    s: &SeedSetup,
+    labels: &[PairLabel],
+    run: &Path,
+    seed: u64,
+    stop: &Arc<AtomicBool>,
+) -> Result<Point> {
+    std::fs::create_dir_all(run).with_context(|| format!("creating {}", run.display()))?;
+    let file = run.join("labels.json");
+    let mut sorted = labels.to_vec();
+    sorted.sort_by(|a, b| a.pair.cmp(&b.pair));
+    crate::labels::files::write_labels_file(&file, &sorted)?;
+    let mut tc = TrainConfig::new(s.images.clone(), vec![file], run.to_path_buf());
+    tc.size = cfg.size;
+    tc.epochs = cfg.epochs;
+    tc.lr_step = (cfg.epochs * 2 / 3).max(1);
+    tc.batch = 2;
+    tc.seed = seed;
+    tc.progress = false;
+    // The test pairs are the only score; the last epoch is the model.
+    tc.val_fraction = 0.0;
+    let summary = super::trainer::train(&tc, stop.clone(), &|_| {})?;
+    if summary.interrupted {
+        bail!("interrupted while training {}", run.display());
+    }
+    let loaded = super::checkpoint::load(&RunDir::new(run).last(), Device::Cpu)?;
+    let net = FoldedNet::new(&loaded.net, Precision::Fp32);
+    let scored = super::infer::evaluate(&net, &s.test_cache, &s.test_pairs, Device::Cpu)?;
+    let mut hdr = std::collections::BTreeMap::new();
+    for tau in results::TAUS {
+        let rate = crate::metrics::hdr(&scored, tau.parse().expect("a number"))
+            .all
+            .context("the test set has no pairs")?;
+        hdr.insert(tau.to_string(), rate);
+    }
+    Ok(Point {
+        labels: labels.len(),
+        seed,
+        hdr,
+        seconds: (simulate::seconds(labels) * 10.0).round() / 10.0,
+    })
+}
+
+/// A per-purpose seed for round `k` of `arm` under `seed`.
+fn round_seed(seed: u64, arm: &str, k: usize) -> u64 {
+    use sha2::{Digest, Sha256};
+    let d = Sha256::digest(format!("wrizz-study\n{seed}\n{arm}\n{k}"));
+    u64::from_le_bytes(d[..8].try_into().expect("8 bytes"))
+}
+
+/// Runs the study, writing `scaling.json`, `ratio.json` (with both arms) and `scaling.png` under
+/// `cfg.out`; `say` gets one line per trained model.
+pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Result<StudyOutcome> {
+    cfg.check()?;
+    let out = &cfg.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut scaling = Scaling::default();
+    let mut arms = cfg.arms.clone();
+    arms.sort();
+    arms.dedup();
+    for seed in 1..=cfg.seeds {
+        let dir = out.join(format!("seed-{seed}"));
+        let mut s = setup(cfg, seed, &dir)?;
+        let who = cfg.annotator(seed);
+        say(format!(
+            "seed {seed}: {} pool images, {} test pairs",
+            s.pool.images.len(),
+            s.test_pairs.len()
+        ));
+        let first: Vec<PlannedPair> =
+            rounds::random_round(&s.pool, cfg.budgets[0], round_seed(seed, "first", 0))?;
+        let first_labels = simulate::answer_pairs(&first, &mut s.truth, &who)?;
+        let first_run = dir.join("first");
+        let started = Instant::now();
+        let first_point = train_and_score(cfg, &s, &first_labels, &first_run, seed, &stop)?;
+        say(line(seed, "both", &first_point, started));
+        for &arm in &arms {
+            let name = arm.name();
+            scaling
+                .arms
+                .entry(name.into())
+                .or_default()
+                .push(first_point.clone());
+            let mut plan = s.pool.clone();
+            plan.pairs = first.clone();
+            let mut labels = first_labels.clone();
+            let mut model = first_run.clone();
+            for (k, &budget) in cfg.budgets.iter().enumerate().skip(1) {
+                let new = rounds::next_round(
+                    arm,
+                    &plan,
+                    &model,
+                    &s.images,
+                    &labels,
+                    budget - plan.pairs.len(),
+                    round_seed(seed, name, k),
+                )?;
+                labels.extend(simulate::answer_pairs(&new, &mut s.truth, &who)?);
+                plan.pairs.extend(new);
+                let run = dir.join(name).join(format!("n{budget}"));
+                let started = Instant::now();
+                let point = train_and_score(cfg, &s, &labels, &run, seed, &stop)?;
+                say(line(seed, name, &point, started));
+                scaling.arms.entry(name.into()).or_default().push(point);
+                // Only the latest model is needed (the next active round); checkpoints are big.
+                if model != first_run {
+                    remove_checkpoints(&model)?;
+                }
+                model = run;
+            }
+            if model != first_run {
+                remove_checkpoints(&model)?;
+            }
+        }
+        remove_checkpoints(&first_run)?;
+    }
+    let json = out.join("scaling.json");
+    write_json(&json, &scaling)?;
+    let ratio = results::label_ratio(&scaling, 0x5CA1E);
+    if let Some(r) = &ratio {
+        write_json(&out.join("ratio.json"), r)?;
+    }
+    let png = out.join("scaling.png");
+    let png_text = plot::write_png(&png, &scaling)?;
+    Ok(StudyOutcome {
+        scaling,
+        ratio,
+        json,
+        png,
+        png_text,
+    })
+}
+
+fn line(seed: u64, arm: &str, p: &Point, started: Instant) -> String {
+    format!(
+        "  seed {seed} {arm:<6} {:>5} labels: HDR@0.25 {:.1}% ({:.0} s of training)",
+        p.labels,
+        100.0 * p.hdr["0.25"],
+        started.elapsed().as_secs_f64()
+    )
+}
+
+/// Removes a finished model's checkpoints, keeping its labels file.
+fn remove_checkpoints(run: &Path) -> Result<()> {
+    for entry in std::fs::read_dir(run).with_context(|| format!("reading {}", run.display()))? {
+        let path = entry?.path();
+        if path.file_name().is_some_and(|n| n != "labels.json") && path.is_file() {
+            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+        }
+    }
+    Ok(())
+}
+
+fn write_json<T: serde::Serialize>(path: &Path, v: &T) -> Result<()> {
+    let mut bytes = serde_json::to_vec_pretty(v).context("serializing the study")?;
+    bytes.push(b'\n');
+    crate::fsio::write_atomic(path, &bytes)
+}
