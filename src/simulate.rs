@@ -339,7 +339,7 @@ mod tests {
         let w = who(0.4);
         let rate = |d: f64| {
             let wrong = (0..4000)
-                .filter(|&i| w.answer(0.2, 0.2 + d, &id(i)).0 != w.truth(d))
+                .filter(|&i| w.answer(0.0, d, &id(i)).0 != w.truth(d))
                 .count();
             wrong as f64 / 4000.0
         };

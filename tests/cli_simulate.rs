@@ -64,7 +64,7 @@ fn simulate_is_repeatable_and_seeded() {
     assert_ne!(a, c, "another seed gives other answers or times");
     // An ordinary labels file: the library reads it and validate accepts it.
     let labels = wrizz::labels::files::read_labels_file(&out("a")).unwrap();
-    assert_eq!(labels.len(), 30);
+    assert_eq!(labels.len(), 50); // 4 x 10 intra + 2 couples x 5 cross
     assert!(labels
         .iter()
         .all(|l| l.annotator == "sim:3" && l.shown_ms > 0));

@@ -373,6 +373,7 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
                     &s.images,
                     &labels,
                     budget - plan.pairs.len(),
+                    cfg.random_mix,
                     round_seed(seed, name, k),
                 )?;
                 labels.extend(simulate::answer_pairs(&new, &mut s.truth, &who)?);

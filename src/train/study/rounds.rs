@@ -31,7 +31,8 @@ impl Arm {
     }
 }
 
-/// The next `budget` pairs of `arm` for `plan`, given the model trained on `labels`.
+/// The next `budget` pairs of `arm` for `plan`, given the model trained on `labels` (the
+/// arguments of `train::active::RoundRequest`).
 pub fn next_round(
     arm: Arm,
     plan: &Plan,
@@ -39,6 +40,7 @@ pub fn next_round(
     _images_dir: &Path,
     _labels: &[PairLabel],
     budget: usize,
+    _random_mix: f64,
     seed: u64,
 ) -> Result<Vec<PlannedPair>> {
     match arm {
