@@ -103,8 +103,8 @@ pub struct Interval {
 }
 
 /// The label ratio (`ratio.json`): what share of the random arm's labels (and simulated
-/// seconds) the active arm needs for the random arm's HDR at its two largest budgets; the
-/// estimate is the geometric mean of the two budgets' ratios.
+/// seconds) the active arm needs for the random arm's HDR at its two largest budgets (both
+/// read off the mean curves by `reach`); the estimate is the geometric mean of the two.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct LabelRatio {
     pub tau: String,
@@ -157,12 +157,15 @@ fn ratio_for(s: &Scaling, seeds: &[u64], budgets: &[usize]) -> Option<(f64, f64)
     let active = mean_curve(s, "active", seeds, budgets)?;
     let (mut log_l, mut log_t) = (0.0, 0.0);
     let top = &budgets[budgets.len() - 2..];
-    for (k, &b) in top.iter().enumerate() {
-        let (target, random_seconds) = random[budgets.len() - 2 + k];
+    for k in 0..top.len() {
+        let (target, _) = random[budgets.len() - 2 + k];
+        // Both arms are read the same way, so two equal curves give exactly 1 even where they
+        // are flat (the random arm may reach its own value before that budget).
+        let own = reach(&random, budgets, target).expect("a curve reaches its own value");
         match reach(&active, budgets, target) {
             Some((l, t)) => {
-                log_l += (l / b as f64).ln();
-                log_t += (t / random_seconds).ln();
+                log_l += (l / own.0).ln();
+                log_t += (t / own.1).ln();
             }
             None => return Some((f64::INFINITY, f64::INFINITY)),
         }
@@ -329,6 +332,18 @@ mod tests {
         assert!(r.labels.estimate.is_infinite());
         let json = serde_json::to_value(&r).unwrap();
         assert!(json["labels"]["estimate"].is_null());
+    }
+
+    #[test]
+    fn flat_equal_curves_give_one() {
+        let flat = |seed| (0..3).map(move |k| point(16 << k, seed, 0.4));
+        let arm = || flat(0).chain(flat(1)).collect::<Vec<_>>();
+        let s = Scaling {
+            arms: [("random".into(), arm()), ("active".into(), arm())].into(),
+        };
+        let r = label_ratio(&s, 1).unwrap();
+        assert!((r.labels.estimate - 1.0).abs() < 1e-9, "{r:?}");
+        assert!((r.labels.high - 1.0).abs() < 1e-9 && !r.half_the_labels);
     }
 
     #[test]
