@@ -63,6 +63,8 @@ pub mod segment;
 pub mod segment_data;
 #[cfg(feature = "train")]
 pub mod stream;
+#[cfg(feature = "train")]
+pub mod study;
 #[cfg(all(test, feature = "train"))]
 mod test_support;
 #[cfg(feature = "train")]
