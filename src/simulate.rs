@@ -136,7 +136,8 @@ pub enum Source {
     /// A synth scene set: `DIR/traversability/<image>` (v / 255), images in `DIR/images/`.
     Scenes(PathBuf),
     /// Class masks laid out as the images are, and their tier map.
-    Masks { dir: PathBuf, map: TierMap },
+    /// (The map is boxed: it is large beside a path.)
+    Masks { dir: PathBuf, map: Box<TierMap> },
 }
 
 /// Per-pixel ground truth of one image; None where there is none (an ignored class).

@@ -65,7 +65,7 @@ pub fn run(args: Args) -> Result<()> {
         }
         (None, Some(dir), Some(map)) => Source::Masks {
             dir: dir.clone(),
-            map: TierMap::open(map)?,
+            map: Box::new(TierMap::open(map)?),
         },
         _ => bail!("give --scenes DIR, or --masks DIR with --tiers MAP"),
     };

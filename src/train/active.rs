@@ -121,10 +121,13 @@ fn fit_sample<'a>(plan: &Plan, labels: &'a [PairLabel], seed: u64) -> Vec<&'a Pa
     usable
 }
 
-/// Points to predict, grouped by image; each gets an index into the value lists.
+/// An image's points to predict, (x, y), each with its index into the value lists.
+type ImagePoints = Vec<((u32, u32), usize)>;
+
+/// Points to predict, grouped by image.
 #[derive(Default)]
 struct Queries {
-    by_image: BTreeMap<String, Vec<((u32, u32), usize)>>,
+    by_image: BTreeMap<String, ImagePoints>,
     index: HashMap<(String, u32, u32), usize>,
 }
 
@@ -206,7 +209,7 @@ impl Committee {
     fn predict(&self, queries: &Queries, images_dir: &Path) -> Result<Vec<Vec<f32>>> {
         let members = self.members();
         let mut out = vec![vec![0f32; queries.index.len()]; members.len()];
-        let images: Vec<(&String, &Vec<((u32, u32), usize)>)> = queries.by_image.iter().collect();
+        let images: Vec<(&String, &ImagePoints)> = queries.by_image.iter().collect();
         for chunk in images.chunks(IMAGES_PER_CHUNK) {
             let names: Vec<String> = chunk.iter().map(|(n, _)| n.to_string()).collect();
             let cache = ImageCache::load(images_dir, names, self.size).with_context(|| {

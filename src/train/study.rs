@@ -175,13 +175,12 @@ struct SeedSetup {
     test_pairs: Vec<Pair>,
 }
 
+/// The pool's plan: its images, the paper's sampling settings, no pairs yet (the rounds add them).
 fn empty_plan(images: Vec<PlanImage>, seed: u64, bottom_bias: f64) -> Result<Plan> {
-    Plan::new(
+    Plan::without_pairs(
         images,
         PlanSettings {
             seed,
-            intra_per_image: 0,
-            cross_per_image_pair: 0,
             bottom_bias,
             ..PlanSettings::default()
         },
@@ -239,7 +238,7 @@ fn setup(cfg: &StudyConfig, seed: u64, dir: &Path) -> Result<SeedSetup> {
             let pool = all.split_off(n_test);
             let source = Source::Masks {
                 dir: masks.clone(),
-                map: crate::tiers::TierMap::open(tiers)?,
+                map: Box::new(crate::tiers::TierMap::open(tiers)?),
             };
             (images.clone(), pool, all, source)
         }
@@ -347,8 +346,11 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
             s.pool.images.len(),
             s.test_pairs.len()
         ));
-        let first: Vec<PlannedPair> =
-            crate::labels::plan::random_round(&s.pool, cfg.budgets[0], round_seed(seed, "first", 0))?;
+        let first: Vec<PlannedPair> = crate::labels::plan::random_round(
+            &s.pool,
+            cfg.budgets[0],
+            round_seed(seed, "first", 0),
+        )?;
         let first_labels = simulate::answer_pairs(&first, &mut s.truth, &who)?;
         let first_run = dir.join("first");
         let started = Instant::now();
@@ -366,16 +368,16 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
             let mut labels = first_labels.clone();
             let mut model = first_run.clone();
             for (k, &budget) in cfg.budgets.iter().enumerate().skip(1) {
-                let new = rounds::next_round(
-                    arm,
-                    &plan,
-                    &model,
-                    &s.images,
-                    &labels,
-                    budget - plan.pairs.len(),
-                    cfg.random_mix,
-                    round_seed(seed, name, k),
-                )?;
+                let request = rounds::RoundRequest {
+                    model: &model,
+                    plan: &plan,
+                    images_dir: &s.images,
+                    labels: &labels,
+                    budget: budget - plan.pairs.len(),
+                    random_mix: cfg.random_mix,
+                    seed: round_seed(seed, name, k),
+                };
+                let new = rounds::next_round(arm, &request)?;
                 labels.extend(simulate::answer_pairs(&new, &mut s.truth, &who)?);
                 plan.pairs.extend(new);
                 let run = dir.join(name).join(format!("n{budget}"));

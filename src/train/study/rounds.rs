@@ -2,11 +2,11 @@
 //! the active round `wrizz plan --select active` makes (`train::active::select_round`).
 
 use anyhow::Result;
-use std::path::Path;
 
-use crate::labels::format::{PairLabel, PlannedPair};
-use crate::labels::plan::{random_round, Plan};
-use crate::train::active::{select_round, RoundRequest};
+use crate::labels::format::PlannedPair;
+use crate::labels::plan::random_round;
+use crate::train::active::select_round;
+pub use crate::train::active::RoundRequest;
 
 /// Which way an arm picks pairs after the shared first round.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum)]
@@ -24,28 +24,11 @@ impl Arm {
     }
 }
 
-/// The next `budget` pairs of `arm` for `plan`, given the model trained on `labels` (the
-/// arguments of `train::active::RoundRequest`).
-pub fn next_round(
-    arm: Arm,
-    plan: &Plan,
-    model: &Path,
-    images_dir: &Path,
-    labels: &[PairLabel],
-    budget: usize,
-    random_mix: f64,
-    seed: u64,
-) -> Result<Vec<PlannedPair>> {
+/// The next `req.budget` pairs of `arm` for `req.plan`; the random arm uses only the plan,
+/// budget and seed, the active arm the model trained on `req.labels` too.
+pub fn next_round(arm: Arm, req: &RoundRequest) -> Result<Vec<PlannedPair>> {
     match arm {
-        Arm::Random => random_round(plan, budget, seed),
-        Arm::Active => select_round(&RoundRequest {
-            model,
-            plan,
-            images_dir,
-            labels,
-            budget,
-            random_mix,
-            seed,
-        }),
+        Arm::Random => random_round(req.plan, req.budget, req.seed),
+        Arm::Active => select_round(req),
     }
 }
