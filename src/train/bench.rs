@@ -23,17 +23,24 @@ pub(super) fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Student, teacher (a copy) and the trainer's own optimizer (resumable state, so pure and end
+/// to end do the same work), with a random batch of `images` images; seeded, so runs compare.
+fn random_step_setup(size: Size, images: i64) -> Result<(Networks, super::adam::Adam, Tensor)> {
+    tch::manual_seed(0);
+    let mut nets = Networks::new(Device::Cpu);
+    nets.copy_student_to_teacher()?;
+    let opt = super::adam::Adam::new(&nets.student_vs, 1e-3);
+    let (h, w) = (size.height as i64, size.width as i64);
+    let x = Tensor::randn([images, 3, h, w], (Kind::Float, Device::Cpu));
+    Ok((nets, opt, x))
+}
+
 /// Images per second of one mean-teacher step on random tensors of `images` images: the
 /// trainer's own `mean_teacher::step` (student and teacher forward, ranking and consistency loss,
 /// backward, Adam, EMA), so the end-to-end ratio compares like with like.
 pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) -> Result<f64> {
-    tch::manual_seed(0);
-    let mut nets = Networks::new(Device::Cpu);
-    nets.copy_student_to_teacher()?;
-    // The trainer's own optimizer (resumable state), so pure and end to end do the same work.
-    let mut opt = super::adam::Adam::new(&nets.student_vs, 1e-3);
+    let (mut nets, mut opt, x) = random_step_setup(size, images)?;
     let (h, w) = (size.height as i64, size.width as i64);
-    let x = Tensor::randn([images, 3, h, w], (Kind::Float, Device::Cpu));
     let n = images * h * w;
     let input = StepInput {
         teacher: Some(x.shallow_clone()),
@@ -174,12 +181,8 @@ pub fn step_phases(
     steps: usize,
     precision: Precision,
 ) -> Result<Vec<(&'static str, f64)>> {
-    tch::manual_seed(0);
-    let mut nets = Networks::new(Device::Cpu);
-    nets.copy_student_to_teacher()?;
-    let mut opt = super::adam::Adam::new(&nets.student_vs, 1e-3);
+    let (mut nets, mut opt, x) = random_step_setup(size, images)?;
     let (h, w) = (size.height as i64, size.width as i64);
-    let x = Tensor::randn([images, 3, h, w], (Kind::Float, Device::Cpu));
     let (ia, ib) = (
         Tensor::randint(images * h * w, [64], (Kind::Int64, Device::Cpu)),
         Tensor::randint(images * h * w, [64], (Kind::Int64, Device::Cpu)),
