@@ -39,7 +39,7 @@ fn random_step_setup(size: Size, images: i64) -> Result<(Networks, super::adam::
 /// trainer's own `mean_teacher::step` (student and teacher forward, ranking and consistency loss,
 /// backward, Adam, EMA), so the end-to-end ratio compares like with like.
 pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) -> Result<f64> {
-    let (mut nets, mut opt, x) = random_step_setup(size, images)?;
+    let (nets, mut opt, x) = random_step_setup(size, images)?;
     let (h, w) = (size.height as i64, size.width as i64);
     let n = images * h * w;
     let input = StepInput {
@@ -181,7 +181,7 @@ pub fn step_phases(
     steps: usize,
     precision: Precision,
 ) -> Result<Vec<(&'static str, f64)>> {
-    let (mut nets, mut opt, x) = random_step_setup(size, images)?;
+    let (nets, mut opt, x) = random_step_setup(size, images)?;
     let (h, w) = (size.height as i64, size.width as i64);
     let (ia, ib) = (
         Tensor::randint(images * h * w, [64], (Kind::Int64, Device::Cpu)),
