@@ -213,7 +213,7 @@ mod tests {
 
     #[test]
     fn follows_tch_adam_within_float_noise() {
-        tch::manual_seed(1);
+        let _rng = crate::train::torch_rng::seeded(1);
         let vs_a = nn::VarStore::new(Device::Cpu);
         let net_a = net(&vs_a);
         let mut vs_b = nn::VarStore::new(Device::Cpu);
@@ -268,7 +268,7 @@ mod tests {
 
     #[test]
     fn state_round_trips_and_continues_identically() {
-        tch::manual_seed(2);
+        let _rng = crate::train::torch_rng::seeded(2);
         let vs_a = nn::VarStore::new(Device::Cpu);
         let net_a = net(&vs_a);
         let mut opt_a = Adam::new(&vs_a, 1e-2);

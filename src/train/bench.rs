@@ -26,7 +26,7 @@ pub(super) fn median(mut v: Vec<f64>) -> f64 {
 /// Student, teacher (a copy) and the trainer's own optimizer (resumable state, so pure and end
 /// to end do the same work), with a random batch of `images` images; seeded, so runs compare.
 fn random_step_setup(size: Size, images: i64) -> Result<(Networks, super::adam::Adam, Tensor)> {
-    tch::manual_seed(0);
+    let _rng = super::torch_rng::seeded(0);
     let mut nets = Networks::new(Device::Cpu);
     nets.copy_student_to_teacher()?;
     let opt = super::adam::Adam::new(&nets.student_vs, 1e-3);
@@ -75,7 +75,7 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
 /// net), both without grad. The two alternate run by run, so load from other processes hits
 /// both alike and their ratio stays meaningful on a shared machine.
 pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> (f64, f64) {
-    tch::manual_seed(0);
+    let _rng = super::torch_rng::seeded(0);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = TravNet::new(&vs.root());
     let folded = FoldedNet::new(&net, precision);
@@ -140,7 +140,7 @@ pub fn profile_loop(
     runs: usize,
     precision: Precision,
 ) -> Result<()> {
-    tch::manual_seed(0);
+    let _rng = super::torch_rng::seeded(0);
     let (h, w) = (size.height as i64, size.width as i64);
     let started = Instant::now();
     match what {

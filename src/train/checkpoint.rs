@@ -481,7 +481,7 @@ pub(crate) mod tests {
 
     #[test]
     fn save_load_round_trip_gives_same_outputs() {
-        tch::manual_seed(1);
+        let _rng = crate::train::torch_rng::seeded(1);
         let dir = tempfile::tempdir().unwrap();
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::new(&vs.root());

@@ -81,7 +81,7 @@ pub fn make_labeled_set(
 
 /// Saves a freshly initialised network as the "untrained" checkpoint.
 pub fn save_untrained(path: &Path, size: Size, seed: u64) -> Result<()> {
-    tch::manual_seed(seed as i64);
+    let _rng = super::torch_rng::seeded(seed);
     let vs = nn::VarStore::new(Device::Cpu);
     let _net = TravNet::new(&vs.root());
     let side = Sidecar {

@@ -241,7 +241,7 @@ mod tests {
 
     #[test]
     fn folded_fp32_matches_the_unfolded_eval_net() {
-        tch::manual_seed(11);
+        let _rng = crate::train::torch_rng::seeded(11);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::new(&vs.root());
         // Folded before the statistics change: must come out different, or the test is blind.
@@ -269,7 +269,7 @@ mod tests {
 
     #[test]
     fn folded_bf16_tracks_the_unfolded_fp32_net() {
-        tch::manual_seed(12);
+        let _rng = crate::train::torch_rng::seeded(12);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::new(&vs.root());
         randomise_batch_norms(&vs);
@@ -286,7 +286,7 @@ mod tests {
     #[test]
     fn a_biased_conv_and_its_batch_norm_fold_into_one_conv() {
         // TravNet's convs before BatchNorm are bias-free; the fold must still handle a bias.
-        tch::manual_seed(13);
+        let _rng = crate::train::torch_rng::seeded(13);
         let vs = nn::VarStore::new(Device::Cpu);
         let conv = conv_with(&vs.root() / "c", 3, 5, 3, 2, 1, true);
         let bn = batch_norm(&vs.root() / "bn", 5);

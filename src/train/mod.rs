@@ -70,4 +70,6 @@ mod test_support;
 #[cfg(feature = "train")]
 pub mod tier_eval;
 #[cfg(feature = "train")]
+pub mod torch_rng;
+#[cfg(feature = "train")]
 pub mod trainer;

@@ -244,6 +244,7 @@ impl TravNet {
     /// The same network with a `classes`-channel head returning logits (no sigmoid) when
     /// `classes` > 1: the segmentation baseline; 1 gives `new`.
     pub fn with_classes(p: &nn::Path, classes: i64) -> TravNet {
+        let _rng = super::torch_rng::exclusive();
         let b = p / "bottleneck";
         let d = p / "decoder";
         let stages = std::array::from_fn(|i| {
@@ -426,7 +427,7 @@ mod tests {
 
     #[test]
     fn initialisation_matches_pytorch_defaults() {
-        tch::manual_seed(3);
+        let _rng = crate::train::torch_rng::seeded(3);
         let vs = nn::VarStore::new(Device::Cpu);
         let _net = TravNet::new(&vs.root());
         let vars = vs.variables();
@@ -483,7 +484,7 @@ mod tests {
 
     #[test]
     fn bf16_forward_and_backward_track_fp32() {
-        tch::manual_seed(2);
+        let _rng = crate::train::torch_rng::seeded(2);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::new(&vs.root());
         let x = Tensor::randn([2, 3, 32, 48], (Kind::Float, Device::Cpu));
@@ -504,7 +505,7 @@ mod tests {
 
     #[test]
     fn a_class_head_gives_one_logit_map_per_class() {
-        tch::manual_seed(4);
+        let _rng = crate::train::torch_rng::seeded(4);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::with_classes(&vs.root(), 5);
         assert_eq!(net.outputs(), 5);
@@ -520,7 +521,7 @@ mod tests {
 
     #[test]
     fn output_has_input_size_and_lies_in_unit_interval() {
-        tch::manual_seed(0);
+        let _rng = crate::train::torch_rng::seeded(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::new(&vs.root());
         let x = Tensor::randn([2, 3, 30, 50], (Kind::Float, Device::Cpu));

@@ -370,7 +370,7 @@ mod tests {
     /// A random model with moved BatchNorm statistics, and its tensors under the reference's
     /// names.
     fn model_in_reference_names() -> (nn::VarStore, TravNet, Vec<(String, Tensor)>) {
-        tch::manual_seed(5);
+        let _rng = crate::train::torch_rng::seeded(5);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::new(&vs.root());
         let x = Tensor::randn([2, 3, 32, 48], (tch::Kind::Float, Device::Cpu));
@@ -402,6 +402,7 @@ mod tests {
         let a = checkpoint::load(&pth, Device::Cpu).unwrap();
         let b = checkpoint::load(&ours, Device::Cpu).unwrap();
         assert_eq!(a.sidecar.size, checkpoint::REFERENCE_SIZE);
+        let _rng = crate::train::torch_rng::exclusive();
         let x = Tensor::randn([1, 3, 64, 96], (tch::Kind::Float, Device::Cpu));
         let original = tch::no_grad(|| net.forward_t(&x, false));
         let from_pth = tch::no_grad(|| a.net.forward_t(&x, false));

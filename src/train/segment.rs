@@ -82,7 +82,6 @@ pub fn train(
     } else {
         None
     };
-    tch::manual_seed(cfg.seed as i64);
     let data = SegmentData::load(&cfg.images, &task.masks, &map, cfg.size, cfg.val_fraction)?;
     say(format!(
         "loaded {} images with masks at {} ({} classes of tier map {}); held out the last {} for validation",
@@ -93,8 +92,10 @@ pub fn train(
         data.val.len()
     ));
     dir.create()?;
+    let rng = super::torch_rng::seeded(cfg.seed);
     let mut vs = nn::VarStore::new(device);
     let net = TravNet::with_classes(&vs.root(), map.classes.len() as i64);
+    drop(rng);
     let mut adam = Adam::new(&vs, cfg.lr);
     let start = match &resumed {
         Some(side) => {

@@ -119,10 +119,11 @@ impl<'a> Run<'a> {
         let device = cfg.device.resolve()?;
         let dir = RunDir::new(&cfg.out);
         let resumed = resume::check(cfg, &dir)?;
-        tch::manual_seed(cfg.seed as i64);
         let ds = Dataset::prepare(cfg, say)?;
         dir.create()?;
+        let rng = super::torch_rng::seeded(cfg.seed);
         let mut nets = Networks::new(device);
+        drop(rng);
         let mut adam = Adam::new(&nets.student_vs, cfg.lr);
         let start = match &resumed {
             Some(side) => {
@@ -361,7 +362,10 @@ impl EpochRun<'_> {
         let (cfg, epoch) = (self.cfg, self.epoch);
         // Nothing in a step draws from torch's generator today; seeding it per epoch keeps a
         // resumed run on the same draws should something (dropout) start to.
-        tch::manual_seed(derive_seed(cfg.seed, &[seeds::TORCH, epoch as u64]) as i64);
+        drop(super::torch_rng::seeded(derive_seed(
+            cfg.seed,
+            &[seeds::TORCH, epoch as u64],
+        )));
         let loss = StepLoss {
             pairwise: LossConfig {
                 kind: cfg.loss,
