@@ -285,6 +285,32 @@ pub fn seconds(labels: &[PairLabel]) -> f64 {
     labels.iter().map(|l| l.shown_ms as f64).sum::<f64>() / 1000.0
 }
 
+/// The ground truth itself scored against `labels` (skips left out): the HDR a perfect map would
+/// get from this annotator, whose band and mistakes put a floor under every model's.
+pub fn score_truth(
+    labels: &[PairLabel],
+    truth: &mut GroundTruth,
+) -> Result<Vec<crate::metrics::ScoredPair>> {
+    let mut out = Vec::with_capacity(labels.len());
+    for l in labels {
+        let Answer::Ordinal(o) = l.answer else {
+            continue;
+        };
+        let at =
+            |e: &Endpoint| format!("pair {} point at ({}, {}) of {}", l.pair, e.x, e.y, e.image);
+        let a = truth.value(&l.a).with_context(|| at(&l.a))?;
+        let b = truth.value(&l.b).with_context(|| at(&l.b))?;
+        if let (Some(a), Some(b)) = (a, b) {
+            out.push(crate::metrics::ScoredPair {
+                p_a: f64::from(a),
+                p_b: f64::from(b),
+                t: o.t(),
+            });
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -396,5 +422,40 @@ mod tests {
         .check()
         .unwrap_err();
         assert!(e.to_string().contains("--equal-band"));
+    }
+
+    #[test]
+    fn a_noiseless_annotator_agrees_with_the_truth_at_its_band_and_not_wider() {
+        use crate::labels::plan::PlanSettings;
+        use crate::metrics::hdr;
+        let dir = tempfile::tempdir().unwrap();
+        let images = crate::synth::write_dataset(dir.path(), 3, 96, 64, 5).unwrap();
+        let settings = PlanSettings {
+            seed: 5,
+            intra_per_image: 40,
+            ..Default::default()
+        };
+        let plan = Plan::for_directory(&images, settings).unwrap();
+        let mut truth = GroundTruth::new(Source::Scenes(dir.path().to_path_buf()));
+        let labels = answer_pairs(&plan.pairs, &mut truth, &who(0.0)).unwrap();
+        let scored = score_truth(&labels, &mut truth).unwrap();
+        let answered = labels
+            .iter()
+            .filter(|l| matches!(l.answer, Answer::Ordinal(_)))
+            .count();
+        assert_eq!(scored.len(), answered);
+        assert_eq!(hdr(&scored, 0.1).all, Some(0.0));
+        // At a wider threshold, unequal pairs inside it count as disagreements, and only they.
+        let inside = scored
+            .iter()
+            .filter(|p| (0.1..=0.25).contains(&(p.p_b - p.p_a).abs()) && p.t != 0)
+            .count();
+        assert!(inside > 0, "the scenes should have such pairs");
+        let wider = hdr(&scored, 0.25);
+        assert_eq!(wider.equal, Some(0.0));
+        assert_eq!(
+            wider.unequal,
+            Some(inside as f64 / wider.unequal_pairs as f64)
+        );
     }
 }

@@ -50,9 +50,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .map_or("-".into(), |v| format!("{:.1}%", 100.0 * v))
     };
     println!(
-        "HDR at tau 0.25 on held-out scenes: untrained {} -> trained {} (lower is better)",
+        "HDR at tau 0.25 on held-out scenes: untrained {} -> trained {} (lower is better; the ground truth itself scores {})",
         hdr(&r.untrained),
-        hdr(&r.trained)
+        hdr(&r.trained),
+        hdr(&r.truth)
     );
     println!("outputs in {}/:", args.out.display());
     println!("  scenes/{{train,test}}/images, scenes/*/traversability  synthetic scenes and ground truth");

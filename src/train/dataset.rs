@@ -109,13 +109,18 @@ impl Dataset {
             ));
             Source::Streamed(paths)
         } else {
+            // A budget past any machine's memory (the benchmark's "always cache") is no budget.
+            let of_budget = if budget >= 1 << 60 {
+                "no budget".to_string()
+            } else {
+                format!("of the {:.0} MB budget, --cache-budget", mb(budget))
+            };
             say(format!(
-                "cached {} images at {} in {:.1} s ({:.0} MB of the {:.0} MB budget, --cache-budget)",
+                "cached {} images at {} in {:.1} s ({:.0} MB {of_budget})",
                 cache.names.len(),
                 cfg.size,
                 started.elapsed().as_secs_f64(),
                 mb(need),
-                mb(budget)
             ));
             Source::Cached
         };

@@ -112,6 +112,8 @@ pub struct DemoResult {
     pub table: String,
     pub untrained: crate::metrics::HdrReport,
     pub trained: crate::metrics::HdrReport,
+    /// The test scenes' ground truth scored like a model: the best HDR this annotator allows.
+    pub truth: crate::metrics::HdrReport,
     pub heatmaps: Vec<PathBuf>,
 }
 
@@ -187,6 +189,10 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
     tc.seed = cfg.seed;
     tc.progress = cfg.progress;
     tc.val_fraction = 0.1;
+    // The authors' rule (the lowest HDR at any of five thresholds) on the demo's 60 validation
+    // pairs kept epoch 1, whose map is nearly flat and scores well at tau 0.1 only; the demo
+    // reports tau 0.25, so it keeps the epoch best at that.
+    tc.best_by = super::config::BestBy::Hdr025;
     let summary = trainer::train(&tc, stop, &|m| say(format!("      {m}")))?;
     if summary.interrupted {
         anyhow::bail!(
@@ -205,6 +211,11 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
     )?;
     reports[0].0 = "untrained".into();
     reports[1].0 = "trained".into();
+    // The annotator's band and mistakes put a floor under any map's HDR: show it.
+    let mut truth = GroundTruth::new(Source::Scenes(out.join("scenes/test")));
+    let truth_report =
+        crate::metrics::report(&crate::simulate::score_truth(&test_set, &mut truth)?);
+    reports.push(("ground truth (a perfect map)".into(), truth_report.clone()));
     let table = crate::metrics::format_tables(&reports);
 
     say("[4/4] writing heatmaps of the first test scenes".into());
@@ -223,6 +234,7 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
         table,
         untrained: reports[0].1.clone(),
         trained: reports[1].1.clone(),
+        truth: truth_report,
         heatmaps: written.into_iter().map(|w| w.overlay).collect(),
     })
 }

@@ -53,8 +53,8 @@ pub fn ema_update(teacher: &nn::VarStore, student: &nn::VarStore, decay: f64, no
                 TeacherNorm::Running => t.is_floating_point(),
             };
             if averaged {
-                t *= decay;
-                t += src * (1.0 - decay);
+                // t = decay t + (1 - decay) src, as one pass over t.
+                let _ = t.lerp_(src, 1.0 - decay);
             } else if norm == TeacherNorm::Running {
                 t.copy_(src);
             }
