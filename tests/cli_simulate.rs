@@ -198,3 +198,50 @@ fn study_scaling_quick_writes_json_and_png() {
     let png = image::open(out.join("scaling.png")).unwrap();
     assert_eq!((png.width(), png.height()), (800, 500));
 }
+
+#[cfg(feature = "train")]
+#[test]
+fn study_scaling_runs_on_class_masks_with_a_tier_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenes = dir.path().join("real");
+    ok(&[
+        "synth",
+        "-o",
+        s(&scenes),
+        "--count",
+        "12",
+        "--size",
+        "96x64",
+        "--seed",
+        "4",
+    ]);
+    let out = dir.path().join("study");
+    let stdout = ok(&[
+        "study",
+        "scaling",
+        "--quick",
+        "--arms",
+        "random",
+        "--images",
+        s(&scenes.join("images")),
+        "--masks",
+        s(&scenes.join("masks")),
+        "--tiers",
+        s(&scenes.join("tiers.json")),
+        "--test-fraction",
+        "0.25",
+        "-o",
+        s(&out),
+    ]);
+    // 12 images, a quarter held out as one block of consecutive names.
+    assert!(stdout.contains("9 pool images"), "{stdout}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("scaling.json")).unwrap()).unwrap();
+    let labels: Vec<u64> = json["arms"]["random"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["labels"].as_u64().unwrap())
+        .collect();
+    assert_eq!(labels, [8, 16]);
+}

@@ -41,7 +41,7 @@ pub enum Scenes {
         size: (u32, u32),
     },
     /// Real images with class masks and a tier map; each seed holds out its own
-    /// `test_fraction` of the images.
+    /// `test_fraction` of the images, as one block of consecutive names (`hold_out_block`).
     Masks {
         images: PathBuf,
         masks: PathBuf,
@@ -224,9 +224,7 @@ fn setup(cfg: &StudyConfig, seed: u64, dir: &Path) -> Result<SeedSetup> {
             test_fraction,
         } => {
             let mut all = crate::labels::plan::scan_images(images)?;
-            use rand::SeedableRng;
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7E57);
-            rand::seq::SliceRandom::shuffle(all.as_mut_slice(), &mut rng);
+            all.sort_by(|a, b| a.path.cmp(&b.path));
             let n_test = ((all.len() as f64 * test_fraction).ceil() as usize).max(2);
             if all.len() < n_test + 2 {
                 bail!(
@@ -235,7 +233,7 @@ fn setup(cfg: &StudyConfig, seed: u64, dir: &Path) -> Result<SeedSetup> {
                     all.len()
                 );
             }
-            let pool = all.split_off(n_test);
+            let (pool, all) = hold_out_block(all, n_test, seed);
             let source = Source::Masks {
                 dir: masks.clone(),
                 map: Box::new(crate::tiers::TierMap::open(tiers)?),
@@ -438,4 +436,35 @@ fn write_json<T: serde::Serialize>(path: &Path, v: &T) -> Result<()> {
     let mut bytes = serde_json::to_vec_pretty(v).context("serializing the study")?;
     bytes.push(b'\n');
     crate::fsio::write_atomic(path, &bytes)
+}
+
+/// Splits images sorted by name into (pool, test), the test set one block of `n_test`
+/// consecutive names at a seed's offset: real frames come in recording order, and neighbours of
+/// a test frame in the pool would be near-copies of it.
+fn hold_out_block<T>(mut sorted: Vec<T>, n_test: usize, seed: u64) -> (Vec<T>, Vec<T>) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7E57);
+    let start = rng.random_range(0..=sorted.len() - n_test);
+    let test: Vec<T> = sorted.drain(start..start + n_test).collect();
+    (sorted, test)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::hold_out_block;
+
+    #[test]
+    fn the_test_block_is_consecutive_and_moves_with_the_seed() {
+        let names: Vec<u32> = (0..100).collect();
+        let mut starts = std::collections::BTreeSet::new();
+        for seed in 1..=5 {
+            let (pool, test) = hold_out_block(names.clone(), 20, seed);
+            assert_eq!(test.len(), 20);
+            assert_eq!(pool.len(), 80);
+            assert!(test.windows(2).all(|w| w[1] == w[0] + 1), "{test:?}");
+            assert!(pool.iter().all(|n| !test.contains(n)));
+            starts.insert(test[0]);
+        }
+        assert!(starts.len() > 1, "every seed held out the same block");
+    }
 }
