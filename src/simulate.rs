@@ -170,6 +170,20 @@ impl GroundTruth {
         Ok(m.values[(e.y * m.w + e.x) as usize])
     }
 
+    /// The ground truth at both ends of pair `id`; an error names the pair and the point.
+    pub fn pair(
+        &mut self,
+        id: &PairId,
+        a: &Endpoint,
+        b: &Endpoint,
+    ) -> Result<(Option<f32>, Option<f32>)> {
+        let mut at = |e: &Endpoint| {
+            self.value(e)
+                .with_context(|| format!("pair {id} point at ({}, {}) of {}", e.x, e.y, e.image))
+        };
+        Ok((at(a)?, at(b)?))
+    }
+
     fn read(&self, e: &Endpoint) -> Result<Map> {
         let (path, w, h, values) = match &self.source {
             Source::Scenes(dir) => {
@@ -242,10 +256,7 @@ pub fn answer_pairs(
     let mut clock_ms: u64 = 0;
     let mut out = Vec::with_capacity(pairs.len());
     for p in pairs {
-        let at = |e: &Endpoint| format!("pair {} point at ({}, {}) of {}", p.id, e.x, e.y, e.image);
-        let a = truth.value(&p.a).with_context(|| at(&p.a))?;
-        let b = truth.value(&p.b).with_context(|| at(&p.b))?;
-        let (answer, shown_ms) = match (a, b) {
+        let (answer, shown_ms) = match truth.pair(&p.id, &p.a, &p.b)? {
             (Some(a), Some(b)) => {
                 let (o, ms) = who.answer(f64::from(a), f64::from(b), &p.id);
                 (Answer::Ordinal(o), ms)
@@ -296,11 +307,7 @@ pub fn score_truth(
         let Answer::Ordinal(o) = l.answer else {
             continue;
         };
-        let at =
-            |e: &Endpoint| format!("pair {} point at ({}, {}) of {}", l.pair, e.x, e.y, e.image);
-        let a = truth.value(&l.a).with_context(|| at(&l.a))?;
-        let b = truth.value(&l.b).with_context(|| at(&l.b))?;
-        if let (Some(a), Some(b)) = (a, b) {
+        if let (Some(a), Some(b)) = truth.pair(&l.pair, &l.a, &l.b)? {
             out.push(crate::metrics::ScoredPair {
                 p_a: f64::from(a),
                 p_b: f64::from(b),
