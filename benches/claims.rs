@@ -14,19 +14,20 @@ use criterion::Criterion;
 use wrizz::tui::claims::store::ClaimStore;
 use wrizz::tui::claims::{ClaimOutcome, CLAIMS_DIR};
 
+mod common;
+
 const SESSIONS: usize = 6;
-const PAIRS: usize = 3000;
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
-/// Per pair change, in ms, for SESSIONS sessions taking turns through PAIRS keys.
+/// Per pair change, in ms, for SESSIONS sessions taking turns through 3000 keys (30 in a smoke run).
 fn pair_changes(dir: &Path) -> Vec<f64> {
     let mut stores: Vec<ClaimStore> = (0..SESSIONS)
         .map(|i| ClaimStore::open(dir, &format!("ann{i}")).unwrap())
         .collect();
-    let keys: Vec<String> = (0..PAIRS).map(|i| format!("{i:016x}")).collect();
+    let keys: Vec<String> = (0..common::scaled(3000, 30)).map(|i| format!("{i:016x}")).collect();
     let mut next = [0usize; SESSIONS];
     let mut current: Vec<Option<String>> = vec![None; SESSIONS];
     let mut times = Vec::new();
@@ -78,10 +79,11 @@ fn main() {
 
     let full = root.join("full");
     std::fs::create_dir_all(full.join(CLAIMS_DIR)).unwrap();
-    for i in 0..25_000 {
+    let markers = common::scaled(25_000, 250);
+    for i in 0..markers {
         std::fs::write(full.join(CLAIMS_DIR).join(format!("d{i:015x}.done")), b"{}").unwrap();
     }
-    report("25,000 done markers", pair_changes(&full));
+    report(&format!("{markers} done markers"), pair_changes(&full));
 
     let mut c = Criterion::default()
         .sample_size(20)

@@ -13,6 +13,8 @@ use wrizz::labels::format::{
 use wrizz::labels::merge::{merge_paths, ConflictPolicy};
 use wrizz::labels::shard::encode_record;
 
+mod common;
+
 const SHARDS: usize = 100;
 
 // A cheap deterministic hash (splitmix64) for point positions and answers.
@@ -88,7 +90,12 @@ fn bench_merge(c: &mut Criterion) {
     let mut group = c.benchmark_group("merge");
     group.sample_size(10);
     group.warm_up_time(std::time::Duration::from_secs(1));
-    for total in [10_000usize, 100_000, 1_000_000] {
+    let totals: &[usize] = if common::measuring() {
+        &[10_000, 100_000, 1_000_000]
+    } else {
+        &[10_000]
+    };
+    for &total in totals {
         let dir = tempfile::tempdir().unwrap();
         write_shards(dir.path(), total);
         group.throughput(Throughput::Elements(total as u64));

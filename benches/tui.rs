@@ -37,6 +37,8 @@ use wrizz::tui::screen;
 #[path = "../tests/common/pty.rs"]
 mod testpty;
 
+mod common;
+
 const AREA: Rect = Rect::new(0, 0, 160, 48);
 
 /// Counts bytes, as a terminal would receive them.
@@ -246,9 +248,10 @@ fn report(what: &str, m: &Measured) {
 
 fn latency_and_bytes() {
     let tmp = tempfile::tempdir().unwrap();
-    let names = jpeg_dataset(tmp.path(), 12);
+    let images = common::scaled(12, 3);
+    let names = jpeg_dataset(tmp.path(), images as u32);
     let jpeg_pairs = pairs(&names, tmp.path(), (1920, 1080));
-    let think = Duration::from_millis(400);
+    let think = Duration::from_millis(common::scaled(400, 20) as u64);
     for (mode, label) in [
         (ColorMode::TrueColor, "truecolor"),
         (ColorMode::Indexed, "256-colour"),
@@ -282,7 +285,7 @@ fn latency_and_bytes() {
     match rugd_dir() {
         Some(dir) => {
             let mut names = wrizz::images::find_images(&dir).unwrap();
-            names.truncate(12);
+            names.truncate(images);
             let rugd_pairs = pairs(&names, &dir, (688, 550));
             for (mode, label) in [
                 (ColorMode::TrueColor, "truecolor"),
