@@ -27,7 +27,9 @@ fn pair_changes(dir: &Path) -> Vec<f64> {
     let mut stores: Vec<ClaimStore> = (0..SESSIONS)
         .map(|i| ClaimStore::open(dir, &format!("ann{i}")).unwrap())
         .collect();
-    let keys: Vec<String> = (0..common::scaled(3000, 30)).map(|i| format!("{i:016x}")).collect();
+    let keys: Vec<String> = (0..common::scaled(3000, 30))
+        .map(|i| format!("{i:016x}"))
+        .collect();
     let mut next = [0usize; SESSIONS];
     let mut current: Vec<Option<String>> = vec![None; SESSIONS];
     let mut times = Vec::new();

@@ -197,6 +197,27 @@ fn study_scaling_quick_writes_json_and_png() {
     assert_eq!(arms["random"][0], arms["active"][0]);
     let png = image::open(out.join("scaling.png")).unwrap();
     assert_eq!((png.width(), png.height()), (800, 500));
+
+    // Run again in the same folder: the finished seed is kept, not trained again.
+    let before = std::fs::read(out.join("scaling.json")).unwrap();
+    let again = ok(&["study", "scaling", "--quick", "-o", s(&out)]);
+    assert!(again.contains("seed 1: done in an earlier run"), "{again}");
+    assert!(!again.contains("labels: HDR"), "trained again: {again}");
+    assert_eq!(std::fs::read(out.join("scaling.json")).unwrap(), before);
+    // Other settings there are refused, naming the difference.
+    let e = fails(&[
+        "study",
+        "scaling",
+        "--quick",
+        "--epochs",
+        "3",
+        "-o",
+        s(&out),
+    ]);
+    assert!(
+        e.contains("other settings") && e.contains("epochs: 2 there, 3 now"),
+        "{e}"
+    );
 }
 
 #[cfg(feature = "train")]

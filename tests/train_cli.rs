@@ -67,27 +67,6 @@ fn train_then_eval_then_predict() {
     assert_eq!(side["variant"], "mean-teacher");
     assert_eq!(side["labels"][0]["sha256"].as_str().unwrap().len(), 64);
 
-    // Resume continues from epoch 2 to 3.
-    let mut args = vec![
-        "train",
-        "--images",
-        s(&images),
-        "--labels",
-        s(&labels),
-        "--resume",
-        s(&run),
-        "--epochs",
-        "3",
-    ];
-    args.extend_from_slice(TINY);
-    let stdout = ok(&args);
-    assert!(
-        stdout.contains("resuming") && stdout.contains("epoch 3/3"),
-        "{stdout}"
-    );
-    assert!(!stdout.contains("epoch 1/3"), "{stdout}");
-    assert_eq!(sidecar(&run.join("last.json"))["epoch"], 3);
-
     // Eval: JSON with every non-skipped label scored, and the text tables.
     let n_labels = wrizz::labels::files::load_labels(&[&labels]).unwrap().len() as u64;
     let json = ok(&[
@@ -252,7 +231,7 @@ fn resume_after_ctrl_c_ends_where_a_straight_run_does() {
             flag,
             s(run),
             "--epochs",
-            "3",
+            "2",
         ]
         .iter()
         .map(|a| a.to_string())
@@ -273,7 +252,7 @@ fn resume_after_ctrl_c_ends_where_a_straight_run_does() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    let (status, rest) = interrupt_after(child, "epoch 1/3");
+    let (status, rest) = interrupt_after(child, "epoch 1/2");
     assert!(status.success(), "{rest:?}");
     assert_eq!(
         sidecar(&run.join("last.json"))["interrupted"],
@@ -285,9 +264,10 @@ fn resume_after_ctrl_c_ends_where_a_straight_run_does() {
     let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
     let stdout = ok(&args);
     assert!(
-        stdout.contains("resuming") && stdout.contains("epoch 3/3"),
+        stdout.contains("resuming") && stdout.contains("epoch 2/2"),
         "{stdout}"
     );
+    assert!(!stdout.contains("epoch 1/2"), "epoch 1 ran again: {stdout}");
     for f in [
         "last.safetensors",
         "last.resume.safetensors",

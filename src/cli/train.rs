@@ -203,6 +203,7 @@ impl Args {
             precision: self.precision.unwrap_or_else(Precision::default_for_cpu),
             progress: true,
             cache_budget: self.cache_budget,
+            checkpoint_each_epoch: true,
         })
     }
 }

@@ -221,6 +221,10 @@ pub struct TrainConfig {
     /// Bytes the image cache may take before training images are streamed instead
     /// (`--cache-budget`); none: `stream::default_budget`.
     pub cache_budget: Option<u64>,
+    /// Save `last` (and, without validation pairs, `best`) after every epoch, so a stop or a
+    /// crash loses at most an epoch. The scaling study turns it off: it trains dozens of short
+    /// models and needs only each one's end (an interrupt still saves where it stopped).
+    pub checkpoint_each_epoch: bool,
 }
 
 impl Default for TrainConfig {
@@ -260,6 +264,7 @@ impl Default for TrainConfig {
             precision: Precision::Fp32,
             progress: true,
             cache_budget: None,
+            checkpoint_each_epoch: true,
         }
     }
 }

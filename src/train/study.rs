@@ -32,7 +32,8 @@ pub use results::{LabelRatio, Point, Scaling};
 pub use rounds::Arm;
 
 /// Where the study's images and ground truth come from.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Scenes {
     /// Fresh synth scenes per seed: `pool` to select from and `test` held out, `size` (W, H).
     Synth {
@@ -50,11 +51,15 @@ pub enum Scenes {
     },
 }
 
-/// What the study runs (the CLI fills it; `quick` and `full` are its two presets).
-#[derive(Clone, Debug)]
+/// What the study runs (the CLI fills it; `quick` and `full` are its two presets). Serialized
+/// as `study.json`, less `out` and `seeds`: a study resumes in its folder only with the same
+/// settings, and may go on to more seeds.
+#[derive(Clone, Debug, serde::Serialize)]
 pub struct StudyConfig {
+    #[serde(skip)]
     pub out: PathBuf,
     /// Seeds 1..=seeds.
+    #[serde(skip)]
     pub seeds: u64,
     /// Labels per arm at which a model is trained, ascending; the first is the shared round.
     pub budgets: Vec<usize>,
@@ -294,8 +299,9 @@ fn train_and_score(
     tc.batch = 2;
     tc.seed = seed;
     tc.progress = false;
-    // The test pairs are the only score; the last epoch is the model.
+    // The test pairs are the only score; the last epoch is the model, and the only one saved.
     tc.val_fraction = 0.0;
+    tc.checkpoint_each_epoch = false;
     let summary = super::trainer::train(&tc, stop.clone(), &|_| {})?;
     if summary.interrupted {
         bail!("interrupted while training {}", run.display());
@@ -331,11 +337,24 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
     cfg.check()?;
     let out = &cfg.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let mut scaling = Scaling::default();
     let mut arms = cfg.arms.clone();
     arms.sort();
     arms.dedup();
+    let json = out.join("scaling.json");
+    let mut scaling = earlier_seeds(cfg)?;
+    write_json(&out.join("study.json"), cfg)?;
     for seed in 1..=cfg.seeds {
+        if seed_is_done(&scaling, &arms, &cfg.budgets, seed) {
+            say(format!(
+                "seed {seed}: done in an earlier run, kept from {}",
+                json.display()
+            ));
+            continue;
+        }
+        // A seed stopped halfway starts over: its active rounds need the models it deleted.
+        for points in scaling.arms.values_mut() {
+            points.retain(|p| p.seed != seed);
+        }
         let dir = out.join(format!("seed-{seed}"));
         let mut s = setup(cfg, seed, &dir)?;
         let who = cfg.annotator(seed);
@@ -394,8 +413,9 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
             }
         }
         remove_checkpoints(&first_run)?;
+        // After every seed, so a stopped study keeps its finished seeds (and resumes after them).
+        write_json(&json, &scaling)?;
     }
-    let json = out.join("scaling.json");
     write_json(&json, &scaling)?;
     let ratio = results::label_ratio(&scaling, 0x5CA1E);
     if let Some(r) = &ratio {
@@ -409,6 +429,59 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
         json,
         png,
         png_text,
+    })
+}
+
+/// The points of an earlier run of this study in `cfg.out` (`scaling.json`), if there is one
+/// with the same settings (`study.json`); otherwise an error naming what differs.
+fn earlier_seeds(cfg: &StudyConfig) -> Result<Scaling> {
+    let json = cfg.out.join("scaling.json");
+    let settings = cfg.out.join("study.json");
+    if !json.exists() {
+        return Ok(Scaling::default());
+    }
+    let read = |p: &Path| -> Result<serde_json::Value> {
+        let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", p.display()))
+    };
+    let before = read(&settings).with_context(|| {
+        format!(
+            "{} holds a study without its settings; use a new -o folder",
+            cfg.out.display()
+        )
+    })?;
+    let now = serde_json::to_value(cfg).context("serializing the study's settings")?;
+    if before != now {
+        let (serde_json::Value::Object(b), serde_json::Value::Object(n)) = (&before, &now) else {
+            bail!("{} is not a study's settings", settings.display());
+        };
+        let differ: Vec<String> = n
+            .iter()
+            .filter(|(k, v)| b.get(*k) != Some(*v))
+            .map(|(k, v)| {
+                let was = b.get(k).map_or("nothing".to_string(), |w| w.to_string());
+                format!("{k}: {was} there, {v} now")
+            })
+            .collect();
+        bail!(
+            "{} holds a study with other settings ({}); run it with the same ones to resume it, \
+             or use a new -o folder",
+            cfg.out.display(),
+            differ.join("; ")
+        );
+    }
+    let bytes = std::fs::read(&json).with_context(|| format!("reading {}", json.display()))?;
+    let scaling: Scaling =
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", json.display()))?;
+    Ok(scaling)
+}
+
+/// Whether every arm has its point at every budget for `seed`.
+fn seed_is_done(s: &Scaling, arms: &[Arm], budgets: &[usize], seed: u64) -> bool {
+    arms.iter().all(|arm| {
+        budgets
+            .iter()
+            .all(|&b| s.point(arm.name(), seed, b).is_some())
     })
 }
 

@@ -239,10 +239,14 @@ impl<'a> Run<'a> {
         let score = scored
             .as_ref()
             .map_or(f64::INFINITY, |v| self.cfg.best_by.score(v));
+        let save = self.cfg.checkpoint_each_epoch || epoch + 1 == self.cfg.epochs;
         if metrics.is_none() || self.cfg.best_by.improves(score, self.best_score) {
             self.best_score = score;
-            self.writer
-                .save_best(&self.nets, epoch + 1, mean_loss, metrics.clone())?;
+            // A validated best is saved when it happens: a later epoch can't bring it back.
+            if save || metrics.is_some() {
+                self.writer
+                    .save_best(&self.nets, epoch + 1, mean_loss, metrics.clone())?;
+            }
             summary.best = metrics.clone();
         }
         let pos = Position {
@@ -251,9 +255,11 @@ impl<'a> Run<'a> {
             loss_sum: 0.0,
             best_hdr: self.best_score,
         };
-        let (nets, adam) = (&self.nets, &self.adam);
-        self.writer
-            .save_last(nets, adam, pos, mean_loss, metrics, false)?;
+        if save {
+            let (nets, adam) = (&self.nets, &self.adam);
+            self.writer
+                .save_last(nets, adam, pos, mean_loss, metrics, false)?;
+        }
         summary.epochs_done = epoch + 1;
         Ok(())
     }

@@ -83,8 +83,11 @@ fn draw(buf: &mut [u8], s: &Scaling, text: bool) -> Result<(), Box<dyn std::erro
             .x_label_area_size(44)
             .y_label_area_size(56);
     }
-    let mut chart =
-        builder.build_cartesian_2d((lo / 1.25..hi * 1.25).log_scale(), 0.0..(top * 1.1).ceil())?;
+    // Ticks at the budgets themselves: a log axis alone labels only powers of ten.
+    let x = (lo / 1.25..hi * 1.25)
+        .log_scale()
+        .with_key_points(budgets.iter().map(|&b| b as f64).collect());
+    let mut chart = builder.build_cartesian_2d(x, 0.0..(top * 1.1).ceil())?;
     let mut mesh = chart.configure_mesh();
     if text {
         mesh.x_desc("labels (log scale)")

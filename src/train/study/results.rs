@@ -41,7 +41,7 @@ impl Scaling {
         set.into_iter().collect()
     }
 
-    fn point(&self, arm: &str, seed: u64, labels: usize) -> Option<&Point> {
+    pub(super) fn point(&self, arm: &str, seed: u64, labels: usize) -> Option<&Point> {
         self.arms
             .get(arm)?
             .iter()

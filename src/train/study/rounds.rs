@@ -9,7 +9,8 @@ use crate::train::active::select_round;
 pub use crate::train::active::RoundRequest;
 
 /// Which way an arm picks pairs after the shared first round.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Arm {
     Random,
     Active,

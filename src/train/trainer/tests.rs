@@ -107,16 +107,25 @@ fn diverging_run_stops_with_a_clear_error() {
     assert!(err.contains("--lr"), "{err}");
 }
 
+/// Also: a run that saves only at its end (the scaling study's) trains the same, and really
+/// has nothing saved when its last epoch is reported.
 #[test]
-fn streamed_images_train_exactly_like_the_cache() {
+fn streamed_images_and_end_only_checkpoints_train_exactly_like_the_cache() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = crate::train::test_support::tiny_run(dir.path());
     let mut run = |budget: u64, out: &str| {
         cfg.cache_budget = Some(budget);
+        cfg.checkpoint_each_epoch = budget == u64::MAX;
         cfg.out = dir.path().join(out);
+        let last = cfg.out.join("last.json");
         let lines = std::sync::Mutex::new(Vec::new());
         let s = train(&cfg, Arc::new(AtomicBool::new(false)), &|m| {
-            lines.lock().unwrap().push(m)
+            let saved = last.exists();
+            let mut lines = lines.lock().unwrap();
+            if m.starts_with("epoch 2/2") {
+                lines.push(format!("epoch 1 saved: {saved}"));
+            }
+            lines.push(m)
         })
         .unwrap();
         (s, lines.into_inner().unwrap().join("\n"))
@@ -124,6 +133,11 @@ fn streamed_images_train_exactly_like_the_cache() {
     let (cached, said_cached) = run(u64::MAX, "cached");
     let (streamed, said_streamed) = run(0, "streamed");
     assert!(said_cached.contains("cached 6 images"), "{said_cached}");
+    assert!(said_cached.contains("epoch 1 saved: true"), "{said_cached}");
+    assert!(
+        said_streamed.contains("epoch 1 saved: false"),
+        "{said_streamed}"
+    );
     assert!(
         said_streamed.contains("streaming training images"),
         "{said_streamed}"
