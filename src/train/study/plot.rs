@@ -140,6 +140,8 @@ fn draw(buf: &mut [u8], s: &Scaling, text: bool) -> Result<(), Box<dyn std::erro
     if text {
         chart
             .configure_series_labels()
+            // HDR falls with labels, so the top right is where no data is.
+            .position(SeriesLabelPosition::UpperRight)
             .background_style(WHITE.mix(0.9))
             .border_style(BLACK)
             .label_font(("sans-serif", 15))
