@@ -25,6 +25,8 @@ round (random) is shared by the arms; each later budget adds one round of the ar
 answered by the simulated annotator, and a model trained from scratch on the arm's labels is \
 scored on the test pairs. Writes DIR/scaling.json (every point), DIR/ratio.json (the label ratio \
 with a bootstrap 95% interval, when both arms ran) and DIR/scaling.png, and prints a table. \
+scaling.json is rewritten after every seed: run the same command in the same DIR again and it \
+keeps the finished seeds (DIR/study.json holds the settings; other settings there are refused). \
 Protocol: docs/results.md, \"Scaling study\".")]
 pub struct ScalingArgs {
     /// Output directory.
