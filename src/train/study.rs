@@ -470,10 +470,7 @@ fn earlier_seeds(cfg: &StudyConfig) -> Result<Scaling> {
             differ.join("; ")
         );
     }
-    let bytes = std::fs::read(&json).with_context(|| format!("reading {}", json.display()))?;
-    let scaling: Scaling =
-        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", json.display()))?;
-    Ok(scaling)
+    serde_json::from_value(read(&json)?).with_context(|| format!("parsing {}", json.display()))
 }
 
 /// Whether every arm has its point at every budget for `seed`.
