@@ -12,7 +12,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::config::{LossKind, TrainConfig};
 use super::data::Size;
-use super::fold::{FoldedNet, Infer};
+use super::fold::{FoldedNet, Infer, Kernels};
 use super::loss::{LossConfig, DEFAULT_SNOW_CLAMP};
 use super::mean_teacher::{self, Networks, StepInput, StepLoss};
 use super::model::{prepare_input, Precision, TravNet};
@@ -71,14 +71,17 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
     Ok(images as f64 / median(times))
 }
 
-/// Median batch-1 inference latencies in milliseconds, (plain eval-mode net, BatchNorm-folded
-/// net), both without grad. The two alternate run by run, so load from other processes hits
-/// both alike and their ratio stays meaningful on a shared machine.
-pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> (f64, f64) {
+/// Median batch-1 inference latencies in milliseconds, all without grad: the plain eval-mode
+/// net, the BatchNorm-folded net on ATen's kernels, and (where they work) on oneDNN's fused
+/// ones. They alternate run by run, so load from other processes hits each alike and their
+/// ratios stay meaningful on a shared machine.
+pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> InferenceTimes {
     let _rng = super::torch_rng::seeded(0);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = TravNet::new(&vs.root());
-    let folded = FoldedNet::new(&net, precision);
+    let aten = FoldedNet::with_kernels(&net, precision, Kernels::Aten);
+    let fused = (Kernels::best(precision, Device::Cpu) == Kernels::Fused)
+        .then(|| FoldedNet::with_kernels(&net, precision, Kernels::Fused));
     let x = Tensor::randn(
         [1, 3, size.height as i64, size.width as i64],
         (Kind::Float, Device::Cpu),
@@ -88,18 +91,48 @@ pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> (f64, f64)
         let _ = f().double_value(&[0, 0, 0, 0]);
         start.elapsed().as_secs_f64() * 1000.0
     };
-    let (mut plain, mut fast) = (Vec::new(), Vec::new());
+    // Each fast path against the fp32 eval-mode net, on this run's input: the map tolerance
+    // (0.05) decides which paths count as correct.
+    let reference = net.infer(&x);
+    let diff = |f: &FoldedNet| (f.infer(&x) - &reference).abs().max().double_value(&[]);
+    let folded_diff = diff(&aten);
+    let fused_diff = fused.as_ref().map(diff);
+    let (mut plain, mut folded, mut fast) = (Vec::new(), Vec::new(), Vec::new());
     tch::no_grad(|| {
         for k in 0..runs + 2 {
             let a = time(&|| net.forward_t(&prepare_input(&x, precision), false));
-            let b = time(&|| folded.infer(&x));
+            let b = time(&|| aten.infer(&x));
+            let c = fused.as_ref().map(|f| time(&|| f.infer(&x)));
             if k >= 2 {
                 plain.push(a);
-                fast.push(b);
+                folded.push(b);
+                fast.extend(c);
             }
         }
     });
-    (median(plain), median(fast))
+    InferenceTimes {
+        unfolded: median(plain),
+        folded_aten: median(folded),
+        folded_fused: (!fast.is_empty()).then(|| median(fast)),
+        folded_diff,
+        fused_diff,
+    }
+}
+
+/// The largest difference of a batch-1 map from the fp32 eval-mode net's that still counts as
+/// the same prediction (the bf16 tolerance the tests hold every path to).
+pub const MAP_TOLERANCE: f64 = 0.05;
+
+/// `inference_ms`'s medians, in milliseconds.
+#[derive(Clone, Copy, Debug)]
+pub struct InferenceTimes {
+    pub unfolded: f64,
+    pub folded_aten: f64,
+    /// None where oneDNN's fused convolution does not work for this precision here.
+    pub folded_fused: Option<f64>,
+    /// Largest |map - fp32 eval-mode map| of the ATen folded and the fused paths.
+    pub folded_diff: f64,
+    pub fused_diff: Option<f64>,
 }
 
 /// End-to-end trainer images/s (mean teacher, augmentation, prefetch) on synthetic scenes.
@@ -354,7 +387,14 @@ pub struct Options {
 pub struct InferenceRow {
     pub precision: String,
     pub unfolded_ms: f64,
+    /// BatchNorm folded, on ATen's conv2d with separate ReLU and add passes.
     pub folded_ms: f64,
+    /// BatchNorm folded, on oneDNN's fused convolutions (packed weights, fused epilogues);
+    /// none where they do not work here.
+    pub folded_fused_ms: Option<f64>,
+    /// Largest difference of each folded path's map from the fp32 eval-mode net's.
+    pub folded_max_diff: f64,
+    pub folded_fused_max_diff: Option<f64>,
 }
 
 /// Training throughput of one precision.
@@ -374,7 +414,8 @@ pub struct Report {
     pub gemm_bf16_gflops: f64,
     /// Convolution GFLOP of one forward pass of one image at `size`.
     pub net_gflop: f64,
-    /// The fastest batch-1 path (all are held to fp32 by tests), and which it was.
+    /// The fastest batch-1 path whose map stays within `MAP_TOLERANCE` of the fp32 net's in this
+    /// run, and which it was.
     pub infer_ms: f64,
     pub infer_path: String,
     /// net_gflop / infer_ms as a fraction of gemm_bf16_gflops.
@@ -416,20 +457,35 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     let mut inference = Vec::new();
     let mut training = Vec::new();
     for &p in &opts.precisions {
-        let (plain, folded) = inference_ms(size, opts.runs, p);
+        let t = inference_ms(size, opts.runs, p);
         gemm.extend(gemm_bf16_samples(2048, 3));
         let ceiling = median(gemm.clone());
+        let share = |ms: f64| 100.0 * net_gflop / (ms / 1000.0) / ceiling;
+        let fused = match (t.folded_fused, t.fused_diff) {
+            (Some(ms), Some(d)) => format!(
+                ", folded on oneDNN fused kernels {ms:.1} ms ({:.2}x the ATen folded; {:.0}% of the GEMM ceiling; max map diff {d:.4})",
+                t.folded_aten / ms,
+                share(ms)
+            ),
+            _ => ", oneDNN fused kernels unavailable here".into(),
+        };
         say(format!(
-            "batch-1 inference {} {size}: unfolded {plain:.1} ms, BatchNorm folded {folded:.1} ms ({:.2}x; medians of {}, alternating); folded at {:.0}% of the GEMM ceiling",
+            "batch-1 inference {} {size}: unfolded {:.1} ms, BatchNorm folded {:.1} ms ({:.2}x; {:.0}% of the GEMM ceiling; max map diff from fp32 {:.4}){fused}; medians of {}, alternating",
             layout(p),
-            plain / folded,
+            t.unfolded,
+            t.folded_aten,
+            t.unfolded / t.folded_aten,
+            share(t.folded_aten),
+            t.folded_diff,
             opts.runs,
-            100.0 * net_gflop / (folded / 1000.0) / ceiling
         ));
         inference.push(InferenceRow {
             precision: p.name().into(),
-            unfolded_ms: plain,
-            folded_ms: folded,
+            unfolded_ms: t.unfolded,
+            folded_ms: t.folded_aten,
+            folded_fused_ms: t.folded_fused,
+            folded_max_diff: t.folded_diff,
+            folded_fused_max_diff: t.fused_diff,
         });
         if opts.steps == 0 {
             continue;
@@ -466,10 +522,18 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     let ceiling = median(gemm);
     let fastest = inference
         .iter()
-        .min_by(|a, b| a.folded_ms.total_cmp(&b.folded_ms));
-    let (infer_ms, infer_path) = fastest.map_or((f64::NAN, String::new()), |r| {
-        (r.folded_ms, format!("{} BatchNorm folded", r.precision))
-    });
+        .flat_map(|r| {
+            let fused = r
+                .folded_fused_ms
+                .map(|ms| (ms, format!("{} folded, oneDNN fused", r.precision)));
+            [
+                Some((r.folded_ms, format!("{} folded, ATen", r.precision))),
+                fused,
+            ]
+        })
+        .flatten()
+        .min_by(|a, b| a.0.total_cmp(&b.0));
+    let (infer_ms, infer_path) = fastest.unwrap_or((f64::NAN, String::new()));
     let train_img_s = training
         .iter()
         .filter_map(|r| r.end_to_end_img_s)

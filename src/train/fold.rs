@@ -5,10 +5,53 @@
 //! a bias-free conv). `FoldedNet` holds only those folded tensors, detached from any VarStore,
 //! in fp32 or bf16 (then weights and activations are channels-last), and always runs without
 //! gradients. Its output equals `TravNet::forward_t(x, false)` up to rounding.
+//!
+//! Two kernel sets run it (`Kernels`): ATen's `conv2d` followed by separate ReLU / add passes,
+//! or oneDNN's fused convolution (`onednn`), with each weight packed once and the ReLU,
+//! residual add or sigmoid inside the convolution. The fused set is the default wherever its
+//! self-check passes.
 
-use tch::{Kind, Tensor};
+use std::cell::OnceCell;
+use std::sync::OnceLock;
 
-use super::model::{prepare_input, BatchNorm, Conv, Precision, TravNet, BN_EPS};
+use tch::{Device, Kind, Tensor};
+
+use super::model::{channels_last, prepare_input, BatchNorm, Conv, Precision, TravNet, BN_EPS};
+use super::onednn::{self, Epilogue, PackedConv};
+
+/// Which kernels run a `FoldedNet`'s convolutions and what follows them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernels {
+    /// ATen's `conv2d`, then ReLU, residual add and sigmoid as passes of their own.
+    Aten,
+    /// oneDNN's fused convolution: weights packed once, epilogues fused. CPU only.
+    Fused,
+}
+
+impl Kernels {
+    /// The fastest set that works for `precision` on `device`: `Fused` on a CPU where
+    /// `onednn::works_for` passes (checked once per precision and process), else `Aten`.
+    pub fn best(precision: Precision, device: Device) -> Kernels {
+        static FP32: OnceLock<bool> = OnceLock::new();
+        static BF16: OnceLock<bool> = OnceLock::new();
+        let works = match precision {
+            Precision::Fp32 => FP32.get_or_init(|| onednn::works_for(Kind::Float)),
+            Precision::Bf16 => BF16.get_or_init(|| onednn::works_for(Kind::BFloat16)),
+        };
+        if device == Device::Cpu && *works {
+            Kernels::Fused
+        } else {
+            Kernels::Aten
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernels::Aten => "ATen conv2d",
+            Kernels::Fused => "oneDNN fused",
+        }
+    }
+}
 
 /// Something that maps an N x 3 x H x W fp32 batch (ImageNet-normalised) to N x 1 x H x W fp32
 /// traversability in eval mode without gradients: the plain `TravNet` or a `FoldedNet`.
@@ -29,6 +72,8 @@ struct FoldedConv {
     bias: Option<Tensor>,
     stride: i64,
     padding: i64,
+    /// The weight in oneDNN's layout, packed at the first fused call for that call's input size.
+    packed: OnceCell<PackedConv>,
 }
 
 impl FoldedConv {
@@ -78,6 +123,7 @@ impl FoldedConv {
             bias,
             stride: conv.stride,
             padding: conv.padding,
+            packed: OnceCell::new(),
         }
     }
 
@@ -91,6 +137,44 @@ impl FoldedConv {
             1,
         )
     }
+
+    /// `epilogue(conv(xs))`, or `relu(conv(xs) + other)` for `Epilogue::AddRelu`.
+    fn run(&self, xs: &Tensor, epilogue: Epilogue, other: Option<&Tensor>, k: Kernels) -> Tensor {
+        match k {
+            Kernels::Fused => {
+                // `Kernels::best` ran the same call on a tiny input, so a failure here is a bug,
+                // and panics as tch's own operators do.
+                let packed = self.packed.get_or_init(|| {
+                    PackedConv::new(
+                        &self.weight,
+                        self.bias.as_ref(),
+                        self.stride,
+                        self.padding,
+                        &xs.size(),
+                    )
+                    .expect("packing a folded convolution for oneDNN")
+                });
+                packed
+                    .forward(xs, epilogue, other)
+                    .expect("oneDNN fused convolution")
+            }
+            Kernels::Aten => {
+                let mut y = self.forward(xs);
+                match (epilogue, other) {
+                    (Epilogue::None, _) => y,
+                    (Epilogue::Relu, _) => y.relu_(),
+                    (Epilogue::Sigmoid, _) => y.sigmoid(),
+                    (Epilogue::AddRelu, Some(other)) => {
+                        y += other;
+                        y.relu_()
+                    }
+                    (Epilogue::AddRelu, None) => {
+                        unreachable!("a residual epilogue without its input")
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -101,14 +185,13 @@ struct FoldedBlock {
 }
 
 impl FoldedBlock {
-    fn forward(&self, xs: &Tensor) -> Tensor {
-        let y = self.conv1.forward(xs).relu_();
-        let mut y = self.conv2.forward(&y);
-        match &self.downsample {
-            Some(d) => y += d.forward(xs),
-            None => y += xs,
-        }
-        y.relu_()
+    fn forward(&self, xs: &Tensor, k: Kernels) -> Tensor {
+        let y = self.conv1.run(xs, Epilogue::Relu, None, k);
+        let identity = match &self.downsample {
+            Some(d) => d.run(xs, Epilogue::None, None, k),
+            None => xs.shallow_clone(),
+        };
+        self.conv2.run(&y, Epilogue::AddRelu, Some(&identity), k)
     }
 }
 
@@ -116,6 +199,7 @@ impl FoldedBlock {
 #[derive(Debug)]
 pub struct FoldedNet {
     precision: Precision,
+    kernels: Kernels,
     conv1: FoldedConv,
     layers: Vec<[FoldedBlock; 2]>,
     bottleneck: [FoldedConv; 2],
@@ -125,13 +209,21 @@ pub struct FoldedNet {
 }
 
 impl FoldedNet {
-    /// Folds a (trained) network's current weights and BatchNorm running statistics. Later
-    /// changes to `net` do not reach the folded copy.
+    /// Folds a (trained) network's current weights and BatchNorm running statistics, to run
+    /// on the fastest kernels that work here (`Kernels::best`). Later changes to `net` do not
+    /// reach the folded copy.
     pub fn new(net: &TravNet, precision: Precision) -> FoldedNet {
+        let device = net.conv1.inner.ws.device();
+        FoldedNet::with_kernels(net, precision, Kernels::best(precision, device))
+    }
+
+    /// `new` with the kernels chosen by the caller (benchmarks and tests compare the two).
+    pub fn with_kernels(net: &TravNet, precision: Precision, kernels: Kernels) -> FoldedNet {
         tch::no_grad(|| {
             let fold = |c: &Conv, bn: Option<&BatchNorm>| FoldedConv::new(c, bn, precision);
             FoldedNet {
                 precision,
+                kernels,
                 conv1: fold(&net.conv1, Some(&net.bn1)),
                 layers: net
                     .layers
@@ -164,24 +256,29 @@ impl FoldedNet {
         self.precision
     }
 
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
     /// The same wiring as `TravNet::forward_t` (skips, upsampling, concatenation); a unit test
     /// holds the two outputs together.
     fn forward(&self, xs: &Tensor) -> Tensor {
+        let k = self.kernels;
         let size = xs.size();
         let out_size = [size[2], size[3]];
-        let c1 = self.conv1.forward(xs).relu_();
+        let c1 = self.conv1.run(xs, Epilogue::Relu, None, k);
         let mut x = c1.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
         let mut skips = Vec::with_capacity(5);
         for blocks in &self.layers {
             for block in blocks {
-                x = block.forward(&x);
+                x = block.forward(&x, k);
             }
             skips.push(x.shallow_clone());
         }
         skips.reverse();
         skips.push(c1);
-        let mut y = self.bottleneck[0].forward(&x).relu_();
-        y = self.bottleneck[1].forward(&y).relu_();
+        let mut y = self.bottleneck[0].run(&x, Epilogue::Relu, None, k);
+        y = self.bottleneck[1].run(&y, Epilogue::Relu, None, k);
         y = Tensor::cat(&[&y, &skips[0]], 1);
         for (i, (before, after)) in self.stages.iter().enumerate() {
             let next = skips.get(i + 1);
@@ -189,22 +286,26 @@ impl FoldedNet {
                 let s = n.size();
                 [s[2], s[3]]
             });
-            y = before.forward(&y).relu_();
+            y = before.run(&y, Epilogue::Relu, None, k);
             y = y.upsample_nearest2d(target, None, None);
-            y = after.forward(&y).relu_();
+            y = after.run(&y, Epilogue::Relu, None, k);
             if let Some(next) = next {
                 y = Tensor::cat(&[&y, next], 1);
             }
         }
-        self.head.forward(&y).sigmoid()
+        self.head.run(&y, Epilogue::Sigmoid, None, k)
     }
 }
 
 impl Infer for FoldedNet {
     fn infer(&self, xs: &Tensor) -> Tensor {
         tch::no_grad(|| {
-            self.forward(&prepare_input(xs, self.precision))
-                .to_kind(Kind::Float)
+            let mut xs = prepare_input(xs, self.precision);
+            if self.kernels == Kernels::Fused && self.precision == Precision::Fp32 {
+                // oneDNN's fast path is channels-last in fp32 too.
+                xs = channels_last(&xs);
+            }
+            self.forward(&xs).to_kind(Kind::Float)
         })
     }
 }
@@ -239,32 +340,50 @@ mod tests {
         (a - b).abs().max().double_value(&[])
     }
 
+    /// Both kernel sets; the fused one must be what `FoldedNet::new` picks here, or its tests
+    /// would quietly cover the ATen path twice.
+    fn both_kernels(precision: Precision) -> [Kernels; 2] {
+        assert_eq!(
+            Kernels::best(precision, Device::Cpu),
+            Kernels::Fused,
+            "oneDNN's fused convolution should work for {} on this CPU (bf16 needs AVX512-BF16 or AMX)",
+            precision.name()
+        );
+        [Kernels::Aten, Kernels::Fused]
+    }
+
     #[test]
     fn folded_fp32_matches_the_unfolded_eval_net() {
         let _rng = crate::train::torch_rng::seeded(11);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::new(&vs.root());
-        // Folded before the statistics change: must come out different, or the test is blind.
-        let stale = FoldedNet::new(&net, Precision::Fp32);
-        randomise_batch_norms(&vs);
-        let folded = FoldedNet::new(&net, Precision::Fp32);
         let x = Tensor::randn([1, 3, 64, 96], (Kind::Float, Device::Cpu));
-        let want = net.infer(&x);
-        let got = folded.infer(&x);
-        assert_eq!(got.size(), vec![1, 1, 64, 96]);
-        assert_eq!(got.kind(), Kind::Float);
-        let spread = want.std(true).double_value(&[]);
-        assert!(
-            spread > 1e-3,
-            "output is saturated (std {spread}), the test would be blind"
-        );
-        let diff = max_diff(&want, &got);
-        assert!(diff < 1e-4, "folded fp32 differs by {diff}");
-        let stale_diff = max_diff(&want, &stale.infer(&x));
-        assert!(
-            stale_diff > 1e-2,
-            "BatchNorm statistics barely matter here ({stale_diff}), the test would be blind"
-        );
+        for kernels in both_kernels(Precision::Fp32) {
+            // Folded before the statistics change: must come out different, or the test is blind.
+            let stale = FoldedNet::with_kernels(&net, Precision::Fp32, kernels);
+            randomise_batch_norms(&vs);
+            let folded = FoldedNet::with_kernels(&net, Precision::Fp32, kernels);
+            let want = net.infer(&x);
+            let got = folded.infer(&x);
+            assert_eq!(got.size(), vec![1, 1, 64, 96]);
+            assert_eq!(got.kind(), Kind::Float);
+            let spread = want.std(true).double_value(&[]);
+            assert!(
+                spread > 1e-3,
+                "output is saturated (std {spread}), the test would be blind"
+            );
+            let diff = max_diff(&want, &got);
+            assert!(
+                diff < 1e-4,
+                "folded fp32 on {} differs by {diff}",
+                kernels.name()
+            );
+            let stale_diff = max_diff(&want, &stale.infer(&x));
+            assert!(
+                stale_diff > 1e-2,
+                "BatchNorm statistics barely matter here ({stale_diff}), the test would be blind"
+            );
+        }
     }
 
     #[test]
@@ -273,14 +392,36 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TravNet::new(&vs.root());
         randomise_batch_norms(&vs);
-        let folded = FoldedNet::new(&net, Precision::Bf16);
         let x = Tensor::randn([2, 3, 64, 96], (Kind::Float, Device::Cpu));
         let want = net.infer(&x);
-        let got = folded.infer(&x);
-        assert_eq!(got.kind(), Kind::Float);
-        assert_eq!(got.size(), vec![2, 1, 64, 96]);
-        let diff = max_diff(&want, &got);
-        assert!(diff < 0.05, "folded bf16 strays from fp32 by {diff}");
+        for kernels in both_kernels(Precision::Bf16) {
+            let folded = FoldedNet::with_kernels(&net, Precision::Bf16, kernels);
+            let got = folded.infer(&x);
+            assert_eq!(got.kind(), Kind::Float);
+            assert_eq!(got.size(), vec![2, 1, 64, 96]);
+            let diff = max_diff(&want, &got);
+            assert!(
+                diff < 0.05,
+                "folded bf16 on {} strays from fp32 by {diff}",
+                kernels.name()
+            );
+        }
+    }
+
+    #[test]
+    fn fused_weights_packed_for_one_size_serve_another() {
+        // Packing happens at the first call, for its input size; a later call at another size
+        // (and batch) must still be right.
+        let _rng = crate::train::torch_rng::seeded(14);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::new(&vs.root());
+        randomise_batch_norms(&vs);
+        let folded = FoldedNet::with_kernels(&net, Precision::Fp32, Kernels::Fused);
+        let first = Tensor::randn([1, 3, 64, 96], (Kind::Float, Device::Cpu));
+        let _ = folded.infer(&first);
+        let x = Tensor::randn([3, 3, 48, 80], (Kind::Float, Device::Cpu));
+        let diff = max_diff(&net.infer(&x), &folded.infer(&x));
+        assert!(diff < 1e-4, "fused fp32 at a second size differs by {diff}");
     }
 
     #[test]

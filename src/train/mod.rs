@@ -6,7 +6,8 @@
 //! loop, `resume` continues a stopped run, `run_dir` names and writes a run's files and
 //! `checkpoint` saves and loads them (`pth` reads PyTorch files safely, `names` maps their
 //! tensor names). `stream` decodes batches from disk when the image cache would pass its
-//! `budget`. `infer` predicts maps and scores labels. `adam` is the optimizer, in plain
+//! `budget`. `infer` predicts maps and scores labels, with `fold`'s BatchNorm-folded network (on
+//! `onednn`'s fused convolutions where they work). `adam` is the optimizer, in plain
 //! tensor ops so that `--resume` can save and restore its state. `segment` (with
 //! `segment_data`) trains the segmentation baseline on class masks; `tier_eval` scores either
 //! kind of model on tiers (Table IV). `active` picks a plan's next round of pairs where a
@@ -47,6 +48,8 @@ pub mod mean_teacher;
 pub mod model;
 #[cfg(feature = "train")]
 pub mod names;
+#[cfg(feature = "train")]
+pub mod onednn;
 #[cfg(feature = "train")]
 pub mod predict;
 #[cfg(feature = "train")]

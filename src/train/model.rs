@@ -376,12 +376,14 @@ pub use super::config::Precision;
 pub fn prepare_input(xs: &Tensor, precision: Precision) -> Tensor {
     match precision {
         Precision::Fp32 => xs.shallow_clone(),
-        Precision::Bf16 => xs
-            .to_kind(Kind::BFloat16)
-            .permute([0, 2, 3, 1])
-            .contiguous()
-            .permute([0, 3, 1, 2]),
+        Precision::Bf16 => channels_last(&xs.to_kind(Kind::BFloat16)),
     }
+}
+
+/// The same N x C x H x W tensor stored channels-last (NHWC in memory); tch has no
+/// memory-format argument, so through a permuted copy.
+pub fn channels_last(xs: &Tensor) -> Tensor {
+    xs.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
 }
 
 /// Number of trainable parameter elements in `vs`.
