@@ -59,6 +59,12 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Before any tensor exists: large libtorch tensors reuse freed heap memory instead of fresh
+    // zeroed pages (src/train/malloc.rs). The labeler and its watchdog make no tensors.
+    #[cfg(feature = "train")]
+    if !matches!(cli.command, Command::Label(_) | Command::TtyWatchdog) {
+        wrizz::train::malloc::keep_freed_memory();
+    }
     let result = match cli.command {
         Command::Plan(a) => cli::plan::run(a),
         Command::Label(a) => cli::label::run(a),

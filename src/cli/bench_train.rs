@@ -105,7 +105,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             println!("{line}")
         }
     };
-    say(format!("threads: {}", tch::get_num_threads()));
+    say(format!(
+        "threads: {}; freed memory {} (src/train/malloc.rs; WRIZZ_MALLOC=default for glibc's defaults)",
+        tch::get_num_threads(),
+        if crate::train::malloc::is_kept() { "kept for reuse" } else { "returned (glibc defaults)" }
+    ));
     if args.compare_precision {
         return compare_precision(&args, size);
     }

@@ -410,6 +410,8 @@ pub struct TrainingRow {
 pub struct Report {
     pub size: String,
     pub threads: i64,
+    /// Whether glibc kept freed memory for reuse (`train::malloc`; off with WRIZZ_MALLOC=default).
+    pub malloc_kept: bool,
     /// Median of every GEMM sample taken through the run (before, between and after the rest).
     pub gemm_bf16_gflops: f64,
     /// Convolution GFLOP of one forward pass of one image at `size`.
@@ -544,6 +546,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     Ok(Report {
         size: size.to_string(),
         threads: tch::get_num_threads() as i64,
+        malloc_kept: super::malloc::is_kept(),
         gemm_bf16_gflops: ceiling,
         net_gflop,
         infer_ms,

@@ -7,7 +7,7 @@
 //! `checkpoint` saves and loads them (`pth` reads PyTorch files safely, `names` maps their
 //! tensor names). `stream` decodes batches from disk when the image cache would pass its
 //! `budget`. `infer` predicts maps and scores labels, with `fold`'s BatchNorm-folded network (on
-//! `onednn`'s fused convolutions where they work). `adam` is the optimizer, in plain
+//! `onednn`'s fused convolutions where they work). `malloc` keeps glibc from unmapping and re-zeroing large tensors between steps. `adam` is the optimizer, in plain
 //! tensor ops so that `--resume` can save and restore its state. `segment` (with
 //! `segment_data`) trains the segmentation baseline on class masks; `tier_eval` scores either
 //! kind of model on tiers (Table IV). `active` picks a plan's next round of pairs where a
@@ -42,6 +42,8 @@ pub mod fold;
 pub mod infer;
 #[cfg(feature = "train")]
 pub mod loss;
+#[cfg(feature = "train")]
+pub mod malloc;
 #[cfg(feature = "train")]
 pub mod mean_teacher;
 #[cfg(feature = "train")]
