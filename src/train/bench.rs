@@ -38,7 +38,7 @@ fn random_step_setup(size: Size, images: i64) -> Result<(Networks, super::adam::
 /// Images per second of one mean-teacher step on random tensors of `images` images: the
 /// trainer's own `mean_teacher::step` (student and teacher forward, ranking and consistency loss,
 /// backward, Adam, EMA), so the end-to-end ratio compares like with like.
-pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) -> Result<f64> {
+pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) -> Result<PureStep> {
     let (nets, mut opt, x) = random_step_setup(size, images)?;
     let (h, w) = (size.height as i64, size.width as i64);
     let n = images * h * w;
@@ -61,14 +61,29 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
         ema_warmup: true,
     };
     let mut times = Vec::new();
+    let mut faults = Vec::new();
     for k in 0..steps + 1 {
         let start = Instant::now();
+        let faults_before = super::malloc::page_faults();
         mean_teacher::step(&nets, &mut opt, &input, &loss, (10.0, 0.99));
         if k > 0 {
             times.push(start.elapsed().as_secs_f64());
+            faults.push((super::malloc::page_faults() - faults_before) as f64);
         }
     }
-    Ok(images as f64 / median(times))
+    Ok(PureStep {
+        img_s: images as f64 / median(times),
+        page_faults: median(faults),
+    })
+}
+
+/// `pure_step`'s medians over the timed steps.
+#[derive(Clone, Copy, Debug)]
+pub struct PureStep {
+    pub img_s: f64,
+    /// Minor page faults of the whole process in one step: near zero once glibc keeps freed
+    /// memory (`train::malloc`), about one per 4 KB of activations without.
+    pub page_faults: f64,
 }
 
 /// Median batch-1 inference latencies in milliseconds, all without grad: the plain eval-mode
@@ -402,6 +417,8 @@ pub struct InferenceRow {
 pub struct TrainingRow {
     pub precision: String,
     pub pure_img_s: f64,
+    /// Minor page faults of one pure step (median).
+    pub pure_page_faults_per_step: f64,
     pub end_to_end_img_s: Option<f64>,
 }
 
@@ -492,13 +509,16 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         if opts.steps == 0 {
             continue;
         }
-        let pure = pure_step(size, 16, opts.steps, p)?;
+        let PureStep {
+            img_s: pure,
+            page_faults,
+        } = pure_step(size, 16, opts.steps, p)?;
         gemm.extend(gemm_bf16_samples(2048, 3));
         let of_ceiling = |img_s: f64, gemm: &[f64]| {
             img_s * TRAIN_PASSES_PER_IMAGE * net_gflop / median(gemm.to_vec())
         };
         say(format!(
-            "pure training step {} {size}, 16 images: {pure:.2} img/s (median of {}; {:.0}% of the GEMM ceiling)",
+            "pure training step {} {size}, 16 images: {pure:.2} img/s (median of {}; {:.0}% of the GEMM ceiling; {page_faults:.0} page faults a step)",
             layout(p),
             opts.steps,
             100.0 * of_ceiling(pure, &gemm)
@@ -518,6 +538,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         training.push(TrainingRow {
             precision: p.name().into(),
             pure_img_s: pure,
+            pure_page_faults_per_step: page_faults,
             end_to_end_img_s: e2e,
         });
     }

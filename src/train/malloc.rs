@@ -44,18 +44,30 @@ pub fn keep_freed_memory() -> bool {
     }
 }
 
+/// Minor page faults of the whole process so far (every thread), 0 where unknown.
+pub fn page_faults() -> i64 {
+    minor_faults(libc::RUSAGE_SELF)
+}
+
+fn minor_faults(who: libc::c_int) -> i64 {
+    // SAFETY: getrusage fills the struct it is given.
+    unsafe {
+        let mut usage: libc::rusage = std::mem::zeroed();
+        if libc::getrusage(who, &mut usage) == 0 {
+            usage.ru_minflt
+        } else {
+            0
+        }
+    }
+}
+
 #[cfg(all(test, target_os = "linux", target_env = "gnu"))]
 mod tests {
     use super::*;
 
     /// Minor page faults of the calling thread so far.
     fn thread_page_faults() -> i64 {
-        // SAFETY: getrusage fills the struct it is given.
-        unsafe {
-            let mut usage: libc::rusage = std::mem::zeroed();
-            assert_eq!(libc::getrusage(libc::RUSAGE_THREAD, &mut usage), 0);
-            usage.ru_minflt
-        }
+        minor_faults(libc::RUSAGE_THREAD)
     }
 
     #[test]
