@@ -210,9 +210,15 @@ pub fn works_for(kind: Kind) -> bool {
         tch::no_grad(|| {
             let opts = (Kind::Float, Device::Cpu);
             let cl = |t: Tensor| channels_last(&t.to_kind(kind));
-            let x = cl(Tensor::randn([1, 8, 9, 11], opts));
-            let w = cl(Tensor::randn([8, 8, 3, 3], opts) * 0.2);
-            let b = Tensor::randn([8], opts).to_kind(kind) * 0.1;
+            // Fixed, sign-mixed values rather than randn: the check must not move the global
+            // torch RNG, or a run's random stream would depend on when it first folded a net.
+            let wave = |shape: &[i64], step: f64| {
+                let n: i64 = shape.iter().product();
+                (Tensor::arange(n, opts) * step).sin().view(shape)
+            };
+            let x = cl(wave(&[1, 8, 9, 11], 0.37));
+            let w = cl(wave(&[8, 8, 3, 3], 0.71) * 0.2);
+            let b = (wave(&[8], 1.3) * 0.1).to_kind(kind);
             let packed = PackedConv::new(&w, Some(&b), 1, 1, &x.size())?;
             let conv = x.f_conv2d(&w, Some(&b), [1, 1], [1, 1], [1, 1], 1)?;
             let wants = [
@@ -290,6 +296,21 @@ mod tests {
             let add = packed.forward(&x, Epilogue::AddRelu, Some(&other)).unwrap();
             assert!(max_diff(&add, &(&conv + &other).relu()) < 1e-4);
         }
+    }
+
+    #[test]
+    fn the_self_check_leaves_the_global_rng_alone() {
+        let _rng = crate::train::torch_rng::seeded(22);
+        let opts = (Kind::Float, Device::Cpu);
+        let want = Tensor::randn([4], opts);
+        tch::manual_seed(22);
+        assert!(works_for(Kind::Float));
+        let got = Tensor::randn([4], opts);
+        assert_eq!(
+            max_diff(&got, &want),
+            0.0,
+            "the self-check drew from the RNG"
+        );
     }
 
     #[test]
