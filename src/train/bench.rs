@@ -90,7 +90,7 @@ pub struct PureStep {
 /// net, the BatchNorm-folded net on ATen's kernels, and (where they work) on oneDNN's fused
 /// ones. They alternate run by run, so load from other processes hits each alike and their
 /// ratios stay meaningful on a shared machine.
-pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> InferenceTimes {
+pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> InferenceRow {
     let _rng = super::torch_rng::seeded(0);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = TravNet::new(&vs.root());
@@ -125,30 +125,19 @@ pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> InferenceT
             }
         }
     });
-    InferenceTimes {
-        unfolded: median(plain),
-        folded_aten: median(folded),
-        folded_fused: (!fast.is_empty()).then(|| median(fast)),
-        folded_diff,
-        fused_diff,
+    InferenceRow {
+        precision: precision.name().into(),
+        unfolded_ms: median(plain),
+        folded_ms: median(folded),
+        folded_fused_ms: (!fast.is_empty()).then(|| median(fast)),
+        folded_max_diff: folded_diff,
+        folded_fused_max_diff: fused_diff,
     }
 }
 
 /// The largest difference of a batch-1 map from the fp32 eval-mode net's that still counts as
 /// the same prediction (the bf16 tolerance the tests hold every path to).
 pub const MAP_TOLERANCE: f64 = 0.05;
-
-/// `inference_ms`'s medians, in milliseconds.
-#[derive(Clone, Copy, Debug)]
-pub struct InferenceTimes {
-    pub unfolded: f64,
-    pub folded_aten: f64,
-    /// None where oneDNN's fused convolution does not work for this precision here.
-    pub folded_fused: Option<f64>,
-    /// Largest |map - fp32 eval-mode map| of the ATen folded and the fused paths.
-    pub folded_diff: f64,
-    pub fused_diff: Option<f64>,
-}
 
 /// End-to-end trainer images/s (mean teacher, augmentation, prefetch) on synthetic scenes.
 pub fn end_to_end(size: Size, scenes: u64, epochs: usize, precision: Precision) -> Result<f64> {
@@ -480,10 +469,10 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         gemm.extend(gemm_bf16_samples(2048, 3));
         let ceiling = median(gemm.clone());
         let share = |ms: f64| 100.0 * net_gflop / (ms / 1000.0) / ceiling;
-        let fused = match (t.folded_fused, t.fused_diff) {
+        let fused = match (t.folded_fused_ms, t.folded_fused_max_diff) {
             (Some(ms), Some(d)) => format!(
                 ", folded on oneDNN fused kernels {ms:.1} ms ({:.2}x the ATen folded; {:.0}% of the GEMM ceiling; max map diff {d:.4})",
-                t.folded_aten / ms,
+                t.folded_ms / ms,
                 share(ms)
             ),
             _ => ", oneDNN fused kernels unavailable here".into(),
@@ -491,21 +480,14 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         say(format!(
             "batch-1 inference {} {size}: unfolded {:.1} ms, BatchNorm folded {:.1} ms ({:.2}x; {:.0}% of the GEMM ceiling; max map diff from fp32 {:.4}){fused}; medians of {}, alternating",
             layout(p),
-            t.unfolded,
-            t.folded_aten,
-            t.unfolded / t.folded_aten,
-            share(t.folded_aten),
-            t.folded_diff,
+            t.unfolded_ms,
+            t.folded_ms,
+            t.unfolded_ms / t.folded_ms,
+            share(t.folded_ms),
+            t.folded_max_diff,
             opts.runs,
         ));
-        inference.push(InferenceRow {
-            precision: p.name().into(),
-            unfolded_ms: t.unfolded,
-            folded_ms: t.folded_aten,
-            folded_fused_ms: t.folded_fused,
-            folded_max_diff: t.folded_diff,
-            folded_fused_max_diff: t.fused_diff,
-        });
+        inference.push(t);
         if opts.steps == 0 {
             continue;
         }
@@ -607,5 +589,24 @@ mod tests {
         assert_eq!(json["net_gflop"].as_f64(), Some(want));
         assert_eq!(json["size"], "32x48");
         assert_eq!(json["inference"][0]["precision"], "fp32");
+        // Both folded paths ran, beside each other, and agree with fp32.
+        let row = &json["inference"][0];
+        for key in ["folded_ms", "folded_fused_ms"] {
+            assert!(
+                row[key].as_f64().is_some_and(|v| v > 0.0),
+                "{key}: {:?}",
+                row[key]
+            );
+        }
+        for key in ["folded_max_diff", "folded_fused_max_diff"] {
+            assert!(
+                row[key].as_f64().is_some_and(|d| d < MAP_TOLERANCE),
+                "{key}: {:?}",
+                row[key]
+            );
+        }
+        assert!(json["training"][0]["pure_page_faults_per_step"]
+            .as_f64()
+            .is_some());
     }
 }
