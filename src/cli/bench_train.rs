@@ -47,11 +47,16 @@ pub struct Args {
     /// --compare-precision: image pairs per step.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
-    /// --compare-precision: seed of scenes, labels and both runs.
+    /// --compare-precision: seed of the scenes and labels, and the first training seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// --compare-precision: also train fp32 with seed + 1, for the seed-to-seed spread.
-    #[arg(long)]
+    /// --compare-precision: training seeds per precision (seed, seed + 1, ...). With 2 or more,
+    /// the fp32 seed-to-seed spread decides whether bf16 may stay the CPU default (issue 10).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub seeds: u64,
+    /// --compare-precision, with one seed: also train fp32 with seed + 1, for the seed-to-seed
+    /// spread.
+    #[arg(long, conflicts_with = "seeds")]
     pub noise_floor: bool,
     /// --compare-precision: train the student alone (INIT) instead of with a mean teacher.
     #[arg(long)]
@@ -74,6 +79,7 @@ pub struct Args {
     #[arg(long, value_name = "FILE")]
     pub stream_labels: Option<PathBuf>,
     /// --compare-precision: keep scenes, labels and runs here (default: a temporary directory).
+    /// Rerunning the same command there scores finished runs and continues unfinished ones.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
 }
@@ -160,16 +166,18 @@ fn compare_precision(args: &Args, size: crate::train::data::Size) -> anyhow::Res
     cfg.epochs = args.epochs;
     cfg.batch = args.batch;
     cfg.seed = args.seed;
+    cfg.seeds = args.seeds;
     cfg.noise_floor = args.noise_floor;
     cfg.mean_teacher = !args.no_mean_teacher;
     cfg.progress = true;
     println!(
-        "comparing fp32 and bf16 training at {size}: {} training scenes, {} held-out scenes, {} epochs, batch {}, seed {}, {}",
+        "comparing fp32 and bf16 training at {size}: {} training scenes, {} held-out scenes, {} epochs, batch {}, seeds {}..={}, {}",
         cfg.train_scenes,
         cfg.val_scenes,
         cfg.epochs,
         cfg.batch,
         cfg.seed,
+        cfg.seed + cfg.seeds - 1,
         if cfg.mean_teacher { "mean teacher" } else { "student only (INIT)" }
     );
     let started = std::time::Instant::now();
@@ -178,9 +186,16 @@ fn compare_precision(args: &Args, size: crate::train::data::Size) -> anyhow::Res
     println!();
     print!("{}", compare::format_comparison(&c));
     println!(
-        "{} training labels; finished in {:.0} s",
+        "{} training labels; finished in {:.0} s{}",
         c.train_labels,
-        started.elapsed().as_secs_f64()
+        started.elapsed().as_secs_f64(),
+        match &args.out {
+            Some(out) => format!(
+                "; {} has the figures as JSON",
+                out.join("comparison.json").display()
+            ),
+            None => String::new(),
+        }
     );
     Ok(())
 }

@@ -134,7 +134,8 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = defaults().device)]
     pub device: DeviceChoice,
     /// Training arithmetic: bf16 computes in bf16 channels-last with fp32 master weights and
-    /// loss. Default: bf16 where the CPU has AMX-BF16, else fp32. Evaluation is always fp32.
+    /// loss. Default: fp32 on CUDA; on CPU bf16 where it has AMX-BF16, else fp32. Evaluation
+    /// is always fp32.
     #[arg(long, value_enum)]
     pub precision: Option<Precision>,
     /// Memory the image cache may take (e.g. 2G, 512M); past it, training images are decoded
@@ -200,7 +201,9 @@ impl Args {
             device: self.device,
             rebalance: !self.no_rebalance,
             augment: !self.no_augment,
-            precision: self.precision.unwrap_or_else(Precision::default_for_cpu),
+            precision: self
+                .precision
+                .unwrap_or(Precision::default_for(self.device)),
             progress: true,
             cache_budget: self.cache_budget,
             checkpoint_each_epoch: true,
@@ -287,4 +290,39 @@ fn run_segment(
         );
     }
     Ok(())
+}
+
+#[cfg(all(test, feature = "train"))]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(clap::Parser)]
+    struct Train {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    fn config(flags: &str) -> TrainConfig {
+        let dir = tempfile::tempdir().unwrap();
+        let line = format!(
+            "train --images {} --labels x --out y {flags}",
+            dir.path().display()
+        );
+        Train::try_parse_from(line.split_whitespace())
+            .unwrap()
+            .args
+            .config()
+            .unwrap()
+    }
+
+    #[test]
+    fn precision_defaults_to_fp32_on_cuda_and_follows_the_flag() {
+        assert_eq!(config("--device cuda").precision, Precision::Fp32);
+        assert_eq!(config("").precision, Precision::default_for_cpu());
+        assert_eq!(
+            config("--device cuda --precision bf16").precision,
+            Precision::Bf16
+        );
+    }
 }

@@ -94,6 +94,15 @@ impl Precision {
         }
     }
 
+    /// `--precision`'s default on `device`: fp32 on CUDA, as the reference trains; on CPU,
+    /// `default_for_cpu`.
+    pub fn default_for(device: DeviceChoice) -> Precision {
+        match device {
+            DeviceChoice::Cuda => Precision::Fp32,
+            DeviceChoice::Cpu => Precision::default_for_cpu(),
+        }
+    }
+
     /// The flag value, as run sidecars record it: "fp32" or "bf16".
     pub fn name(self) -> &'static str {
         match self {
@@ -214,7 +223,7 @@ pub struct TrainConfig {
     pub rebalance: bool,
     pub augment: bool,
     /// Library runs default to fp32 so results do not depend on the CPU; `wrizz train` without
-    /// `--precision` picks `Precision::default_for_cpu`.
+    /// `--precision` picks `Precision::default_for` the device.
     pub precision: Precision,
     /// Show progress bars (off in tests and when stderr is not a terminal: indicatif hides them).
     pub progress: bool,
@@ -331,6 +340,15 @@ mod tests {
         assert!("240".parse::<Size>().is_err());
         assert!("8x8".parse::<Size>().is_err());
         assert_eq!(TrainConfig::default().size.to_string(), "240x424");
+    }
+
+    #[test]
+    fn cuda_defaults_to_fp32_and_cpu_to_what_the_cpu_does_fastest() {
+        assert_eq!(Precision::default_for(DeviceChoice::Cuda), Precision::Fp32);
+        assert_eq!(
+            Precision::default_for(DeviceChoice::Cpu),
+            Precision::default_for_cpu()
+        );
     }
 
     #[test]

@@ -70,32 +70,47 @@ mod tests {
         minor_faults(libc::RUSAGE_THREAD)
     }
 
+    /// Set in the child process that measures (see below).
+    const CHILD: &str = "WRIZZ_MALLOC_TEST_CHILD";
+
     #[test]
     fn a_freed_large_block_comes_back_without_fresh_pages() {
         // 40 MB: past glibc's largest mmap threshold (32 MB), so with its defaults every such
         // block is a new mapping whose 10,240 pages fault in (zeroed) again. Under 64 MB too:
         // test threads allocate from per-thread arenas, whose heaps are at most 64 MB, and
         // glibc maps a larger block even with mmap disabled (the trainer's steps run on the
-        // main thread, whose heap has no such limit).
+        // main thread, whose heap has no such limit). An arena that other tests have filled
+        // has no 40 MB left in its first heap, and glibc then maps (and unmaps) an extra heap,
+        // so the measurement runs in a child process of this test alone.
+        if std::env::var_os(CHILD).is_none() {
+            let name = concat!(
+                module_path!(),
+                "::a_freed_large_block_comes_back_without_fresh_pages"
+            );
+            let name = name.split_once("::").map_or(name, |(_, rest)| rest);
+            let out = std::process::Command::new(std::env::current_exe().unwrap())
+                .args([name, "--exact", "--test-threads=1", "--nocapture"])
+                .env(CHILD, "1")
+                .output()
+                .unwrap();
+            let text = String::from_utf8_lossy(&out.stdout).to_string()
+                + &String::from_utf8_lossy(&out.stderr);
+            assert!(out.status.success(), "the measuring child failed:\n{text}");
+            assert!(text.contains("1 passed"), "the child ran no test:\n{text}");
+            return;
+        }
         const BYTES: usize = 40 << 20;
         let pages = (BYTES / 4096) as i64;
         // (control, run once by hand: without this call the assert below fails.)
         assert!(keep_freed_memory(), "mallopt refused the settings");
         assert!(is_kept());
         drop(std::hint::black_box(vec![1u8; BYTES]));
-        // Another test thread may take the freed block in between; one clean try of three
-        // is enough to show the memory is kept.
-        let fewest = (0..3)
-            .map(|_| {
-                let before = thread_page_faults();
-                drop(std::hint::black_box(vec![1u8; BYTES]));
-                thread_page_faults() - before
-            })
-            .min()
-            .unwrap();
+        let before = thread_page_faults();
+        drop(std::hint::black_box(vec![1u8; BYTES]));
+        let faults = thread_page_faults() - before;
         assert!(
-            fewest < pages / 10,
-            "{fewest} page faults re-filling {pages} pages: freed memory was returned"
+            faults < pages / 10,
+            "{faults} page faults re-filling {pages} pages: freed memory was returned"
         );
     }
 }

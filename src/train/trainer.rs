@@ -19,9 +19,11 @@ use super::checkpoint::{self, Position};
 use super::config::TrainConfig;
 use super::data::{ImageCache, Item};
 use super::dataset::Dataset;
+use super::fold::FoldedNet;
 use super::infer;
 use super::loss::LossConfig;
 use super::mean_teacher::{self, Networks, StepInput, StepLoss};
+use super::model::Precision;
 use super::resume;
 use super::run_dir::{RunDir, RunWriter};
 use super::seeds::{self, derive_seed};
@@ -304,8 +306,10 @@ fn validate(
         return Ok(None);
     }
     let (_, net) = nets.evaluated(cfg.mean_teacher);
+    // Scored as `wrizz eval` scores the saved checkpoint: BatchNorm folded, fp32 (and faster).
+    let folded = FoldedNet::new(net, Precision::Fp32);
     Ok(Some(infer::evaluate(
-        net,
+        &folded,
         &ds.cache,
         &ds.val_pairs,
         device,
