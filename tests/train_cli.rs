@@ -499,3 +499,63 @@ fn dry_run_prints_the_plan_without_training() {
         "a dry run writes no run directory"
     );
 }
+
+/// `bench-train --compare-precision` with `--jobs 2` (the runs in two `wrizz train` children at
+/// once) scores exactly what the runs trained one after another in-process score, at one thread
+/// each, and a rerun of either finds its runs trained.
+#[test]
+fn compare_precision_in_parallel_children_matches_the_serial_comparison() {
+    let dir = tempfile::tempdir().unwrap();
+    let compare = |out: &Path, jobs: &str| {
+        let o = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+            .args([
+                "bench-train",
+                "--compare-precision",
+                "--size",
+                "32x64",
+                "--train-scenes",
+                "4",
+                "--val-scenes",
+                "2",
+                "--epochs",
+                "1",
+                "--batch",
+                "2",
+                "--jobs",
+                jobs,
+                "--out",
+                s(out),
+            ])
+            .env("OMP_NUM_THREADS", "1")
+            .output()
+            .unwrap();
+        let text = common::stdout(&o) + &common::stderr(&o);
+        assert!(o.status.success(), "{text}");
+        let json = sidecar(&out.join("comparison.json"));
+        (text, json["comparison"]["runs"].clone())
+    };
+    let (serial, apart) = (dir.path().join("serial"), dir.path().join("apart"));
+    let (_, serial_runs) = compare(&serial, "1");
+    let (text, apart_runs) = compare(&apart, "2");
+    assert!(text.contains("training fp32 seed 0 in process"), "{text}");
+    assert!(text.contains("training bf16 seed 0 in process"), "{text}");
+    let log = std::fs::read_to_string(apart.join("run-bf16-s0.log")).unwrap();
+    assert!(log.contains("epoch 1/1"), "{log}");
+    let scores = |runs: &serde_json::Value| {
+        let runs = runs.as_array().unwrap();
+        assert_eq!(runs.len(), 2);
+        runs.iter()
+            .map(|r| {
+                (
+                    r["name"].clone(),
+                    r["teacher"].clone(),
+                    r["student"].clone(),
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(scores(&serial_runs), scores(&apart_runs));
+    let (again, _) = compare(&apart, "2");
+    assert!(again.contains("fp32 seed 0: already trained"), "{again}");
+    assert!(!again.contains("in process"), "{again}");
+}

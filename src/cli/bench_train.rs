@@ -54,6 +54,11 @@ pub struct Args {
     /// the fp32 seed-to-seed spread decides whether bf16 may stay the CPU default (issue 10).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub seeds: u64,
+    /// --compare-precision: train up to N runs at once, each in its own `wrizz train` process
+    /// with an equal share of the threads (OUT/run-*.log has each one's output). On a 2-core
+    /// machine 2 jobs of 1 thread each beat one 2-thread run at a time.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub jobs: u64,
     /// --compare-precision, with one seed: also train fp32 with seed + 1, for the seed-to-seed
     /// spread.
     #[arg(long, conflicts_with = "seeds")]
@@ -167,6 +172,8 @@ fn compare_precision(args: &Args, size: crate::train::data::Size) -> anyhow::Res
     cfg.batch = args.batch;
     cfg.seed = args.seed;
     cfg.seeds = args.seeds;
+    cfg.jobs = args.jobs as usize;
+    cfg.exe = Some(std::env::current_exe()?);
     cfg.noise_floor = args.noise_floor;
     cfg.mean_teacher = !args.no_mean_teacher;
     cfg.progress = true;

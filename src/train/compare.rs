@@ -46,6 +46,11 @@ pub struct CompareConfig {
     pub noise_floor: bool,
     pub mean_teacher: bool,
     pub progress: bool,
+    /// Runs trained at once, each by a `wrizz train` child process (`exe`) with an equal share
+    /// of the threads; 1 trains them one after another in this process.
+    pub jobs: usize,
+    /// The wrizz binary the children run (the CLI passes its own).
+    pub exe: Option<PathBuf>,
 }
 
 impl CompareConfig {
@@ -65,6 +70,8 @@ impl CompareConfig {
             noise_floor: false,
             mean_teacher: true,
             progress: false,
+            jobs: 1,
+            exe: None,
         }
     }
 
@@ -116,22 +123,41 @@ impl CompareConfig {
         tc
     }
 
-    /// One run as a `wrizz train` command line, to train runs in parallel processes (rerunning
-    /// the comparison then scores them).
-    pub fn train_command(&self, precision: Precision, seed: u64) -> String {
+    /// `wrizz train`'s arguments (after the subcommand) for one run: exactly `train_config`'s
+    /// settings, continuing the run in its directory with `resume`.
+    pub fn train_args(&self, precision: Precision, seed: u64, resume: bool) -> Vec<String> {
         let tc = self.train_config(precision, seed);
+        let mut args: Vec<String> = vec![
+            "--images".into(),
+            tc.images.display().to_string(),
+            "--labels".into(),
+            tc.labels[0].display().to_string(),
+            (if resume { "--resume" } else { "--out" }).into(),
+            tc.out.display().to_string(),
+        ];
+        for (flag, value) in [
+            ("--size", tc.size.to_string()),
+            ("--epochs", tc.epochs.to_string()),
+            ("--batch", tc.batch.to_string()),
+            ("--lr-step", tc.lr_step.to_string()),
+            ("--seed", tc.seed.to_string()),
+            ("--precision", precision.name().to_string()),
+            ("--val-fraction", "0".to_string()),
+        ] {
+            args.extend([flag.to_string(), value]);
+        }
+        if !tc.mean_teacher {
+            args.push("--no-mean-teacher".into());
+        }
+        args
+    }
+
+    /// One run as a `wrizz train` command line, to train runs in other processes (rerunning
+    /// the comparison then scores them).
+    pub fn train_command(&self, precision: Precision, seed: u64, resume: bool) -> String {
         format!(
-            "wrizz train --images {} --labels {} --out {} --size {} --epochs {} --batch {} --lr-step {} --seed {} --precision {} --val-fraction 0{}",
-            tc.images.display(),
-            tc.labels[0].display(),
-            tc.out.display(),
-            tc.size,
-            tc.epochs,
-            tc.batch,
-            tc.lr_step,
-            tc.seed,
-            precision.name(),
-            if tc.mean_teacher { "" } else { " --no-mean-teacher" }
+            "wrizz train {}",
+            self.train_args(precision, seed, resume).join(" ")
         )
     }
 }
@@ -353,13 +379,23 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
         val_pairs.len()
     ));
 
+    let trained_apart = if cfg.jobs > 1 {
+        train_in_children(cfg, &stop, say)?
+    } else {
+        Default::default()
+    };
     let mut runs = Vec::new();
     for (precision, seed) in cfg.runs() {
         let name = format!("{} seed {seed}", precision.name());
         let mut tc = cfg.train_config(precision, seed);
         let state = progress(&tc)?;
         let (mut train_seconds, mut images_per_second) = (None, None);
-        if state == Progress::Finished {
+        if let Some(&seconds) = trained_apart.get(&(precision, seed)) {
+            if state != Progress::Finished {
+                bail!("{name} stopped before its last epoch (see its log in {}); rerun the same command to continue", out.display());
+            }
+            train_seconds = Some(seconds);
+        } else if state == Progress::Finished {
             say(format!(
                 "{name}: already trained in {}, scoring it",
                 tc.out.display()
@@ -369,7 +405,7 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
             say(format!(
                 "{} {name} (the same as: {})",
                 if tc.resume { "continuing" } else { "training" },
-                cfg.train_command(precision, seed)
+                cfg.train_command(precision, seed, tc.resume)
             ));
             let started = Instant::now();
             let s = trainer::train(&tc, stop.clone(), &|m| say(format!("  {m}")))?;
@@ -429,6 +465,135 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
 fn is_flat(r: &HdrReport) -> bool {
     let t = &r.table_i;
     t.pairs > 0 && t.all == Some(t.unequal_pairs as f64 / t.pairs as f64)
+}
+
+/// A `wrizz train` child process of `train_in_children`.
+struct Trainer {
+    key: (Precision, u64),
+    name: String,
+    log_path: PathBuf,
+    process: std::process::Child,
+    started: Instant,
+}
+
+/// Trains every unfinished run in `wrizz train` child processes, `cfg.jobs` at a time, each with
+/// an equal share of this process's threads and its output in `OUT/run-<precision>-s<seed>.log`;
+/// returns each one's wall time. The children have their own process group, so a Ctrl-C reaches
+/// them once, from here (two would make them exit before writing their checkpoint).
+fn train_in_children(
+    cfg: &CompareConfig,
+    stop: &AtomicBool,
+    say: &dyn Fn(String),
+) -> Result<std::collections::HashMap<(Precision, u64), f64>> {
+    use std::os::unix::process::CommandExt;
+    use std::process::{Command, Stdio};
+    use std::sync::atomic::Ordering;
+    let exe = cfg
+        .exe
+        .as_ref()
+        .context("training runs in parallel needs the wrizz binary (CompareConfig::exe)")?;
+    let threads = (tch::get_num_threads().max(1) as usize / cfg.jobs).max(1);
+    let mut queue = Vec::new();
+    for (precision, seed) in cfg.runs() {
+        let state = progress(&cfg.train_config(precision, seed))?;
+        if state != Progress::Finished {
+            queue.push((precision, seed, state == Progress::Unfinished));
+        }
+    }
+    queue.reverse();
+    let mut running: Vec<Trainer> = Vec::new();
+    let mut done = std::collections::HashMap::new();
+    let mut failure = None;
+    loop {
+        while running.len() < cfg.jobs && !stop.load(Ordering::Relaxed) && failure.is_none() {
+            let Some((precision, seed, resume)) = queue.pop() else {
+                break;
+            };
+            let name = format!("{} seed {seed}", precision.name());
+            let log_path = cfg
+                .out
+                .join(format!("run-{}-s{seed}.log", precision.name()));
+            let log = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&log_path)
+                .with_context(|| format!("opening {}", log_path.display()))?;
+            let child = Command::new(exe)
+                .arg("train")
+                .args(cfg.train_args(precision, seed, resume))
+                .env("OMP_NUM_THREADS", threads.to_string())
+                .stdin(Stdio::null())
+                .stdout(log.try_clone()?)
+                .stderr(log)
+                .process_group(0)
+                .spawn()
+                .with_context(|| format!("starting {}", exe.display()))?;
+            say(format!(
+                "{} {name} in process {} ({threads} thread{}, output in {}; the same as: {})",
+                if resume { "continuing" } else { "training" },
+                child.id(),
+                if threads == 1 { "" } else { "s" },
+                log_path.display(),
+                cfg.train_command(precision, seed, resume)
+            ));
+            running.push(Trainer {
+                key: (precision, seed),
+                name,
+                log_path,
+                process: child,
+                started: Instant::now(),
+            });
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        if stop.load(Ordering::Relaxed) || failure.is_some() {
+            for t in &running {
+                // One SIGTERM: the child writes its checkpoint and stops.
+                unsafe { libc::kill(t.process.id() as libc::pid_t, libc::SIGTERM) };
+            }
+            for t in running.iter_mut() {
+                t.process.wait()?;
+            }
+            break;
+        }
+        let mut i = 0;
+        while i < running.len() {
+            match running[i].process.try_wait()? {
+                None => i += 1,
+                Some(status) => {
+                    let Trainer {
+                        key,
+                        name,
+                        log_path,
+                        started,
+                        ..
+                    } = running.remove(i);
+                    let seconds = started.elapsed().as_secs_f64();
+                    if status.success() {
+                        say(format!("  {name}: trained in {seconds:.0} s"));
+                        done.insert(key, seconds);
+                    } else {
+                        let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+                        let tail: Vec<&str> = log.lines().rev().take(5).collect();
+                        failure = Some(anyhow::anyhow!(
+                            "training {name} failed ({status}); the end of {}:\n{}",
+                            log_path.display(),
+                            tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    if stop.load(Ordering::Relaxed) {
+        bail!("interrupted: the runs wrote checkpoints; rerun the same command to continue");
+    }
+    Ok(done)
 }
 
 fn roles(c: &Comparison) -> &'static [Role] {
@@ -677,7 +842,7 @@ mod tests {
         cfg.batch = 3;
         for mean_teacher in [true, false] {
             cfg.mean_teacher = mean_teacher;
-            let line = cfg.train_command(Precision::Bf16, 7);
+            let line = cfg.train_command(Precision::Bf16, 7, false);
             let words = line.split(' ').skip(1);
             let parsed = Train::try_parse_from(words).unwrap().args.config().unwrap();
             let ours = cfg.train_config(Precision::Bf16, 7);
@@ -692,6 +857,15 @@ mod tests {
                 )
             };
             assert_eq!(show(&parsed), show(&ours), "{line}");
+            // Continuing: the same run, resumed.
+            let args = cfg.train_args(Precision::Bf16, 7, true);
+            let words = std::iter::once("train".to_string()).chain(args);
+            let parsed = Train::try_parse_from(words).unwrap().args.config().unwrap();
+            let resumed = TrainConfig {
+                resume: true,
+                ..ours.clone()
+            };
+            assert_eq!(show(&parsed), show(&resumed));
         }
     }
 

@@ -74,7 +74,7 @@ impl std::fmt::Display for LossKind {
 }
 
 /// Arithmetic of the forward and backward passes. Weights stay fp32 either way.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum Precision {
     Fp32,
     /// bf16 compute in channels-last layout (fast with AMX), fp32 master weights and loss.
