@@ -51,12 +51,11 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// --compare-precision: training seeds per precision (seed, seed + 1, ...). With 2 or more,
-    /// the fp32 seed-to-seed spread decides whether bf16 may stay the CPU default (issue 10).
+    /// a verdict says whether bf16 - fp32 lies inside the fp32 seed-to-seed spread at every tau.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub seeds: u64,
     /// --compare-precision: train up to N runs at once, each in its own `wrizz train` process
-    /// with an equal share of the threads (OUT/run-*.log has each one's output). On a 2-core
-    /// machine 2 jobs of 1 thread each beat one 2-thread run at a time.
+    /// with an equal share of the threads (OUT/run-*.log has each one's output).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub jobs: u64,
     /// --compare-precision, with one seed: also train fp32 with seed + 1, for the seed-to-seed

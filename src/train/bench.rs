@@ -112,16 +112,21 @@ pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> InferenceR
     let diff = |f: &FoldedNet| (f.infer(&x) - &reference).abs().max().double_value(&[]);
     let folded_diff = diff(&aten);
     let fused_diff = fused.as_ref().map(diff);
-    let (mut plain, mut folded, mut fast) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut plain, mut folded, mut fast, mut full_res) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     tch::no_grad(|| {
         for k in 0..runs + 2 {
             let a = time(&|| net.forward_t(&prepare_input(&x, precision), false));
             let b = time(&|| aten.infer(&x));
             let c = fused.as_ref().map(|f| time(&|| f.infer(&x)));
+            let d = fused
+                .as_ref()
+                .map(|f| time(&|| f.infer_without_phase_tail(&x)));
             if k >= 2 {
                 plain.push(a);
                 folded.push(b);
                 fast.extend(c);
+                full_res.extend(d);
             }
         }
     });
@@ -130,6 +135,7 @@ pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> InferenceR
         unfolded_ms: median(plain),
         folded_ms: median(folded),
         folded_fused_ms: (!fast.is_empty()).then(|| median(fast)),
+        folded_fused_full_res_tail_ms: (!full_res.is_empty()).then(|| median(full_res)),
         folded_max_diff: folded_diff,
         folded_fused_max_diff: fused_diff,
     }
@@ -396,6 +402,9 @@ pub struct InferenceRow {
     /// BatchNorm folded, on oneDNN's fused convolutions (packed weights, fused epilogues);
     /// none where they do not work here.
     pub folded_fused_ms: Option<f64>,
+    /// The same with the last decoder stage upsampled and convolved at full resolution, as
+    /// before the phase tail (`fold::PhaseTail`), for the side-by-side figure.
+    pub folded_fused_full_res_tail_ms: Option<f64>,
     /// Largest difference of each folded path's map from the fp32 eval-mode net's.
     pub folded_max_diff: f64,
     pub folded_fused_max_diff: Option<f64>,
@@ -469,11 +478,12 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         gemm.extend(gemm_bf16_samples(2048, 3));
         let ceiling = median(gemm.clone());
         let share = |ms: f64| 100.0 * net_gflop / (ms / 1000.0) / ceiling;
-        let fused = match (t.folded_fused_ms, t.folded_fused_max_diff) {
-            (Some(ms), Some(d)) => format!(
-                ", folded on oneDNN fused kernels {ms:.1} ms ({:.2}x the ATen folded; {:.0}% of the GEMM ceiling; max map diff {d:.4})",
+        let fused = match (t.folded_fused_ms, t.folded_fused_max_diff, t.folded_fused_full_res_tail_ms) {
+            (Some(ms), Some(d), Some(full)) => format!(
+                ", folded on oneDNN fused kernels {ms:.1} ms ({:.2}x the ATen folded; {:.0}% of the GEMM ceiling; max map diff {d:.4}; {:.2}x the same with the last stage at full resolution, {full:.1} ms)",
                 t.folded_ms / ms,
-                share(ms)
+                share(ms),
+                full / ms
             ),
             _ => ", oneDNN fused kernels unavailable here".into(),
         };
@@ -591,7 +601,11 @@ mod tests {
         assert_eq!(json["inference"][0]["precision"], "fp32");
         // Both folded paths ran, beside each other, and agree with fp32.
         let row = &json["inference"][0];
-        for key in ["folded_ms", "folded_fused_ms"] {
+        for key in [
+            "folded_ms",
+            "folded_fused_ms",
+            "folded_fused_full_res_tail_ms",
+        ] {
             assert!(
                 row[key].as_f64().is_some_and(|v| v > 0.0),
                 "{key}: {:?}",

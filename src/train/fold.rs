@@ -76,37 +76,53 @@ struct FoldedConv {
     packed: OnceCell<PackedConv>,
 }
 
+/// A convolution's weight and bias with its BatchNorm (if any) folded in, in f64 so that the
+/// only rounding is the final cast.
+fn folded_f64(conv: &Conv, bn: Option<&BatchNorm>) -> (Tensor, Option<Tensor>) {
+    let w = conv.inner.ws.detach().to_kind(Kind::Double);
+    let b = conv
+        .inner
+        .bs
+        .as_ref()
+        .map(|b| b.detach().to_kind(Kind::Double));
+    match bn {
+        None => (w, b),
+        Some(bn) => {
+            let bn = &bn.inner;
+            let d = |t: &Tensor| t.detach().to_kind(Kind::Double);
+            let gamma = bn
+                .ws
+                .as_ref()
+                .map_or_else(|| d(&bn.running_var).ones_like(), d);
+            let beta = bn
+                .bs
+                .as_ref()
+                .map_or_else(|| d(&bn.running_mean).zeros_like(), d);
+            let scale = gamma / (d(&bn.running_var) + BN_EPS).sqrt();
+            let shift = match b {
+                Some(b) => b - d(&bn.running_mean),
+                None => -d(&bn.running_mean),
+            };
+            let bias = beta + shift * &scale;
+            (w * scale.view([-1, 1, 1, 1]), Some(bias))
+        }
+    }
+}
+
 impl FoldedConv {
     fn new(conv: &Conv, bn: Option<&BatchNorm>, precision: Precision) -> FoldedConv {
-        // Fold in f64 so the only rounding is the final cast.
-        let w = conv.inner.ws.detach().to_kind(Kind::Double);
-        let b = conv
-            .inner
-            .bs
-            .as_ref()
-            .map(|b| b.detach().to_kind(Kind::Double));
-        let (weight, bias) = match bn {
-            None => (w, b),
-            Some(bn) => {
-                let bn = &bn.inner;
-                let d = |t: &Tensor| t.detach().to_kind(Kind::Double);
-                let gamma = bn
-                    .ws
-                    .as_ref()
-                    .map_or_else(|| d(&bn.running_var).ones_like(), d);
-                let beta = bn
-                    .bs
-                    .as_ref()
-                    .map_or_else(|| d(&bn.running_mean).zeros_like(), d);
-                let scale = gamma / (d(&bn.running_var) + BN_EPS).sqrt();
-                let shift = match b {
-                    Some(b) => b - d(&bn.running_mean),
-                    None => -d(&bn.running_mean),
-                };
-                let bias = beta + shift * &scale;
-                (w * scale.view([-1, 1, 1, 1]), Some(bias))
-            }
-        };
+        let (weight, bias) = folded_f64(conv, bn);
+        FoldedConv::from_f64(weight, bias, conv.stride, conv.padding, precision)
+    }
+
+    /// A convolution of these f64 weights, cast once to `precision`.
+    fn from_f64(
+        weight: Tensor,
+        bias: Option<Tensor>,
+        stride: i64,
+        padding: i64,
+        precision: Precision,
+    ) -> FoldedConv {
         let (weight, bias) = match precision {
             Precision::Fp32 => (
                 weight.to_kind(Kind::Float),
@@ -121,8 +137,8 @@ impl FoldedConv {
         FoldedConv {
             weight,
             bias,
-            stride: conv.stride,
-            padding: conv.padding,
+            stride,
+            padding,
             packed: OnceCell::new(),
         }
     }
@@ -206,6 +222,72 @@ pub struct FoldedNet {
     /// Per decoder stage: the conv before and the conv after upsampling.
     stages: Vec<(FoldedConv, FoldedConv)>,
     head: FoldedConv,
+    /// The last stage's conv after upsampling and the head, at the lower resolution.
+    tail: PhaseTail,
+}
+
+/// The last decoder stage's nearest 2x upsampling, 3x3 conv and ReLU, then the 1x1 head, all
+/// at the resolution before upsampling. Upsampling repeats each row and column, so each output
+/// phase (a, b) (the pixel (2i+a, 2j+b)) of the 3x3 conv is a 3x3 conv of the small input whose
+/// repeated taps are summed; the four phases are one conv with 4x the output channels, channel
+/// c*4 + a*2 + b. ReLU, the 1x1 head and the sigmoid act per pixel, so they run before the
+/// pixel shuffle, which then only interleaves the head's 4 maps. At 240x424 this replaces the
+/// slowest convolution of the net, 32 channels at full resolution, with a 128-channel one at a
+/// quarter of the pixels (docs/benchmarks.md).
+#[derive(Debug)]
+struct PhaseTail {
+    conv: FoldedConv,
+    head: FoldedConv,
+}
+
+impl PhaseTail {
+    fn new(
+        after: (Tensor, Option<Tensor>),
+        head: (Tensor, Option<Tensor>),
+        p: Precision,
+    ) -> PhaseTail {
+        let (w, b) = after;
+        let phases: Vec<Tensor> = [0, 1]
+            .into_iter()
+            .flat_map(|a| {
+                let rows = fold_taps(&w, a, 2);
+                [0, 1].map(|b| fold_taps(&rows, b, 3))
+            })
+            .collect();
+        let out_channels = w.size()[0];
+        let weight = Tensor::stack(&phases, 1).reshape([out_channels * 4, w.size()[1], 3, 3]);
+        let quad = |b: Tensor| b.repeat_interleave_self_int(4, 0, None::<i64>);
+        let conv = FoldedConv::from_f64(weight, b.map(quad), 1, 1, p);
+        // Head output k*4 + p reads channel c*4 + p: the head's weights on a block diagonal.
+        let (hw, hb) = head;
+        let (k, c) = (hw.size()[0], hw.size()[1]);
+        let eye = Tensor::eye(4, (Kind::Double, hw.device()));
+        let hw = (hw.view([k, 1, c, 1]) * eye.view([1, 4, 1, 4])).reshape([k * 4, c * 4, 1, 1]);
+        let head = FoldedConv::from_f64(hw, hb.map(quad), 1, 0, p);
+        PhaseTail { conv, head }
+    }
+
+    /// `xs` is the input of the last upsampling; the result is the head's output at twice its
+    /// height and width.
+    fn run(&self, xs: &Tensor, k: Kernels) -> Tensor {
+        let y = self.conv.run(xs, Epilogue::Relu, None, k);
+        self.head
+            .run(&y, Epilogue::Sigmoid, None, k)
+            .pixel_shuffle(2)
+    }
+}
+
+/// The 3 taps of `w` along `dim` (2: rows, 3: columns) as seen from phase `a` of a nearest 2x
+/// upsampling: phase 0 reads input offsets -1, 0, 0 and phase 1 offsets 0, 0, +1.
+fn fold_taps(w: &Tensor, a: i64, dim: i64) -> Tensor {
+    let (t0, t1, t2) = (w.select(dim, 0), w.select(dim, 1), w.select(dim, 2));
+    let zero = t0.zeros_like();
+    let taps = if a == 0 {
+        [t0, t1 + t2, zero]
+    } else {
+        [zero, t0 + t1, t2]
+    };
+    Tensor::stack(&taps, dim)
 }
 
 impl FoldedNet {
@@ -221,6 +303,7 @@ impl FoldedNet {
     pub fn with_kernels(net: &TravNet, precision: Precision, kernels: Kernels) -> FoldedNet {
         tch::no_grad(|| {
             let fold = |c: &Conv, bn: Option<&BatchNorm>| FoldedConv::new(c, bn, precision);
+            let last = net.stages.last().expect("the decoder has stages");
             FoldedNet {
                 precision,
                 kernels,
@@ -248,6 +331,11 @@ impl FoldedNet {
                     })
                     .collect(),
                 head: fold(&net.head, None),
+                tail: PhaseTail::new(
+                    folded_f64(&last.after.conv, Some(&last.after.bn)),
+                    folded_f64(&net.head, None),
+                    precision,
+                ),
             }
         })
     }
@@ -260,9 +348,11 @@ impl FoldedNet {
         self.kernels
     }
 
-    /// The same wiring as `TravNet::forward_t` (skips, upsampling, concatenation); a unit test
-    /// holds the two outputs together.
-    fn forward(&self, xs: &Tensor) -> Tensor {
+    /// The same wiring as `TravNet::forward_t` (skips, upsampling, concatenation); unit tests
+    /// hold the two outputs together. With `phase_tail`, the last stage runs as `PhaseTail`
+    /// wherever its upsampling is exactly 2x (even input sizes); without, always at full
+    /// resolution.
+    fn forward_with(&self, xs: &Tensor, phase_tail: bool) -> Tensor {
         let k = self.kernels;
         let size = xs.size();
         let out_size = [size[2], size[3]];
@@ -287,6 +377,10 @@ impl FoldedNet {
                 [s[2], s[3]]
             });
             y = before.run(&y, Epilogue::Relu, None, k);
+            let s = y.size();
+            if phase_tail && next.is_none() && target == [2 * s[2], 2 * s[3]] {
+                return self.tail.run(&y, k);
+            }
             y = y.upsample_nearest2d(target, None, None);
             y = after.run(&y, Epilogue::Relu, None, k);
             if let Some(next) = next {
@@ -299,13 +393,26 @@ impl FoldedNet {
 
 impl Infer for FoldedNet {
     fn infer(&self, xs: &Tensor) -> Tensor {
+        self.infer_with(xs, true)
+    }
+}
+
+impl FoldedNet {
+    /// `infer` with the last decoder stage always at full resolution (no `PhaseTail`): the
+    /// benchmark's side-by-side figure.
+    pub fn infer_without_phase_tail(&self, xs: &Tensor) -> Tensor {
+        self.infer_with(xs, false)
+    }
+
+    /// `infer`, choosing whether the phase tail may run (tests compare the two).
+    fn infer_with(&self, xs: &Tensor, phase_tail: bool) -> Tensor {
         tch::no_grad(|| {
             let mut xs = prepare_input(xs, self.precision);
             if self.kernels == Kernels::Fused && self.precision == Precision::Fp32 {
                 // oneDNN's fast path is channels-last in fp32 too.
                 xs = channels_last(&xs);
             }
-            self.forward(&xs).to_kind(Kind::Float)
+            self.forward_with(&xs, phase_tail).to_kind(Kind::Float)
         })
     }
 }
@@ -383,6 +490,31 @@ mod tests {
                 stale_diff > 1e-2,
                 "BatchNorm statistics barely matter here ({stale_diff}), the test would be blind"
             );
+        }
+    }
+
+    #[test]
+    fn the_phase_tail_equals_upsampling_at_full_resolution() {
+        let _rng = crate::train::torch_rng::seeded(13);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TravNet::new(&vs.root());
+        randomise_batch_norms(&vs);
+        // Even sizes take the tail; odd ones upsample as before and must match too.
+        for (h, w) in [(64, 96), (63, 95)] {
+            let x = Tensor::randn([2, 3, h, w], (Kind::Float, Device::Cpu));
+            let want = net.infer(&x);
+            for kernels in both_kernels(Precision::Fp32) {
+                let folded = FoldedNet::with_kernels(&net, Precision::Fp32, kernels);
+                let tail = folded.infer_with(&x, true);
+                let full = folded.infer_with(&x, false);
+                assert_eq!(tail.size(), vec![2, 1, h, w]);
+                let (d_tail, d_full) = (max_diff(&want, &tail), max_diff(&want, &full));
+                assert!(
+                    d_tail < 1e-4 && d_full < 1e-4,
+                    "{h}x{w} on {}: tail {d_tail}, full resolution {d_full}",
+                    kernels.name()
+                );
+            }
         }
     }
 
