@@ -691,9 +691,9 @@ pub fn format_comparison(c: &Comparison) -> String {
             out.push_str(&format!(
                 "{role_name}: {}\n",
                 if v.keeps_bf16() {
-                    "bf16 - fp32 is inside the fp32 seed spread at every tau, so bf16 may stay the CPU default".to_string()
+                    "bf16 - fp32 is inside the fp32 seed spread at every tau, so bf16 may stay the CPU default"
                 } else {
-                    "bf16 - fp32 is outside the fp32 seed spread at some tau, so fp32 should be the CPU default".to_string()
+                    "bf16 - fp32 is outside the fp32 seed spread at some tau, so fp32 should be the CPU default"
                 }
             ));
         }
