@@ -37,7 +37,9 @@ fn random_step_setup(size: Size, images: i64) -> Result<(Networks, super::adam::
 
 /// Images per second of one mean-teacher step on random tensors of `images` images: the
 /// trainer's own `mean_teacher::step` (student and teacher forward, ranking and consistency loss,
-/// backward, Adam, EMA), so the end-to-end ratio compares like with like.
+/// backward, Adam, EMA), so the end-to-end ratio compares like with like. Steps alternate with
+/// the last decoder stage at full resolution (`TravNet::set_full_res_tail`), timed apart, so the
+/// phase tail's gain is measured side by side under the same load.
 pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) -> Result<PureStep> {
     let (nets, mut opt, x) = random_step_setup(size, images)?;
     let (h, w) = (size.height as i64, size.width as i64);
@@ -60,19 +62,27 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
         teacher_norm: TrainConfig::default().teacher_norm,
         ema_warmup: true,
     };
-    let mut times = Vec::new();
+    let mut times = [Vec::new(), Vec::new()];
     let mut faults = Vec::new();
-    for k in 0..steps + 1 {
+    // One untimed warm-up step of each tail, then `steps` timed ones each.
+    for k in 0..2 * (steps + 1) {
+        let full_res = k % 2 == 1;
+        nets.student.set_full_res_tail(full_res);
+        nets.teacher.set_full_res_tail(full_res);
         let start = Instant::now();
         let faults_before = super::malloc::page_faults();
         mean_teacher::step(&nets, &mut opt, &input, &loss, (10.0, 0.99));
-        if k > 0 {
-            times.push(start.elapsed().as_secs_f64());
-            faults.push((super::malloc::page_faults() - faults_before) as f64);
+        if k > 1 {
+            times[k % 2].push(start.elapsed().as_secs_f64());
+            if !full_res {
+                faults.push((super::malloc::page_faults() - faults_before) as f64);
+            }
         }
     }
+    let [phase, full] = times;
     Ok(PureStep {
-        img_s: images as f64 / median(times),
+        img_s: images as f64 / median(phase),
+        full_res_tail_img_s: images as f64 / median(full),
         page_faults: median(faults),
     })
 }
@@ -81,6 +91,8 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
 #[derive(Clone, Copy, Debug)]
 pub struct PureStep {
     pub img_s: f64,
+    /// The same steps with the last decoder stage at full resolution, as before the phase tail.
+    pub full_res_tail_img_s: f64,
     /// Minor page faults of the whole process in one step: near zero once glibc keeps freed
     /// memory (`train::malloc`), about one per 4 KB of activations without.
     pub page_faults: f64,
@@ -198,7 +210,9 @@ pub fn profile_loop(
             }
         }
         ProfileLoop::Step => {
-            eprintln!("profile loop: {runs} + 1 mean-teacher steps of 16 images");
+            eprintln!(
+                "profile loop: 2 x ({runs} + 1) mean-teacher steps of 16 images, the phase tail and the full-resolution tail alternating"
+            );
             pure_step(size, 16, runs, precision)?;
         }
         ProfileLoop::Phases => {
@@ -415,6 +429,8 @@ pub struct InferenceRow {
 pub struct TrainingRow {
     pub precision: String,
     pub pure_img_s: f64,
+    /// The pure step with the last decoder stage at full resolution, alternating with it.
+    pub pure_full_res_tail_img_s: f64,
     /// Minor page faults of one pure step (median).
     pub pure_page_faults_per_step: f64,
     pub end_to_end_img_s: Option<f64>,
@@ -503,6 +519,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         }
         let PureStep {
             img_s: pure,
+            full_res_tail_img_s: pure_full,
             page_faults,
         } = pure_step(size, 16, opts.steps, p)?;
         gemm.extend(gemm_bf16_samples(2048, 3));
@@ -510,10 +527,11 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
             img_s * TRAIN_PASSES_PER_IMAGE * net_gflop / median(gemm.to_vec())
         };
         say(format!(
-            "pure training step {} {size}, 16 images: {pure:.2} img/s (median of {}; {:.0}% of the GEMM ceiling; {page_faults:.0} page faults a step)",
+            "pure training step {} {size}, 16 images: {pure:.2} img/s (median of {}; {:.0}% of the GEMM ceiling; {page_faults:.0} page faults a step; {:.2}x the same with the last stage at full resolution, {pure_full:.2} img/s, alternating)",
             layout(p),
             opts.steps,
-            100.0 * of_ceiling(pure, &gemm)
+            100.0 * of_ceiling(pure, &gemm),
+            pure / pure_full
         ));
         let mut e2e = None;
         if opts.scenes > 0 {
@@ -530,6 +548,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         training.push(TrainingRow {
             precision: p.name().into(),
             pure_img_s: pure,
+            pure_full_res_tail_img_s: pure_full,
             pure_page_faults_per_step: page_faults,
             end_to_end_img_s: e2e,
         });
@@ -622,5 +641,9 @@ mod tests {
         assert!(json["training"][0]["pure_page_faults_per_step"]
             .as_f64()
             .is_some());
+        for key in ["pure_img_s", "pure_full_res_tail_img_s"] {
+            let v = json["training"][0][key].as_f64();
+            assert!(v.is_some_and(|v| v > 0.0), "{key}: {v:?}");
+        }
     }
 }

@@ -16,7 +16,10 @@ use std::sync::OnceLock;
 
 use tch::{Device, Kind, Tensor};
 
-use super::model::{channels_last, prepare_input, BatchNorm, Conv, Precision, TravNet, BN_EPS};
+use super::model::{
+    channels_last, phase_conv_bias, phase_conv_weight, phase_head_bias, phase_head_weight,
+    prepare_input, BatchNorm, Conv, Precision, TravNet, BN_EPS,
+};
 use super::onednn::{self, Epilogue, PackedConv};
 
 /// Which kernels run a `FoldedNet`'s convolutions and what follows them.
@@ -229,8 +232,8 @@ pub struct FoldedNet {
 /// The last decoder stage's nearest 2x upsampling, 3x3 conv and ReLU, then the 1x1 head, all
 /// at the resolution before upsampling. Upsampling repeats each row and column, so each output
 /// phase (a, b) (the pixel (2i+a, 2j+b)) of the 3x3 conv is a 3x3 conv of the small input whose
-/// repeated taps are summed; the four phases are one conv with 4x the output channels, channel
-/// c*4 + a*2 + b. ReLU, the 1x1 head and the sigmoid act per pixel, so they run before the
+/// repeated taps are summed; the four phases are one conv with 4x the output channels
+/// (`model::phase_conv_weight`, which the unfolded net uses in training too). ReLU, the 1x1 head and the sigmoid act per pixel, so they run before the
 /// pixel shuffle, which then only interleaves the head's 4 maps. At 240x424 this replaces the
 /// slowest convolution of the net, 32 channels at full resolution, with a 128-channel one at a
 /// quarter of the pixels (docs/benchmarks.md).
@@ -247,23 +250,21 @@ impl PhaseTail {
         p: Precision,
     ) -> PhaseTail {
         let (w, b) = after;
-        let phases: Vec<Tensor> = [0, 1]
-            .into_iter()
-            .flat_map(|a| {
-                let rows = fold_taps(&w, a, 2);
-                [0, 1].map(|b| fold_taps(&rows, b, 3))
-            })
-            .collect();
-        let out_channels = w.size()[0];
-        let weight = Tensor::stack(&phases, 1).reshape([out_channels * 4, w.size()[1], 3, 3]);
-        let quad = |b: Tensor| b.repeat_interleave_self_int(4, 0, None::<i64>);
-        let conv = FoldedConv::from_f64(weight, b.map(quad), 1, 1, p);
-        // Head output k*4 + p reads channel c*4 + p: the head's weights on a block diagonal.
+        let conv = FoldedConv::from_f64(
+            phase_conv_weight(&w),
+            b.as_ref().map(phase_conv_bias),
+            1,
+            1,
+            p,
+        );
         let (hw, hb) = head;
-        let (k, c) = (hw.size()[0], hw.size()[1]);
-        let eye = Tensor::eye(4, (Kind::Double, hw.device()));
-        let hw = (hw.view([k, 1, c, 1]) * eye.view([1, 4, 1, 4])).reshape([k * 4, c * 4, 1, 1]);
-        let head = FoldedConv::from_f64(hw, hb.map(quad), 1, 0, p);
+        let head = FoldedConv::from_f64(
+            phase_head_weight(&hw),
+            hb.as_ref().map(phase_head_bias),
+            1,
+            0,
+            p,
+        );
         PhaseTail { conv, head }
     }
 
@@ -275,19 +276,6 @@ impl PhaseTail {
             .run(&y, Epilogue::Sigmoid, None, k)
             .pixel_shuffle(2)
     }
-}
-
-/// The 3 taps of `w` along `dim` (2: rows, 3: columns) as seen from phase `a` of a nearest 2x
-/// upsampling: phase 0 reads input offsets -1, 0, 0 and phase 1 offsets 0, 0, +1.
-fn fold_taps(w: &Tensor, a: i64, dim: i64) -> Tensor {
-    let (t0, t1, t2) = (w.select(dim, 0), w.select(dim, 1), w.select(dim, 2));
-    let zero = t0.zeros_like();
-    let taps = if a == 0 {
-        [t0, t1 + t2, zero]
-    } else {
-        [zero, t0 + t1, t2]
-    };
-    Tensor::stack(&taps, dim)
 }
 
 impl FoldedNet {

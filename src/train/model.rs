@@ -13,6 +13,7 @@
 //! BatchNorm (and in the bottleneck), a biased 1x1 head with a sigmoid: 15,730,849 trainable
 //! parameters.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use tch::nn::{self, ModuleT};
 use tch::{Kind, Tensor};
 
@@ -33,10 +34,14 @@ pub(super) struct BatchNorm {
 /// BatchNorm's epsilon (torchvision's, and tch's default); folding for inference needs it.
 pub(super) const BN_EPS: f64 = 1e-5;
 
+/// Weight of the newest batch in BatchNorm's running statistics (PyTorch's and tch's default).
+const BN_MOMENTUM: f64 = 0.1;
+
 pub(super) fn batch_norm(p: nn::Path, channels: i64) -> BatchNorm {
     // PyTorch's BatchNorm starts at gamma = 1, beta = 0; tch would draw gamma from U(0, 1).
     let cfg = nn::BatchNormConfig {
         eps: BN_EPS,
+        momentum: BN_MOMENTUM,
         ws_init: nn::Init::Const(1.0),
         bs_init: nn::Init::Const(0.0),
         ..Default::default()
@@ -54,6 +59,8 @@ pub(super) fn batch_norm(p: nn::Path, channels: i64) -> BatchNorm {
 }
 
 impl ModuleT for BatchNorm {
+    /// Any N x C x ... input: tch's module would insist on 4-D, and the phase tail normalises a
+    /// 5-D view (`TravNet::phase_tail`).
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         if train {
             tch::no_grad(|| {
@@ -61,7 +68,18 @@ impl ModuleT for BatchNorm {
                 n += 1;
             });
         }
-        self.inner.forward_t(xs, train)
+        let bn = &self.inner;
+        Tensor::batch_norm(
+            xs,
+            bn.ws.as_ref(),
+            bn.bs.as_ref(),
+            Some(&bn.running_mean),
+            Some(&bn.running_var),
+            train,
+            BN_MOMENTUM,
+            BN_EPS,
+            true,
+        )
     }
 }
 
@@ -119,15 +137,71 @@ pub(super) fn conv_fwd(c: &Conv, xs: &Tensor) -> Tensor {
     if xs.kind() == c.inner.ws.kind() {
         return xs.apply(&c.inner);
     }
+    conv_with_weights(xs, &c.inner.ws, c.inner.bs.as_ref(), c.stride, c.padding)
+}
+
+/// A stride-`stride` convolution with weights cast to the input's kind.
+fn conv_with_weights(
+    xs: &Tensor,
+    ws: &Tensor,
+    bs: Option<&Tensor>,
+    stride: i64,
+    padding: i64,
+) -> Tensor {
     let k = xs.kind();
     xs.conv2d(
-        &c.inner.ws.to_kind(k),
-        c.inner.bs.as_ref().map(|b| b.to_kind(k)).as_ref(),
-        [c.stride, c.stride],
-        [c.padding, c.padding],
+        &ws.to_kind(k),
+        bs.map(|b| b.to_kind(k)).as_ref(),
+        [stride, stride],
+        [padding, padding],
         [1, 1],
         1,
     )
+}
+
+/// A 3x3 convolution's weights `[Co, Ci, 3, 3]` after a nearest 2x upsampling, seen from the
+/// small input: `[4 Co, Ci, 3, 3]`, output channel `p * Co + o` being channel `o` at output
+/// pixels (2i + a, 2j + b), phase p = 2a + b. Each phase repeats some taps onto the same input
+/// pixel, so their weights add up (`fold_taps`). Differentiable: training takes it too.
+pub(super) fn phase_conv_weight(w: &Tensor) -> Tensor {
+    let phases: Vec<Tensor> = [0, 1]
+        .into_iter()
+        .flat_map(|a| {
+            let rows = fold_taps(w, a, 2);
+            [0, 1].map(|b| fold_taps(&rows, b, 3))
+        })
+        .collect();
+    Tensor::cat(&phases, 0)
+}
+
+/// The 3 taps of `w` along `dim` (2: rows, 3: columns) as seen from phase `a` of a nearest 2x
+/// upsampling: phase 0 reads input offsets -1, 0, 0 and phase 1 offsets 0, 0, +1.
+fn fold_taps(w: &Tensor, a: i64, dim: i64) -> Tensor {
+    let (t0, t1, t2) = (w.select(dim, 0), w.select(dim, 1), w.select(dim, 2));
+    let zero = t0.zeros_like();
+    let taps = if a == 0 {
+        [t0, t1 + t2, zero]
+    } else {
+        [zero, t0 + t1, t2]
+    };
+    Tensor::stack(&taps, dim)
+}
+
+/// A 1x1 head `[K, C, 1, 1]` applied per phase to `phase_conv_weight`'s output: `[4 K, 4 C, 1,
+/// 1]`, output `k * 4 + p` reading channels `p * C ..`, the order `pixel_shuffle(2)` reads.
+pub(super) fn phase_head_weight(hw: &Tensor) -> Tensor {
+    let (k, c) = (hw.size()[0], hw.size()[1]);
+    let eye = Tensor::eye(4, (hw.kind(), hw.device()));
+    (hw.reshape([k, 1, 1, c]) * eye.view([1, 4, 4, 1])).reshape([k * 4, 4 * c, 1, 1])
+}
+
+/// Biases to match: the convolution's repeats per phase, the head's per output.
+pub(super) fn phase_conv_bias(b: &Tensor) -> Tensor {
+    b.repeat([4])
+}
+
+pub(super) fn phase_head_bias(b: &Tensor) -> Tensor {
+    b.repeat_interleave_self_int(4, 0, None::<i64>)
 }
 
 /// torchvision's BasicBlock.
@@ -224,6 +298,9 @@ pub struct TravNet {
     pub(super) head: Conv,
     /// Output channels of the head: 1 (traversability, sigmoid) or C classes (logits).
     pub(super) outputs: i64,
+    /// Runs the last decoder stage upsampled and convolved at full resolution instead of as
+    /// `phase_tail`: for benchmarks and tests that compare the two.
+    full_res_tail: AtomicBool,
 }
 
 /// (input channels, middle channels, output channels) of the five decoder stages.
@@ -271,12 +348,19 @@ impl TravNet {
             stages,
             head: conv_with(p / "head", 32, classes, 1, 1, 0, true),
             outputs: classes,
+            full_res_tail: AtomicBool::new(false),
         }
     }
 
     /// Output channels: 1 for traversability, C for a segmentation head.
     pub fn outputs(&self) -> i64 {
         self.outputs
+    }
+
+    /// With `true`, the last decoder stage runs at full resolution (the reference's wiring) even
+    /// where `phase_tail` applies; the two agree up to rounding. For side-by-side benchmarks.
+    pub fn set_full_res_tail(&self, on: bool) {
+        self.full_res_tail.store(on, Ordering::Relaxed);
     }
 
     /// `xs`: N x 3 x H x W, ImageNet-normalised. Returns N x 1 x H x W in [0, 1] (or, with a
@@ -300,23 +384,64 @@ impl TravNet {
         let mut y = conv_fwd(&self.bottleneck[0], &x).relu();
         y = conv_fwd(&self.bottleneck[1], &y).relu();
         y = Tensor::cat(&[&y, &skips[0]], 1);
-        for (i, stage) in self.stages.iter().enumerate() {
-            let next = skips.get(i + 1);
-            let target = next.map_or(out_size, |n| {
-                let s = n.size();
-                [s[2], s[3]]
-            });
-            y = stage.forward_t(&y, target, train);
-            if let Some(next) = next {
-                y = Tensor::cat(&[&y, next], 1);
-            }
+        let (last, inner) = self.stages.split_last().expect("the decoder has stages");
+        for (stage, next) in inner.iter().zip(&skips[1..]) {
+            let s = next.size();
+            y = stage.forward_t(&y, [s[2], s[3]], train);
+            y = Tensor::cat(&[&y, next], 1);
         }
-        let out = conv_fwd(&self.head, &y);
+        let y = last.before.forward_t(&y, train);
+        let s = y.size();
+        let out = if [2 * s[2], 2 * s[3]] == out_size && !self.full_res_tail.load(Ordering::Relaxed)
+        {
+            self.phase_tail(&last.after, &y, train)
+        } else {
+            let y = y.upsample_nearest2d(out_size, None, None);
+            conv_fwd(&self.head, &last.after.forward_t(&y, train))
+        };
         if self.outputs == 1 {
             out.sigmoid()
         } else {
             out
         }
+    }
+
+    /// The last stage's upsampling, conv + BatchNorm + ReLU and the head, at a quarter of the
+    /// pixels: where the upsampling is exactly 2x, the 3x3 conv of the upsampled map is one
+    /// conv with four times the outputs on the small map (`phase_conv_weight`). Everything after
+    /// it acts per pixel, so it runs before `pixel_shuffle` interleaves only the head's maps.
+    /// BatchNorm's batch statistics pool the four phases, which together are the full-resolution
+    /// map, so training (statistics, running averages, gradients) is unchanged up to rounding.
+    /// The full-resolution conv on 32 channels is the slowest per FLOP of the network; this
+    /// form measured 1.2x faster on the tail's forward + backward (docs/benchmarks.md).
+    fn phase_tail(&self, after: &ConvBnRelu, xs: &Tensor, train: bool) -> Tensor {
+        let conv = &after.conv.inner;
+        let bias = conv.bs.as_ref().map(phase_conv_bias);
+        let y = conv_with_weights(xs, &phase_conv_weight(&conv.ws), bias.as_ref(), 1, 1);
+        let (n, c4, h, w) = y.size4().expect("a 4-D map");
+        let c = c4 / 4;
+        let y = if y.stride()[1] == 1 {
+            // Channels-last: memory is N, h, w, phase, C, i.e. a channels-last 5-D map
+            // N x C x h x w x 4, which BatchNorm's channels-last kernel takes without a copy.
+            let y5 = y.permute([0, 2, 3, 1]).reshape([n, h, w, 4, c]);
+            let y5 = after
+                .bn
+                .forward_t(&y5.permute([0, 4, 1, 2, 3]), train)
+                .relu();
+            y5.permute([0, 2, 3, 4, 1])
+                .reshape([n, h, w, c4])
+                .permute([0, 3, 1, 2])
+        } else {
+            // NCHW: the phases are a batch dimension, (4N) x C x h x w.
+            let y = after
+                .bn
+                .forward_t(&y.reshape([n * 4, c, h, w]), train)
+                .relu();
+            y.reshape([n, c4, h, w])
+        };
+        let head = &self.head.inner;
+        let bias = head.bs.as_ref().map(phase_head_bias);
+        conv_with_weights(&y, &phase_head_weight(&head.ws), bias.as_ref(), 1, 0).pixel_shuffle(2)
     }
 }
 
@@ -503,6 +628,69 @@ mod tests {
         let g = vs.variables()["conv1.weight"].grad();
         assert_eq!(g.kind(), Kind::Float);
         assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0);
+    }
+
+    /// Two copies of a double-precision net with `classes` outputs, the second running its last
+    /// stage at full resolution.
+    fn twin_nets(classes: i64) -> [(nn::VarStore, TravNet); 2] {
+        let make = || {
+            let mut vs = nn::VarStore::new(Device::Cpu);
+            let net = TravNet::with_classes(&vs.root(), classes);
+            vs.double();
+            (vs, net)
+        };
+        let (a, mut b) = (make(), make());
+        b.0.copy(&a.0).unwrap();
+        b.1.set_full_res_tail(true);
+        [a, b]
+    }
+
+    #[test]
+    fn the_phase_tail_trains_like_the_full_resolution_tail() {
+        let _rng = crate::train::torch_rng::seeded(21);
+        let x = Tensor::randn([2, 3, 64, 96], (Kind::Double, Device::Cpu));
+        let cl = channels_last(&x);
+        // The channels-last case must reach the 5-D BatchNorm branch.
+        let probe = cl.conv2d(
+            &Tensor::ones([8, 3, 3, 3], (Kind::Double, Device::Cpu)),
+            None::<Tensor>,
+            [1, 1],
+            [1, 1],
+            [1, 1],
+            1,
+        );
+        assert_eq!(probe.stride()[1], 1, "conv output is not channels-last");
+        for (classes, input) in [(1, &x), (1, &cl), (3, &x)] {
+            let nets = twin_nets(classes);
+            let grad = Tensor::randn([2, classes, 64, 96], (Kind::Double, Device::Cpu));
+            let outs: Vec<Tensor> = nets
+                .iter()
+                .map(|(_, net)| {
+                    let y = net.forward_t(input, true);
+                    (&y * &grad).sum(Kind::Double).backward();
+                    y.detach()
+                })
+                .collect();
+            let scale = outs[1].abs().max().double_value(&[]);
+            let diff = (&outs[0] - &outs[1]).abs().max().double_value(&[]) / scale;
+            assert!(diff < 1e-10, "{classes} classes: outputs differ by {diff}");
+            // Every gradient, running statistic and batch count, name by name.
+            let (a, b) = (nets[0].0.variables(), nets[1].0.variables());
+            for (name, va) in &a {
+                let vb = &b[name];
+                let (ta, tb) = if va.requires_grad() {
+                    (va.grad(), vb.grad())
+                } else {
+                    (va.shallow_clone(), vb.shallow_clone())
+                };
+                let ta = ta.to_kind(Kind::Double);
+                let tb = tb.to_kind(Kind::Double);
+                let scale = tb.abs().max().double_value(&[]).max(1e-300);
+                let diff = (&ta - &tb).abs().max().double_value(&[]) / scale;
+                assert!(diff < 1e-9, "{classes} classes, {name}: differs by {diff}");
+            }
+            assert_eq!(a.len(), b.len());
+        }
     }
 
     #[test]
