@@ -694,6 +694,56 @@ mod tests {
     }
 
     #[test]
+    fn the_phase_tail_trains_like_the_full_resolution_tail_in_bf16() {
+        // bf16 rounds the summed taps once instead of each tap, so only close, not equal; this
+        // guards the bf16 channels-last kernels (5-D BatchNorm with fp32 statistics).
+        let _rng = crate::train::torch_rng::seeded(22);
+        let nets = [0, 1].map(|_| {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = TravNet::new(&vs.root());
+            (vs, net)
+        });
+        let mut b = nets[1].0.variables();
+        for (name, va) in nets[0].0.variables() {
+            tch::no_grad(|| b.get_mut(&name).unwrap().copy_(&va));
+        }
+        nets[1].1.set_full_res_tail(true);
+        let x = prepare_input(
+            &Tensor::randn([2, 3, 64, 96], (Kind::Float, Device::Cpu)),
+            Precision::Bf16,
+        );
+        let outs: Vec<Tensor> = nets
+            .iter()
+            .map(|(_, net)| {
+                let y = net.forward_t(&x, true).to_kind(Kind::Float);
+                y.mean(Kind::Float).backward();
+                y.detach()
+            })
+            .collect();
+        let diff = (&outs[0] - &outs[1]).abs().max().double_value(&[]);
+        assert!(diff < 0.02, "bf16 outputs differ by {diff}");
+        for name in [
+            "decoder.4.1.conv.weight",
+            "decoder.4.1.bn.weight",
+            "conv1.weight",
+        ] {
+            let (ga, gb) = (
+                nets[0].0.variables()[name].grad(),
+                nets[1].0.variables()[name].grad(),
+            );
+            let cos = (&ga * &gb).sum(Kind::Float).double_value(&[])
+                / (ga.norm().double_value(&[]) * gb.norm().double_value(&[]));
+            assert!(cos > 0.99, "{name}: gradient cosine {cos}");
+        }
+        let (ra, rb) = (
+            nets[0].0.variables()["decoder.4.1.bn.running_var"].shallow_clone(),
+            nets[1].0.variables()["decoder.4.1.bn.running_var"].shallow_clone(),
+        );
+        let diff = (&ra - &rb).abs().max().double_value(&[]);
+        assert!(diff < 1e-3, "running variance differs by {diff}");
+    }
+
+    #[test]
     fn a_class_head_gives_one_logit_map_per_class() {
         let _rng = crate::train::torch_rng::seeded(4);
         let vs = nn::VarStore::new(Device::Cpu);
