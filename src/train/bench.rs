@@ -470,7 +470,7 @@ pub const TRAIN_PASSES_PER_IMAGE: f64 = 4.0;
 /// How a precision computes, for the printed lines.
 fn layout(p: Precision) -> &'static str {
     match p {
-        Precision::Fp32 => "fp32 NCHW",
+        Precision::Fp32 => "fp32 channels-last",
         Precision::Bf16 => "bf16 channels-last",
     }
 }

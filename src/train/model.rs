@@ -497,9 +497,13 @@ impl TravNet {
 
 pub use super::config::Precision;
 
-/// Casts a float input batch for `precision`: bf16 and channels-last for Bf16.
+/// Casts a float input batch for `precision`: bf16 and channels-last for Bf16; channels-last
+/// fp32 on the CPU, where oneDNN then convolves without reordering every activation (a fp32
+/// training step measured 1.27x faster than NCHW, docs/benchmarks.md); NCHW on CUDA, as the
+/// reference trains. The layers keep the input's layout, so the whole pass follows it.
 pub fn prepare_input(xs: &Tensor, precision: Precision) -> Tensor {
     match precision {
+        Precision::Fp32 if xs.device() == tch::Device::Cpu => channels_last(xs),
         Precision::Fp32 => xs.shallow_clone(),
         Precision::Bf16 => channels_last(&xs.to_kind(Kind::BFloat16)),
     }
