@@ -86,6 +86,10 @@ pub struct Args {
     /// Rerunning the same command there scores finished runs and continues unfinished ones.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// --compare-precision --out DIR: say where each run stands and score the finished ones,
+    /// training and writing nothing (safe beside a comparison that is running).
+    #[arg(long, requires_all = ["compare_precision", "out"])]
+    pub status: bool,
 }
 
 #[cfg(not(feature = "train"))]
@@ -176,6 +180,7 @@ fn compare_precision(args: &Args, size: crate::train::data::Size) -> anyhow::Res
     cfg.noise_floor = args.noise_floor;
     cfg.mean_teacher = !args.no_mean_teacher;
     cfg.progress = true;
+    cfg.status_only = args.status;
     println!(
         "comparing fp32 and bf16 training at {size}: {} training scenes, {} held-out scenes, {} epochs, batch {}, seeds {}..={}, {}",
         cfg.train_scenes,
@@ -191,6 +196,14 @@ fn compare_precision(args: &Args, size: crate::train::data::Size) -> anyhow::Res
     let c = compare::run(&cfg, stop, &|m| println!("{m}"))?;
     println!();
     print!("{}", compare::format_comparison(&c));
+    if args.status {
+        println!(
+            "{} of {} runs finished; rerun without --status to continue the rest",
+            c.runs.len(),
+            cfg.runs().len()
+        );
+        return Ok(());
+    }
     println!(
         "{} training labels; finished in {:.0} s{}",
         c.train_labels,

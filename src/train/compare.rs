@@ -51,6 +51,10 @@ pub struct CompareConfig {
     pub jobs: usize,
     /// The wrizz binary the children run (the CLI passes its own).
     pub exe: Option<PathBuf>,
+    /// Only say where each run stands and score the finished ones, from the scenes and labels
+    /// already in `out`: nothing is trained or written, so it is safe beside a running
+    /// comparison.
+    pub status_only: bool,
 }
 
 impl CompareConfig {
@@ -72,6 +76,7 @@ impl CompareConfig {
             progress: false,
             jobs: 1,
             exe: None,
+            status_only: false,
         }
     }
 
@@ -323,9 +328,36 @@ fn progress(tc: &TrainConfig) -> Result<Progress> {
     )
 }
 
+/// How far an unfinished run has come, for `status_only`.
+fn standing(tc: &TrainConfig, state: Progress) -> Result<String> {
+    if state == Progress::Fresh {
+        return Ok("not started".into());
+    }
+    let side = checkpoint::read_sidecar(&RunDir::new(&tc.out).last())?;
+    let steps = side.resume.as_ref().map_or(0, |r| r.steps_done);
+    // An interrupted run's sidecar names the epoch it was in, an epoch-end one the epoch done.
+    let done = if side.interrupted {
+        side.epoch.saturating_sub(1)
+    } else {
+        side.epoch
+    };
+    Ok(format!(
+        "{done} of {} epochs done{}, checkpoint in {}",
+        tc.epochs,
+        if side.interrupted {
+            format!(", stopped after step {steps} of epoch {}", done + 1)
+        } else {
+            String::new()
+        },
+        tc.out.display()
+    ))
+}
+
 pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Result<Comparison> {
     let out = &cfg.out;
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    if !cfg.status_only {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    }
     // Training labels as in the demo; validation scenes get many more pairs, so that one label
     // moves HDR by well under 0.001 and the comparison is not decided by a handful of pairs.
     let train_settings = PlanSettings {
@@ -343,30 +375,48 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
         ..train_settings.clone()
     };
     let val_labels = out.join("labels/val.labels.json");
-    say(format!(
-        "synthesising {} training and {} held-out scenes ({}x{}) and labeling them with the simulated annotator",
-        cfg.train_scenes,
-        cfg.val_scenes,
-        cfg.scene_size().0,
-        cfg.scene_size().1
-    ));
-    // Deterministic in the seed, so a rerun writes the very scenes and labels its runs saw.
-    let (_, train_set) = super::demo::make_labeled_set(
-        &out.join("scenes/train"),
-        &cfg.train_labels(),
-        cfg.train_scenes,
-        cfg.scene_size(),
-        cfg.seed,
-        train_settings,
-    )?;
-    let (val_images, val_set) = super::demo::make_labeled_set(
-        &out.join("scenes/val"),
-        &val_labels,
-        cfg.val_scenes,
-        cfg.scene_size(),
-        cfg.seed.wrapping_add(1_000_003),
-        val_settings,
-    )?;
+    let (train_set, val_images, val_set) = if cfg.status_only {
+        // Read, never rewrite: training children may be loading these files right now.
+        let read = |path: &Path| {
+            crate::labels::files::read_labels_file(path).with_context(|| {
+                format!(
+                    "{} holds no comparison yet; run the same command without --status to start it",
+                    out.display()
+                )
+            })
+        };
+        (
+            read(&cfg.train_labels())?,
+            out.join("scenes/val/images"),
+            read(&val_labels)?,
+        )
+    } else {
+        say(format!(
+            "synthesising {} training and {} held-out scenes ({}x{}) and labeling them with the simulated annotator",
+            cfg.train_scenes,
+            cfg.val_scenes,
+            cfg.scene_size().0,
+            cfg.scene_size().1
+        ));
+        // Deterministic in the seed, so a rerun writes the very scenes and labels its runs saw.
+        let (_, train_set) = super::demo::make_labeled_set(
+            &out.join("scenes/train"),
+            &cfg.train_labels(),
+            cfg.train_scenes,
+            cfg.scene_size(),
+            cfg.seed,
+            train_settings,
+        )?;
+        let (val_images, val_set) = super::demo::make_labeled_set(
+            &out.join("scenes/val"),
+            &val_labels,
+            cfg.val_scenes,
+            cfg.scene_size(),
+            cfg.seed.wrapping_add(1_000_003),
+            val_settings,
+        )?;
+        (train_set, val_images, val_set)
+    };
     let mut names = Vec::new();
     let mut index = std::collections::HashMap::new();
     let resolved = data::resolve_pairs(&val_set, &mut names, &mut index);
@@ -379,7 +429,7 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
         val_pairs.len()
     ));
 
-    let trained_apart = if cfg.jobs > 1 {
+    let trained_apart = if cfg.jobs > 1 && !cfg.status_only {
         train_in_children(cfg, &stop, say)?
     } else {
         Default::default()
@@ -389,6 +439,10 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
         let name = format!("{} seed {seed}", precision.name());
         let mut tc = cfg.train_config(precision, seed);
         let state = progress(&tc)?;
+        if cfg.status_only && state != Progress::Finished {
+            say(format!("{name}: {}", standing(&tc, state)?));
+            continue;
+        }
         let (mut train_seconds, mut images_per_second) = (None, None);
         if let Some(&seconds) = trained_apart.get(&(precision, seed)) {
             if state != Progress::Finished {
@@ -451,6 +505,9 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
         val_labels: val_pairs.len(),
         runs,
     };
+    if cfg.status_only {
+        return Ok(c);
+    }
     let json = serde_json::json!({
         "comparison": &c,
         "verdicts": roles(&c).iter().filter_map(|&r| SeedVerdict::of(&c.runs, r)).collect::<Vec<_>>(),
@@ -884,12 +941,31 @@ mod tests {
         cfg.seeds = 1;
         let lines = std::sync::Mutex::new(Vec::new());
         let say = |m: String| lines.lock().unwrap().push(m);
+        // Before anything: a status says there is nothing to report, and creates nothing.
+        let status = CompareConfig {
+            status_only: true,
+            ..cfg.clone()
+        };
+        let err = run(&status, Arc::new(AtomicBool::new(false)), &say).unwrap_err();
+        assert!(
+            err.to_string().contains("holds no comparison yet"),
+            "{err:#}"
+        );
+        assert!(!dir.path().join("labels").exists());
         // Stopped from the start: the first run is interrupted and the comparison says so.
         let err = run(&cfg, Arc::new(AtomicBool::new(true)), &say).unwrap_err();
         assert!(
             err.to_string().contains("rerun the same command"),
             "{err:#}"
         );
+        // A status in between trains nothing and scores nothing unfinished.
+        lines.lock().unwrap().clear();
+        let between = run(&status, Arc::new(AtomicBool::new(false)), &say).unwrap();
+        assert!(between.runs.is_empty());
+        let said = lines.lock().unwrap().join("\n");
+        assert!(said.contains("fp32 seed 0: 0 of 1 epochs done"), "{said}");
+        assert!(said.contains("bf16 seed 0: not started"), "{said}");
+        assert!(!dir.path().join("comparison.json").exists());
         let first = run(&cfg, Arc::new(AtomicBool::new(false)), &say).unwrap();
         let said = lines.lock().unwrap().join("\n");
         assert!(said.contains("continuing fp32 seed 0"), "{said}");
@@ -901,6 +977,12 @@ mod tests {
         assert!(said.contains("fp32 seed 0: already trained"), "{said}");
         assert!(said.contains("bf16 seed 0: already trained"), "{said}");
         assert!(again.runs.iter().all(|r| r.train_seconds.is_none()));
+        // Once all are finished, a status scores them as the full rerun does.
+        let finished = run(&status, Arc::new(AtomicBool::new(false)), &say).unwrap();
+        assert_eq!(
+            finished.runs.iter().map(|r| &r.student).collect::<Vec<_>>(),
+            again.runs.iter().map(|r| &r.student).collect::<Vec<_>>()
+        );
         for (a, b) in first.runs.iter().zip(&again.runs) {
             assert_eq!(
                 (&a.teacher, &a.student),
