@@ -157,7 +157,8 @@ pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> InferenceR
 /// the same prediction (the bf16 tolerance the tests hold every path to).
 pub const MAP_TOLERANCE: f64 = 0.05;
 
-/// End-to-end trainer images/s (mean teacher, augmentation, prefetch) on synthetic scenes.
+/// End-to-end trainer images/s (mean teacher, augmentation, prefetch) on synthetic scenes: the
+/// median over `epochs` epochs.
 pub fn end_to_end(size: Size, scenes: u64, epochs: usize, precision: Precision) -> Result<f64> {
     let dir = tempfile::tempdir()?;
     let labels = dir.path().join("labels.json");
@@ -462,6 +463,11 @@ pub struct Report {
     pub training: Vec<TrainingRow>,
 }
 
+/// Epochs of the end-to-end run; their median rate is reported, so the first epoch's warm-up
+/// (oneDNN creating its primitives, the heap growing) counts no more than the pure step's
+/// untimed first steps do. With 2 steps an epoch (32 scenes) one epoch was mostly warm-up.
+pub const END_TO_END_EPOCHS: usize = 3;
+
 /// Forward passes' worth of arithmetic per image in a mean-teacher step: the student's forward,
 /// its backward (about twice a forward: gradients for inputs and weights) and the teacher's
 /// forward.
@@ -535,10 +541,10 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         ));
         let mut e2e = None;
         if opts.scenes > 0 {
-            let rate = end_to_end(size, opts.scenes, 1, p)?;
+            let rate = end_to_end(size, opts.scenes, END_TO_END_EPOCHS, p)?;
             gemm.extend(gemm_bf16_samples(2048, 3));
             say(format!(
-                "end-to-end trainer {}, mean teacher, {size}: {rate:.2} img/s ({:.0}% of pure, {:.0}% of the GEMM ceiling)",
+                "end-to-end trainer {}, mean teacher, {size}: {rate:.2} img/s (median of {END_TO_END_EPOCHS} epochs; {:.0}% of pure, {:.0}% of the GEMM ceiling)",
                 layout(p),
                 100.0 * rate / pure,
                 100.0 * of_ceiling(rate, &gemm)
