@@ -413,7 +413,8 @@ impl TravNet {
     /// BatchNorm's batch statistics pool the four phases, which together are the full-resolution
     /// map, so training (statistics, running averages, gradients) is unchanged up to rounding.
     /// The full-resolution conv on 32 channels is the slowest per FLOP of the network; this
-    /// form measured 1.2x faster on the tail's forward + backward (docs/benchmarks.md).
+    /// form measured 1.2x faster on the tail's own forward + backward, 1.0-1.1x on a whole
+    /// training step (docs/benchmarks.md).
     fn phase_tail(&self, after: &ConvBnRelu, xs: &Tensor, train: bool) -> Tensor {
         let conv = &after.conv.inner;
         let bias = conv.bs.as_ref().map(phase_conv_bias);
