@@ -635,13 +635,15 @@ mod tests {
         assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0);
     }
 
-    /// Two copies of a double-precision net with `classes` outputs, the second running its last
-    /// stage at full resolution.
-    fn twin_nets(classes: i64) -> [(nn::VarStore, TravNet); 2] {
+    /// Two copies of a net with `classes` outputs (in double precision if `double`), the
+    /// second running its last stage at full resolution.
+    fn twin_nets(classes: i64, double: bool) -> [(nn::VarStore, TravNet); 2] {
         let make = || {
             let mut vs = nn::VarStore::new(Device::Cpu);
             let net = TravNet::with_classes(&vs.root(), classes);
-            vs.double();
+            if double {
+                vs.double();
+            }
             (vs, net)
         };
         let (a, mut b) = (make(), make());
@@ -666,7 +668,7 @@ mod tests {
         );
         assert_eq!(probe.stride()[1], 1, "conv output is not channels-last");
         for (classes, input) in [(1, &x), (1, &cl), (3, &x)] {
-            let nets = twin_nets(classes);
+            let nets = twin_nets(classes, true);
             let grad = Tensor::randn([2, classes, 64, 96], (Kind::Double, Device::Cpu));
             let outs: Vec<Tensor> = nets
                 .iter()
@@ -703,16 +705,7 @@ mod tests {
         // bf16 rounds the summed taps once instead of each tap, so only close, not equal; this
         // guards the bf16 channels-last kernels (5-D BatchNorm with fp32 statistics).
         let _rng = crate::train::torch_rng::seeded(22);
-        let nets = [0, 1].map(|_| {
-            let vs = nn::VarStore::new(Device::Cpu);
-            let net = TravNet::new(&vs.root());
-            (vs, net)
-        });
-        let mut b = nets[1].0.variables();
-        for (name, va) in nets[0].0.variables() {
-            tch::no_grad(|| b.get_mut(&name).unwrap().copy_(&va));
-        }
-        nets[1].1.set_full_res_tail(true);
+        let nets = twin_nets(1, false);
         let x = prepare_input(
             &Tensor::randn([2, 3, 64, 96], (Kind::Float, Device::Cpu)),
             Precision::Bf16,
