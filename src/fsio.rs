@@ -56,6 +56,53 @@ pub fn parent_dir(path: &Path) -> PathBuf {
     }
 }
 
+/// An exclusive claim on a directory, held while the value lives and released by the kernel
+/// when the process ends, however it ends (kill -9 and SSH drops included), so there is never
+/// a stale lock to clear by hand.
+#[derive(Debug)]
+pub struct DirLock {
+    _file: std::fs::File,
+}
+
+/// The lock file's name inside a locked directory.
+pub const LOCK_FILE: &str = ".wrizz.lock";
+
+/// Creates `dir` if needed and claims it for `what` (e.g. "wrizz train"), or fails at once
+/// saying which process holds it. The file keeps the holder's pid for that message.
+pub fn lock_dir(dir: &Path, what: &str) -> Result<DirLock> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join(LOCK_FILE);
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("creating {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let written = std::fs::read_to_string(&path).unwrap_or_default();
+            let holder = match written.trim() {
+                "" => format!("another {what}"),
+                text => text.to_string(),
+            };
+            anyhow::bail!(
+                "{} is in use by {holder}; wait for it to finish, or choose another directory",
+                dir.display()
+            );
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(e).with_context(|| format!("locking {}", path.display()));
+        }
+    }
+    // Only the holder writes, so the text is never mixed; best effort, the lock is what counts.
+    let _ = file
+        .set_len(0)
+        .and_then(|_| writeln!(file, "{what} (process {})", std::process::id()));
+    Ok(DirLock { _file: file })
+}
+
 // The shared steps: temp file (mode 0666 before the umask), `fill`, fsync, rename, fsync dir.
 fn replace_with(path: &Path, fill: impl FnOnce(&std::fs::File, &Path) -> Result<()>) -> Result<()> {
     let dir = parent_dir(path);
@@ -90,6 +137,26 @@ fn replace_with(path: &Path, fill: impl FnOnce(&std::fs::File, &Path) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_locked_directory_refuses_a_second_claim_until_released() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("run");
+        let first = lock_dir(&run, "wrizz train").unwrap();
+        // flock conflicts between two opens even in one process, so this stands in for a
+        // second process.
+        let err = format!("{:#}", lock_dir(&run, "wrizz train").unwrap_err());
+        assert!(err.contains("in use by wrizz train (process"), "{err}");
+        assert!(err.contains(&std::process::id().to_string()), "{err}");
+        drop(first);
+        let again = lock_dir(&run, "wrizz bench-train").unwrap();
+        let text = std::fs::read_to_string(run.join(LOCK_FILE)).unwrap();
+        assert_eq!(
+            text,
+            format!("wrizz bench-train (process {})\n", std::process::id())
+        );
+        drop(again);
+    }
 
     #[test]
     fn replaces_whole_files_and_leaves_no_temp_behind() {

@@ -336,6 +336,59 @@ fn missing_labels_fail_naming_the_file() {
     assert!(!out.status.success());
 }
 
+#[test]
+fn a_second_trainer_into_the_same_directory_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    // Another trainer holds the directory (this test process stands in for it).
+    let held = wrizz::fsio::lock_dir(&run, "wrizz train").unwrap();
+    let mut args = vec![
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--out",
+        s(&run),
+        "--epochs",
+        "1",
+    ];
+    args.extend_from_slice(TINY);
+    let err = common::fails(&args);
+    assert!(
+        err.contains("is in use by wrizz train (process")
+            && err.contains(&std::process::id().to_string()),
+        "{err}"
+    );
+    assert!(
+        !run.join("last.safetensors").exists(),
+        "the refused run wrote a checkpoint"
+    );
+    // Once the holder lets go, it trains.
+    drop(held);
+    let text = ok(&args);
+    assert!(text.contains("epoch 1/1"), "{text}");
+
+    // A trainer killed with SIGKILL leaves its lock file, but not its claim.
+    args[8] = "1000";
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(&args)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    {
+        use std::io::{BufRead, BufReader};
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        // The claim comes before this line.
+        assert!(lines.any(|l| l.unwrap().starts_with("training ")));
+        child.kill().unwrap();
+    }
+    child.wait().unwrap();
+    assert!(run.join(wrizz::fsio::LOCK_FILE).is_file());
+    wrizz::fsio::lock_dir(&run, "the test").expect("a killed trainer's claim is gone");
+}
+
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.
 fn ok_in(cwd: &Path, args: &[&str]) -> String {
     let o = Command::new(env!("CARGO_BIN_EXE_wrizz"))

@@ -355,9 +355,16 @@ fn standing(tc: &TrainConfig, state: Progress) -> Result<String> {
 
 pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Result<Comparison> {
     let out = &cfg.out;
-    if !cfg.status_only {
-        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    }
+    // A second comparison here would rewrite the scenes under the first one's training runs and
+    // race it for their checkpoints; `--status` only reads, so it needs no claim.
+    let _claim = if cfg.status_only {
+        None
+    } else {
+        Some(crate::fsio::lock_dir(
+            out,
+            "wrizz bench-train --compare-precision",
+        )?)
+    };
     // Training labels as in the demo; validation scenes get many more pairs, so that one label
     // moves HDR by well under 0.001 and the comparison is not decided by a handful of pairs.
     let train_settings = PlanSettings {
@@ -966,6 +973,17 @@ mod tests {
         assert!(said.contains("fp32 seed 0: 0 of 1 epochs done"), "{said}");
         assert!(said.contains("bf16 seed 0: not started"), "{said}");
         assert!(!dir.path().join("comparison.json").exists());
+        // While another comparison holds the directory, a second one is refused before it
+        // writes anything, and a status still reads.
+        let other = crate::fsio::lock_dir(dir.path(), "a comparison").unwrap();
+        let err = run(&cfg, Arc::new(AtomicBool::new(false)), &say).unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("is in use by a comparison (process"),
+            "{err:#}"
+        );
+        assert!(run(&status, Arc::new(AtomicBool::new(false)), &say).is_ok());
+        drop(other);
         let first = run(&cfg, Arc::new(AtomicBool::new(false)), &say).unwrap();
         let said = lines.lock().unwrap().join("\n");
         assert!(said.contains("continuing fp32 seed 0"), "{said}");

@@ -8,7 +8,7 @@
 //! scored beside the teacher (bench-train's precision comparison does); runs written before the
 //! resume file existed also resume their student from it.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use std::path::{Path, PathBuf};
 
 use super::adam::{self, Adam};
@@ -58,9 +58,10 @@ impl RunDir {
         self.root.join(RESUME)
     }
 
-    pub fn create(&self) -> Result<()> {
-        std::fs::create_dir_all(&self.root)
-            .with_context(|| format!("creating {}", self.root.display()))
+    /// Creates the directory and claims it: a second trainer writing the same checkpoints
+    /// would interleave two runs' files. The claim lasts while the lock lives.
+    pub fn create(&self) -> Result<crate::fsio::DirLock> {
+        crate::fsio::lock_dir(&self.root, "wrizz train")
     }
 }
 

@@ -91,7 +91,7 @@ pub fn train(
         map.name,
         data.val.len()
     ));
-    dir.create()?;
+    let _claim = dir.create()?;
     let rng = super::torch_rng::seeded(cfg.seed);
     let mut vs = nn::VarStore::new(device);
     let net = TravNet::with_classes(&vs.root(), map.classes.len() as i64);

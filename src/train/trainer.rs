@@ -100,6 +100,8 @@ pub fn train_observed(
 /// A run under way: its data, networks, optimizer and files, and where this call started it.
 struct Run<'a> {
     cfg: &'a TrainConfig,
+    /// Held for the whole run: no second trainer writes into this directory meanwhile.
+    _claim: crate::fsio::DirLock,
     device: Device,
     ds: Dataset,
     nets: Networks,
@@ -122,7 +124,7 @@ impl<'a> Run<'a> {
         let dir = RunDir::new(&cfg.out);
         let resumed = resume::check(cfg, &dir)?;
         let ds = Dataset::prepare(cfg, say)?;
-        dir.create()?;
+        let claim = dir.create()?;
         let rng = super::torch_rng::seeded(cfg.seed);
         let mut nets = Networks::new(device);
         drop(rng);
@@ -148,6 +150,7 @@ impl<'a> Run<'a> {
         let writer = RunWriter::new(dir, cfg, ds.label_files.clone(), ds.val_files.clone());
         Ok(Run {
             cfg,
+            _claim: claim,
             device,
             ds,
             nets,
