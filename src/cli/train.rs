@@ -133,9 +133,9 @@ pub struct Args {
     pub seed: u64,
     #[arg(long, value_enum, default_value_t = defaults().device)]
     pub device: DeviceChoice,
-    /// Training arithmetic: bf16 computes in bf16 channels-last with fp32 master weights and
-    /// loss. Default: fp32 on CUDA; on CPU bf16 where it has AMX-BF16, else fp32. Evaluation
-    /// is always fp32.
+    /// Training arithmetic. bf16 computes in bf16 channels-last with fp32 master weights and
+    /// loss: about 2.4x faster on CPUs with AMX-BF16, with held-out HDR within 0.003 of fp32's in a
+    /// 3-seed comparison (docs/benchmarks.md). Default: fp32. Evaluation is always fp32.
     #[arg(long, value_enum)]
     pub precision: Option<Precision>,
     /// Memory the image cache may take (e.g. 2G, 512M); past it, training images are decoded
@@ -201,9 +201,7 @@ impl Args {
             device: self.device,
             rebalance: !self.no_rebalance,
             augment: !self.no_augment,
-            precision: self
-                .precision
-                .unwrap_or(Precision::default_for(self.device)),
+            precision: self.precision.unwrap_or(defaults().precision),
             progress: true,
             cache_budget: self.cache_budget,
             checkpoint_each_epoch: true,
@@ -248,6 +246,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if cfg.init.is_none() && !cfg.resume {
         eprintln!("{}", crate::train::checkpoint::RANDOM_INIT_WARNING);
     }
+    if let Some(tip) = bf16_tip(args.precision, cfg.device, Precision::cpu_has_amx()) {
+        eprintln!("{tip}");
+    }
     let stop = stop_flag()?;
     if args.task == Task::Segment {
         return run_segment(&args, &cfg, stop);
@@ -261,6 +262,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Where fp32 trains by default on a CPU with AMX-BF16, bf16 would be about 2.4x faster: say so.
+/// Not when `--precision` was given: then the choice was made.
+#[cfg(feature = "train")]
+fn bf16_tip(given: Option<Precision>, device: DeviceChoice, amx: bool) -> Option<&'static str> {
+    (amx && device == DeviceChoice::Cpu && given.is_none()).then_some(
+        "tip: this CPU has AMX-BF16, where --precision bf16 trains about 2.4x faster; in a 3-seed comparison its held-out HDR was within 0.003 of fp32's (docs/benchmarks.md)",
+    )
 }
 
 /// `--task segment`: the segmentation baseline.
@@ -317,12 +327,24 @@ mod tests {
     }
 
     #[test]
-    fn precision_defaults_to_fp32_on_cuda_and_follows_the_flag() {
+    fn precision_defaults_to_fp32_on_every_device_and_follows_the_flag() {
         assert_eq!(config("--device cuda").precision, Precision::Fp32);
-        assert_eq!(config("").precision, Precision::default_for_cpu());
+        assert_eq!(config("").precision, Precision::Fp32);
         assert_eq!(
             config("--device cuda --precision bf16").precision,
             Precision::Bf16
         );
+    }
+
+    #[test]
+    fn the_bf16_tip_comes_only_for_a_default_fp32_run_on_an_amx_cpu() {
+        use DeviceChoice::{Cpu, Cuda};
+        assert!(bf16_tip(None, Cpu, true)
+            .unwrap()
+            .contains("--precision bf16"));
+        assert_eq!(bf16_tip(None, Cpu, false), None);
+        assert_eq!(bf16_tip(None, Cuda, true), None);
+        assert_eq!(bf16_tip(Some(Precision::Fp32), Cpu, true), None);
+        assert_eq!(bf16_tip(Some(Precision::Bf16), Cpu, true), None);
     }
 }

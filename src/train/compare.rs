@@ -1,8 +1,9 @@
 //! The bf16-vs-fp32 check behind `wrizz bench-train --compare-precision`: train the same
 //! run (mean teacher unless turned off; same synthetic scenes, simulated labels and flags) in fp32
 //! and in bf16 for one or more seeds, then score every run on many labels of held-out scenes.
-//! With two or more fp32 seeds it applies issue 10's rule: bf16 stays the CPU default only if the
-//! bf16 - fp32 difference of the seed means lies inside the fp32 seed-to-seed spread at every tau.
+//! With two or more fp32 seeds it applies issue 10's rule: bf16 may be the CPU default only if the
+//! bf16 - fp32 difference of the seed means lies inside the fp32 seed-to-seed spread at every tau
+//! (at 240x424 it was not, by a hair, so fp32 is: docs/benchmarks.md).
 //!
 //! Runs live in `OUT/run-<precision>-s<seed>` and are resumable: a rerun of the same command
 //! scores finished runs without training them again and continues unfinished ones, so a study of
@@ -269,8 +270,8 @@ impl SeedVerdict {
         })
     }
 
-    /// bf16 may stay the default: inside the spread at every tau.
-    pub fn keeps_bf16(&self) -> bool {
+    /// Issue 10's rule: bf16 may be the CPU default only inside the spread at every tau.
+    pub fn bf16_may_be_default(&self) -> bool {
         self.inside.iter().all(|&i| i)
     }
 }
@@ -754,10 +755,10 @@ pub fn format_comparison(c: &Comparison) -> String {
             );
             out.push_str(&format!(
                 "{role_name}: {}\n",
-                if v.keeps_bf16() {
-                    "bf16 - fp32 is inside the fp32 seed spread at every tau, so bf16 may stay the CPU default"
+                if v.bf16_may_be_default() {
+                    "bf16 - fp32 is inside the fp32 seed spread at every tau, so bf16 could be the CPU default"
                 } else {
-                    "bf16 - fp32 is outside the fp32 seed spread at some tau, so fp32 should be the CPU default"
+                    "bf16 - fp32 is outside the fp32 seed spread at some tau, so fp32 stays the CPU default"
                 }
             ));
         }
@@ -845,12 +846,12 @@ mod tests {
         assert_eq!(v.bf16_mean, vec![0.75; 3]);
         assert_eq!(v.difference, vec![0.25; 3]);
         assert_eq!(v.fp32_spread, vec![0.5; 3]);
-        assert!(v.keeps_bf16());
+        assert!(v.bf16_may_be_default());
         // Students: fp32 0, 0, 0 (no spread); bf16 1.0: outside.
         let s = SeedVerdict::of(&runs, Role::Student).unwrap();
         assert_eq!(s.fp32_spread, vec![0.0; 3]);
         assert_eq!(s.inside, vec![false; 3]);
-        assert!(!s.keeps_bf16());
+        assert!(!s.bf16_may_be_default());
         let text = format_comparison(&Comparison {
             train_labels: 1,
             val_labels: 4,
@@ -858,8 +859,8 @@ mod tests {
         });
         assert!(line(&text, "fp32 seed spread teacher").ends_with("0.5000    0.5000    0.5000"));
         assert!(line(&text, "inside the spread? teacher").ends_with("yes       yes       yes"));
-        assert!(line(&text, "teacher: ").contains("bf16 may stay the CPU default"));
-        assert!(line(&text, "student: ").contains("fp32 should be the CPU default"));
+        assert!(line(&text, "teacher: ").contains("bf16 could be the CPU default"));
+        assert!(line(&text, "student: ").contains("fp32 stays the CPU default"));
         assert!(!text.contains("have not learned"), "{text}");
         // All flat (every unequal label wrong): the verdict comes with a warning.
         let flat: Vec<RunResult> = [("fp32", 0), ("fp32", 1), ("bf16", 0)]

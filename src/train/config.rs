@@ -82,25 +82,12 @@ pub enum Precision {
 }
 
 impl Precision {
-    /// bf16 where the CPU has AMX-BF16 (Linux /proc/cpuinfo flag `amx_bf16`), else fp32.
-    pub fn default_for_cpu() -> Precision {
-        let amx = std::fs::read_to_string("/proc/cpuinfo")
+    /// Whether this CPU has AMX-BF16 (Linux /proc/cpuinfo flag `amx_bf16`), where
+    /// `--precision bf16` trains about 2.4x faster than fp32.
+    pub fn cpu_has_amx() -> bool {
+        std::fs::read_to_string("/proc/cpuinfo")
             .map(|s| s.contains(" amx_bf16"))
-            .unwrap_or(false);
-        if amx {
-            Precision::Bf16
-        } else {
-            Precision::Fp32
-        }
-    }
-
-    /// `--precision`'s default on `device`: fp32 on CUDA, as the reference trains; on CPU,
-    /// `default_for_cpu`.
-    pub fn default_for(device: DeviceChoice) -> Precision {
-        match device {
-            DeviceChoice::Cuda => Precision::Fp32,
-            DeviceChoice::Cpu => Precision::default_for_cpu(),
-        }
+            .unwrap_or(false)
     }
 
     /// The flag value, as run sidecars record it: "fp32" or "bf16".
@@ -223,7 +210,8 @@ pub struct TrainConfig {
     pub rebalance: bool,
     pub augment: bool,
     /// Library runs default to fp32 so results do not depend on the CPU; `wrizz train` without
-    /// `--precision` picks `Precision::default_for` the device.
+    /// fp32 by default on every device: on CPU, bf16 - fp32 fell outside the fp32 seed spread
+    /// in issue 10's 3-seed comparison (docs/benchmarks.md), so bf16 is an opt-in.
     pub precision: Precision,
     /// Show progress bars (off in tests and when stderr is not a terminal: indicatif hides them).
     pub progress: bool,
@@ -340,15 +328,6 @@ mod tests {
         assert!("240".parse::<Size>().is_err());
         assert!("8x8".parse::<Size>().is_err());
         assert_eq!(TrainConfig::default().size.to_string(), "240x424");
-    }
-
-    #[test]
-    fn cuda_defaults_to_fp32_and_cpu_to_what_the_cpu_does_fastest() {
-        assert_eq!(Precision::default_for(DeviceChoice::Cuda), Precision::Fp32);
-        assert_eq!(
-            Precision::default_for(DeviceChoice::Cpu),
-            Precision::default_for_cpu()
-        );
     }
 
     #[test]

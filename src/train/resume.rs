@@ -173,8 +173,9 @@ fn notes(side: &Sidecar, cfg: &TrainConfig, labels: (&[LabelFile], &[LabelFile])
     if let Some(info) = &side.resume {
         if info.settings.precision != cfg.precision.name() {
             notes.push(format!(
-                "note: --precision {} (the run: {}): the continuation rounds differently",
+                "note: --precision {} (the run: {}): the continuation rounds differently; pass --precision {} to keep the run's",
                 cfg.precision.name(),
+                info.settings.precision,
                 info.settings.precision
             ));
         }
