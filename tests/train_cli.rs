@@ -31,23 +31,34 @@ fn sidecar(p: &Path) -> serde_json::Value {
 
 const TINY: &[&str] = &["--size", "32x48", "--batch", "2", "--seed", "1"];
 
+/// `wrizz train` on `images` and `labels` into `run` for `epochs`, at the TINY settings.
+fn train_args<'a>(
+    images: &'a Path,
+    labels: &'a Path,
+    run: &'a Path,
+    epochs: &'a str,
+) -> Vec<&'a str> {
+    let mut args = vec![
+        "train",
+        "--images",
+        s(images),
+        "--labels",
+        s(labels),
+        "--out",
+        s(run),
+        "--epochs",
+        epochs,
+    ];
+    args.extend_from_slice(TINY);
+    args
+}
+
 #[test]
 fn train_then_eval_then_predict() {
     let dir = tempfile::tempdir().unwrap();
     let (images, labels) = dataset(dir.path());
     let run = dir.path().join("run");
-    let mut args = vec![
-        "train",
-        "--images",
-        s(&images),
-        "--labels",
-        s(&labels),
-        "--out",
-        s(&run),
-        "--epochs",
-        "2",
-    ];
-    args.extend_from_slice(TINY);
+    let args = train_args(&images, &labels, &run, "2");
     let stdout = ok(&args);
     assert!(stdout.contains("epoch 2/2"), "{stdout}");
     assert!(stdout.contains("val HDR"), "{stdout}");
@@ -121,19 +132,8 @@ fn same_seed_gives_the_same_run() {
     let mut losses = vec![];
     for k in 0..2 {
         let run = dir.path().join(format!("run{k}"));
-        let mut args = vec![
-            "train",
-            "--images",
-            s(&images),
-            "--labels",
-            s(&labels),
-            "--out",
-            s(&run),
-            "--epochs",
-            "1",
-            "--no-mean-teacher",
-        ];
-        args.extend_from_slice(TINY);
+        let mut args = train_args(&images, &labels, &run, "1");
+        args.push("--no-mean-teacher");
         ok(&args);
         losses.push(
             sidecar(&run.join("last.json"))["train_loss"]
@@ -150,18 +150,7 @@ fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
     let (images, labels) = dataset(dir.path());
     let run = dir.path().join("run");
     let child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args([
-            "train",
-            "--images",
-            s(&images),
-            "--labels",
-            s(&labels),
-            "--out",
-            s(&run),
-            "--epochs",
-            "500",
-        ])
-        .args(TINY)
+        .args(train_args(&images, &labels, &run, "500"))
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -343,18 +332,7 @@ fn a_second_trainer_into_the_same_directory_is_refused() {
     let run = dir.path().join("run");
     // Another trainer holds the directory (this test process stands in for it).
     let held = wrizz::fsio::lock_dir(&run, "wrizz train").unwrap();
-    let mut args = vec![
-        "train",
-        "--images",
-        s(&images),
-        "--labels",
-        s(&labels),
-        "--out",
-        s(&run),
-        "--epochs",
-        "1",
-    ];
-    args.extend_from_slice(TINY);
+    let args = train_args(&images, &labels, &run, "1");
     let err = common::fails(&args);
     assert!(
         err.contains("is in use by wrizz train (process")
@@ -371,9 +349,8 @@ fn a_second_trainer_into_the_same_directory_is_refused() {
     assert!(text.contains("epoch 1/1"), "{text}");
 
     // A trainer killed with SIGKILL leaves its lock file, but not its claim.
-    args[8] = "1000";
     let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args(&args)
+        .args(train_args(&images, &labels, &run, "1000"))
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
