@@ -209,9 +209,9 @@ pub struct TrainConfig {
     pub device: DeviceChoice,
     pub rebalance: bool,
     pub augment: bool,
-    /// Library runs default to fp32 so results do not depend on the CPU; `wrizz train` without
-    /// fp32 by default on every device: on CPU, bf16 - fp32 fell outside the fp32 seed spread
-    /// in issue 10's 3-seed comparison (docs/benchmarks.md), so bf16 is an opt-in.
+    /// fp32 by default, in library runs and `wrizz train` alike, on every device: on the CPU,
+    /// bf16 - fp32 fell outside the fp32 seed spread in issue 10's 3-seed comparison
+    /// (docs/benchmarks.md), so bf16 is an opt-in.
     pub precision: Precision,
     /// Show progress bars (off in tests and when stderr is not a terminal: indicatif hides them).
     pub progress: bool,

@@ -173,10 +173,9 @@ fn notes(side: &Sidecar, cfg: &TrainConfig, labels: (&[LabelFile], &[LabelFile])
     if let Some(info) = &side.resume {
         if info.settings.precision != cfg.precision.name() {
             notes.push(format!(
-                "note: --precision {} (the run: {}): the continuation rounds differently; pass --precision {} to keep the run's",
+                "note: --precision {} (the run: {run}): the continuation rounds differently; pass --precision {run} to keep the run's",
                 cfg.precision.name(),
-                info.settings.precision,
-                info.settings.precision
+                run = info.settings.precision
             ));
         }
     }
@@ -399,6 +398,17 @@ mod tests {
         flags_of_today.best_by = BestBy::Hdr025;
         assert!(mismatches(&old_side, &flags_of_today).is_empty());
         assert_eq!(mismatches(&side, &flags_of_today).len(), 2);
+        // Another precision is accepted, and the note names the flag that keeps the run's.
+        let mut bf16 = cfg.clone();
+        bf16.precision = crate::train::config::Precision::Bf16;
+        let labels = (&side.labels[..], &side.val_labels[..]);
+        let said = notes(&side, &bf16, labels).join("\n");
+        assert!(
+            said.contains("--precision bf16 (the run: fp32)")
+                && said.contains("pass --precision fp32 to keep the run's"),
+            "{said}"
+        );
+        assert!(notes(&side, &cfg, labels).is_empty());
         // More epochs alone is a continuation.
         let mut longer = cfg.clone();
         longer.resume = true;
