@@ -589,3 +589,35 @@ fn compare_precision_in_parallel_children_matches_the_serial_comparison() {
     assert!(again.contains("fp32 seed 0: already trained"), "{again}");
     assert!(!again.contains("in process"), "{again}");
 }
+
+/// `bench-train --device cuda` says what it needs: on a libtorch without CUDA, which build to
+/// use; for the measurements that stay on the CPU, that they do, before measuring anything.
+#[test]
+fn bench_train_on_cuda_says_what_it_needs() {
+    let cpu_only = common::wrizz(&["bench-train", "--device", "cuda", "--profile-loop", "infer"]);
+    let text = common::stderr(&cpu_only);
+    assert!(!cpu_only.status.success(), "{text}");
+    assert!(
+        text.contains("--profile-loop and --stream-images run on the CPU"),
+        "{text}"
+    );
+    if tch::Cuda::is_available() {
+        eprintln!("CUDA is available here: the no-CUDA message is not checked");
+        return;
+    }
+    let o = common::wrizz(&[
+        "bench-train",
+        "--device",
+        "cuda",
+        "--runs",
+        "1",
+        "--steps",
+        "0",
+        "--scenes",
+        "0",
+    ]);
+    let text = common::stderr(&o);
+    assert!(!o.status.success(), "{text}");
+    assert!(text.contains("no CUDA device is usable here"), "{text}");
+    assert!(text.contains("make build-cuda"), "{text}");
+}

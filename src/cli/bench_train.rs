@@ -68,6 +68,11 @@ pub struct Args {
     /// Measure only this precision (default: fp32, then bf16).
     #[arg(long, value_enum)]
     pub precision: Option<crate::train::config::Precision>,
+    /// Where the throughput figures run (--compare-precision, --profile-loop and the streaming
+    /// measurement stay on the CPU). `cuda` needs a wrizz built against a CUDA libtorch (`make
+    /// build-cuda`).
+    #[arg(long, value_enum, default_value_t = crate::train::config::DeviceChoice::Cpu)]
+    pub device: crate::train::config::DeviceChoice,
     /// Print the figures as one JSON object on stdout (gemm_bf16_gflops, net_gflop, infer_ms,
     /// train_img_s, ...); the progress lines go to stderr.
     #[arg(long)]
@@ -124,6 +129,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         tch::get_num_threads(),
         if crate::train::malloc::is_kept() { "kept for reuse" } else { "returned (glibc defaults)" }
     ));
+    let on_cpu_only =
+        args.compare_precision || args.profile_loop.is_some() || args.stream_images.is_some();
+    if on_cpu_only && args.device != crate::train::config::DeviceChoice::Cpu {
+        anyhow::bail!(
+            "--device cuda measures throughput only; --compare-precision, --profile-loop and --stream-images run on the CPU (use `wrizz train --device cuda` for a CUDA run)"
+        );
+    }
+    let device = args.device.resolve()?;
     if args.compare_precision {
         return compare_precision(&args, size);
     }
@@ -151,6 +164,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(p) => vec![p],
             None => vec![Precision::Fp32, Precision::Bf16],
         },
+        device,
     };
     let report = bench::measure(&opts, &say)?;
     if json {

@@ -1,7 +1,8 @@
 //! Throughput measurements behind the hidden `wrizz bench-train` (figures go to
 //! docs/benchmarks.md): the pure training step on ready-made tensors, the end-to-end trainer
 //! (data, augmentation, mean teacher), and batch-1 inference latency with and without BatchNorm
-//! folding, all beside a bf16 GEMM ceiling measured in the same run (`measure`).
+//! folding, all beside a bf16 GEMM ceiling measured in the same run (`measure`). On CUDA
+//! (`Options::device`) the same figures, each timed to the device's completion (`sync`).
 
 use anyhow::Result;
 use std::sync::atomic::AtomicBool;
@@ -10,13 +11,31 @@ use std::time::Instant;
 use tch::nn;
 use tch::{Device, Kind, Tensor};
 
-use super::config::{LossKind, TrainConfig};
+use super::config::{DeviceChoice, LossKind, TrainConfig};
 use super::data::Size;
 use super::fold::{FoldedNet, Infer, Kernels};
 use super::loss::{LossConfig, DEFAULT_SNOW_CLAMP};
 use super::mean_teacher::{self, Networks, StepInput, StepLoss};
 use super::model::{prepare_input, Precision, TravNet};
 pub use crate::cli::bench_train::ProfileLoop;
+
+/// Waits until `device` has finished its queued work: CUDA runs kernels asynchronously, so a
+/// timer must not stop before them. The CPU runs libtorch ops synchronously.
+fn sync(device: Device) {
+    if let Device::Cuda(index) = device {
+        tch::Cuda::synchronize(index as i64);
+    }
+}
+
+/// The side of the square GEMM behind the ceiling: 2048 saturates the CPU's 2 cores, while a GPU
+/// needs a larger product to reach its peak.
+fn gemm_side(device: Device) -> i64 {
+    if device.is_cuda() {
+        8192
+    } else {
+        2048
+    }
+}
 
 pub(super) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -25,13 +44,17 @@ pub(super) fn median(mut v: Vec<f64>) -> f64 {
 
 /// Student, teacher (a copy) and the trainer's own optimizer (resumable state, so pure and end
 /// to end do the same work), with a random batch of `images` images; seeded, so runs compare.
-fn random_step_setup(size: Size, images: i64) -> Result<(Networks, super::adam::Adam, Tensor)> {
+fn random_step_setup(
+    size: Size,
+    images: i64,
+    device: Device,
+) -> Result<(Networks, super::adam::Adam, Tensor)> {
     let _rng = super::torch_rng::seeded(0);
-    let mut nets = Networks::new(Device::Cpu);
+    let mut nets = Networks::new(device);
     nets.copy_student_to_teacher()?;
     let opt = super::adam::Adam::new(&nets.student_vs, 1e-3);
     let (h, w) = (size.height as i64, size.width as i64);
-    let x = Tensor::randn([images, 3, h, w], (Kind::Float, Device::Cpu));
+    let x = Tensor::randn([images, 3, h, w], (Kind::Float, device));
     Ok((nets, opt, x))
 }
 
@@ -40,16 +63,22 @@ fn random_step_setup(size: Size, images: i64) -> Result<(Networks, super::adam::
 /// backward, Adam, EMA), so the end-to-end ratio compares like with like. Steps alternate with
 /// the last decoder stage at full resolution (`TravNet::set_full_res_tail`), timed apart, so the
 /// phase tail's gain is measured side by side under the same load.
-pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) -> Result<PureStep> {
-    let (nets, mut opt, x) = random_step_setup(size, images)?;
+pub fn pure_step(
+    size: Size,
+    images: i64,
+    steps: usize,
+    precision: Precision,
+    device: Device,
+) -> Result<PureStep> {
+    let (nets, mut opt, x) = random_step_setup(size, images, device)?;
     let (h, w) = (size.height as i64, size.width as i64);
     let n = images * h * w;
     let input = StepInput {
         teacher: Some(x.shallow_clone()),
         student: x,
-        index_a: Tensor::randint(n, [64], (Kind::Int64, Device::Cpu)),
-        index_b: Tensor::randint(n, [64], (Kind::Int64, Device::Cpu)),
-        t: Tensor::randint(3, [64], (Kind::Int64, Device::Cpu)) - 1,
+        index_a: Tensor::randint(n, [64], (Kind::Int64, device)),
+        index_b: Tensor::randint(n, [64], (Kind::Int64, device)),
+        t: Tensor::randint(3, [64], (Kind::Int64, device)) - 1,
     };
     let loss = StepLoss {
         pairwise: LossConfig {
@@ -72,6 +101,7 @@ pub fn pure_step(size: Size, images: i64, steps: usize, precision: Precision) ->
         let start = Instant::now();
         let faults_before = super::malloc::page_faults();
         mean_teacher::step(&nets, &mut opt, &input, &loss, (10.0, 0.99));
+        sync(device);
         if k > 1 {
             times[k % 2].push(start.elapsed().as_secs_f64());
             if !full_res {
@@ -102,16 +132,17 @@ pub struct PureStep {
 /// net, the BatchNorm-folded net on ATen's kernels, and (where they work) on oneDNN's fused
 /// ones. They alternate run by run, so load from other processes hits each alike and their
 /// ratios stay meaningful on a shared machine.
-pub fn inference_ms(size: Size, runs: usize, precision: Precision) -> InferenceRow {
+/// `double_value` copies one element to the host, which waits for the device.
+pub fn inference_ms(size: Size, runs: usize, precision: Precision, device: Device) -> InferenceRow {
     let _rng = super::torch_rng::seeded(0);
-    let vs = nn::VarStore::new(Device::Cpu);
+    let vs = nn::VarStore::new(device);
     let net = TravNet::new(&vs.root());
     let aten = FoldedNet::with_kernels(&net, precision, Kernels::Aten);
-    let fused = (Kernels::best(precision, Device::Cpu) == Kernels::Fused)
+    let fused = (Kernels::best(precision, device) == Kernels::Fused)
         .then(|| FoldedNet::with_kernels(&net, precision, Kernels::Fused));
     let x = Tensor::randn(
         [1, 3, size.height as i64, size.width as i64],
-        (Kind::Float, Device::Cpu),
+        (Kind::Float, device),
     );
     let time = |f: &dyn Fn() -> Tensor| {
         let start = Instant::now();
@@ -159,7 +190,13 @@ pub const MAP_TOLERANCE: f64 = 0.05;
 
 /// End-to-end trainer images/s (mean teacher, augmentation, prefetch) on synthetic scenes: the
 /// median over `epochs` epochs.
-pub fn end_to_end(size: Size, scenes: u64, epochs: usize, precision: Precision) -> Result<f64> {
+pub fn end_to_end(
+    size: Size,
+    scenes: u64,
+    epochs: usize,
+    precision: Precision,
+    device: Device,
+) -> Result<f64> {
     let dir = tempfile::tempdir()?;
     let labels = dir.path().join("labels.json");
     let settings = crate::labels::plan::PlanSettings {
@@ -182,6 +219,11 @@ pub fn end_to_end(size: Size, scenes: u64, epochs: usize, precision: Precision) 
     cfg.val_fraction = 0.0;
     cfg.rebalance = false;
     cfg.precision = precision;
+    cfg.device = if device.is_cuda() {
+        DeviceChoice::Cuda
+    } else {
+        DeviceChoice::Cpu
+    };
     let s = super::trainer::train(&cfg, Arc::new(AtomicBool::new(false)), &|m| {
         eprintln!("{m}")
     })?;
@@ -214,7 +256,7 @@ pub fn profile_loop(
             eprintln!(
                 "profile loop: 2 x ({runs} + 1) mean-teacher steps of 16 images, the phase tail and the full-resolution tail alternating"
             );
-            pure_step(size, 16, runs, precision)?;
+            pure_step(size, 16, runs, precision, Device::Cpu)?;
         }
         ProfileLoop::Phases => {
             for (phase, ms) in step_phases(size, 16, runs, precision)? {
@@ -239,7 +281,7 @@ pub fn step_phases(
     steps: usize,
     precision: Precision,
 ) -> Result<Vec<(&'static str, f64)>> {
-    let (nets, mut opt, x) = random_step_setup(size, images)?;
+    let (nets, mut opt, x) = random_step_setup(size, images, Device::Cpu)?;
     let (h, w) = (size.height as i64, size.width as i64);
     let (ia, ib) = (
         Tensor::randint(images * h * w, [64], (Kind::Int64, Device::Cpu)),
@@ -378,15 +420,17 @@ pub fn cache_vs_stream(
 /// GFLOP/s of `runs` n x n x n bf16 matrix products through libtorch (oneDNN, AMX where the CPU
 /// has it), one per sample after a warm-up: the machine's practical ceiling for the convolutions,
 /// which are GEMMs underneath.
-pub fn gemm_bf16_samples(n: i64, runs: usize) -> Vec<f64> {
-    let opts = (Kind::BFloat16, Device::Cpu);
+pub fn gemm_bf16_samples(n: i64, runs: usize, device: Device) -> Vec<f64> {
+    let opts = (Kind::BFloat16, device);
     let (a, b) = (Tensor::randn([n, n], opts), Tensor::randn([n, n], opts));
     let flop = 2.0 * (n as f64).powi(3);
     let _ = a.matmul(&b);
+    sync(device);
     (0..runs)
         .map(|_| {
             let start = Instant::now();
             let c = a.matmul(&b);
+            sync(device);
             let seconds = start.elapsed().as_secs_f64();
             drop(c);
             flop / seconds / 1e9
@@ -405,6 +449,8 @@ pub struct Options {
     /// Synthetic scenes of the end-to-end run (0 skips it).
     pub scenes: u64,
     pub precisions: Vec<Precision>,
+    /// Where everything runs, the GEMM ceiling included.
+    pub device: Device,
 }
 
 /// Batch-1 inference medians of one precision.
@@ -441,6 +487,8 @@ pub struct TrainingRow {
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Report {
     pub size: String,
+    /// "cpu" or "cuda".
+    pub device: String,
     pub threads: i64,
     /// Whether glibc kept freed memory for reuse (`train::malloc`; off with WRIZZ_MALLOC=default).
     pub malloc_kept: bool,
@@ -474,30 +522,42 @@ pub const END_TO_END_EPOCHS: usize = 3;
 pub const TRAIN_PASSES_PER_IMAGE: f64 = 4.0;
 
 /// How a precision computes, for the printed lines.
-fn layout(p: Precision) -> &'static str {
+fn layout(p: Precision, device: Device) -> &'static str {
     match p {
+        // As `prepare_input` feeds them: CUDA trains fp32 in NCHW, as the reference does.
+        Precision::Fp32 if device.is_cuda() => "fp32 NCHW",
         Precision::Fp32 => "fp32 channels-last",
         Precision::Bf16 => "bf16 channels-last",
     }
 }
 
+fn device_name(device: Device) -> &'static str {
+    if device.is_cuda() {
+        "cuda"
+    } else {
+        "cpu"
+    }
+}
+
 /// Runs the measurements of `opts`, telling `say` each figure as it comes.
 pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
-    let size = opts.size;
+    let (size, device) = (opts.size, opts.device);
+    let side = gemm_side(device);
     let net_gflop = {
         let vs = nn::VarStore::new(Device::Cpu);
         TravNet::new(&vs.root()).forward_gflop(size.height as i64, size.width as i64)
     };
-    let mut gemm = gemm_bf16_samples(2048, 5);
+    let mut gemm = gemm_bf16_samples(side, 5, device);
     say(format!(
-        "bf16 GEMM ceiling (2048^3 matmul): {:.0} GFLOP/s; TravNet forward at {size}: {net_gflop:.2} GFLOP",
+        "bf16 GEMM ceiling ({side}^3 matmul on {}): {:.0} GFLOP/s; TravNet forward at {size}: {net_gflop:.2} GFLOP",
+        device_name(device),
         median(gemm.clone())
     ));
     let mut inference = Vec::new();
     let mut training = Vec::new();
     for &p in &opts.precisions {
-        let t = inference_ms(size, opts.runs, p);
-        gemm.extend(gemm_bf16_samples(2048, 3));
+        let t = inference_ms(size, opts.runs, p, device);
+        gemm.extend(gemm_bf16_samples(side, 3, device));
         let ceiling = median(gemm.clone());
         let share = |ms: f64| 100.0 * net_gflop / (ms / 1000.0) / ceiling;
         let fused = match (t.folded_fused_ms, t.folded_fused_max_diff, t.folded_fused_full_res_tail_ms) {
@@ -511,7 +571,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         };
         say(format!(
             "batch-1 inference {} {size}: unfolded {:.1} ms, BatchNorm folded {:.1} ms ({:.2}x; {:.0}% of the GEMM ceiling; max map diff from fp32 {:.4}){fused}; medians of {}, alternating",
-            layout(p),
+            layout(p, device),
             t.unfolded_ms,
             t.folded_ms,
             t.unfolded_ms / t.folded_ms,
@@ -527,25 +587,25 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
             img_s: pure,
             full_res_tail_img_s: pure_full,
             page_faults,
-        } = pure_step(size, 16, opts.steps, p)?;
-        gemm.extend(gemm_bf16_samples(2048, 3));
+        } = pure_step(size, 16, opts.steps, p, device)?;
+        gemm.extend(gemm_bf16_samples(side, 3, device));
         let of_ceiling = |img_s: f64, gemm: &[f64]| {
             img_s * TRAIN_PASSES_PER_IMAGE * net_gflop / median(gemm.to_vec())
         };
         say(format!(
             "pure training step {} {size}, 16 images: {pure:.2} img/s (median of {}; {:.0}% of the GEMM ceiling; {page_faults:.0} page faults a step; {:.2}x the same with the last stage at full resolution, {pure_full:.2} img/s, alternating)",
-            layout(p),
+            layout(p, device),
             opts.steps,
             100.0 * of_ceiling(pure, &gemm),
             pure / pure_full
         ));
         let mut e2e = None;
         if opts.scenes > 0 {
-            let rate = end_to_end(size, opts.scenes, END_TO_END_EPOCHS, p)?;
-            gemm.extend(gemm_bf16_samples(2048, 3));
+            let rate = end_to_end(size, opts.scenes, END_TO_END_EPOCHS, p, device)?;
+            gemm.extend(gemm_bf16_samples(side, 3, device));
             say(format!(
                 "end-to-end trainer {}, mean teacher, {size}: {rate:.2} img/s (median of {END_TO_END_EPOCHS} epochs; {:.0}% of pure, {:.0}% of the GEMM ceiling)",
-                layout(p),
+                layout(p, device),
                 100.0 * rate / pure,
                 100.0 * of_ceiling(rate, &gemm)
             ));
@@ -583,6 +643,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     ));
     Ok(Report {
         size: size.to_string(),
+        device: device_name(device).into(),
         threads: tch::get_num_threads() as i64,
         malloc_kept: super::malloc::is_kept(),
         gemm_bf16_gflops: ceiling,
@@ -612,6 +673,7 @@ mod tests {
             steps: 1,
             scenes: 2,
             precisions: vec![Precision::Fp32],
+            device: Device::Cpu,
         };
         let report = measure(&opts, &|_| {}).unwrap();
         let json = serde_json::to_value(&report).unwrap();
@@ -623,6 +685,7 @@ mod tests {
         let want = TravNet::new(&vs.root()).forward_gflop(32, 48);
         assert_eq!(json["net_gflop"].as_f64(), Some(want));
         assert_eq!(json["size"], "32x48");
+        assert_eq!(json["device"], "cpu");
         assert_eq!(json["inference"][0]["precision"], "fp32");
         // Both folded paths ran, beside each other, and agree with fp32.
         let row = &json["inference"][0];

@@ -166,7 +166,7 @@ impl DeviceChoice {
             DeviceChoice::Cpu => Ok(tch::Device::Cpu),
             DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
             DeviceChoice::Cuda => bail!(
-                "--device cuda: no CUDA device is usable by this libtorch (the bundled one is CPU-only; point LIBTORCH at a CUDA build and rebuild)"
+                "--device cuda: no CUDA device is usable here: either this wrizz is the CPU-only default build (`make build-cuda` builds target/cuda/release/wrizz against a CUDA libtorch), or this machine has no NVIDIA GPU and driver"
             ),
         }
     }

@@ -35,13 +35,16 @@ impl Kernels {
     /// The fastest set that works for `precision` on `device`: `Fused` on a CPU where
     /// `onednn::works_for` passes (checked once per precision and process), else `Aten`.
     pub fn best(precision: Precision, device: Device) -> Kernels {
+        if device != Device::Cpu {
+            return Kernels::Aten;
+        }
         static FP32: OnceLock<bool> = OnceLock::new();
         static BF16: OnceLock<bool> = OnceLock::new();
         let works = match precision {
             Precision::Fp32 => FP32.get_or_init(|| onednn::works_for(Kind::Float)),
             Precision::Bf16 => BF16.get_or_init(|| onednn::works_for(Kind::BFloat16)),
         };
-        if device == Device::Cpu && *works {
+        if *works {
             Kernels::Fused
         } else {
             Kernels::Aten
@@ -433,6 +436,14 @@ mod tests {
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
         (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn the_fused_cpu_kernels_are_never_picked_for_cuda() {
+        // No CUDA call is made: `best` decides by the device alone before any self-check.
+        for p in [Precision::Fp32, Precision::Bf16] {
+            assert_eq!(Kernels::best(p, Device::Cuda(0)), Kernels::Aten);
+        }
     }
 
     /// Both kernel sets; the fused one must be what `FoldedNet::new` picks here, or its tests

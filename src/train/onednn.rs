@@ -57,8 +57,32 @@ extern "C" {
         unary_algorithm: *const *const c_char,
         ret0: *mut *mut C_tensor,
     ) -> i32;
+}
 
-    fn torch_exception_get_what_without_backtrace() -> *const c_char;
+/// The text of this thread's last libtorch C-shim error. Looked up when needed rather than
+/// linked: libtorch added `torch_exception_get_what_without_backtrace` in 2.13, and a binary
+/// that names it neither links against nor starts on an older one (the 2.11 build of
+/// scripts/gpu-bundle.sh).
+fn last_shim_error() -> String {
+    type What = unsafe extern "C" fn() -> *const c_char;
+    // SAFETY: dlsym with a NUL-terminated name; the symbol, where it exists, has this signature
+    // (torch/csrc/stable/c/shim.h), and its text is copied at once.
+    unsafe {
+        let sym = libc::dlsym(
+            libc::RTLD_DEFAULT,
+            c"torch_exception_get_what_without_backtrace".as_ptr(),
+        );
+        if sym.is_null() {
+            return String::from("no message from this libtorch");
+        }
+        let what: What = std::mem::transmute::<*mut libc::c_void, What>(sym);
+        let p = what();
+        if p.is_null() {
+            String::from("no message")
+        } else {
+            CStr::from_ptr(p).to_string_lossy().into_owned()
+        }
+    }
 }
 
 /// What runs on the convolution's output before it is written.
@@ -186,16 +210,7 @@ impl PackedConv {
             }
         };
         if status != 0 || out.is_null() {
-            // SAFETY: libtorch keeps the last exception's text per thread; copied at once.
-            let what = unsafe {
-                let p = torch_exception_get_what_without_backtrace();
-                if p.is_null() {
-                    String::from("no message")
-                } else {
-                    CStr::from_ptr(p).to_string_lossy().into_owned()
-                }
-            };
-            bail!("oneDNN fused convolution failed: {what}");
+            bail!("oneDNN fused convolution failed: {}", last_shim_error());
         }
         // SAFETY: `out` is a fresh heap at::Tensor (see above), owned from here on.
         Ok(unsafe { Tensor::from_ptr(out) })
@@ -328,5 +343,7 @@ mod tests {
             err.to_string().contains("oneDNN fused convolution failed"),
             "{err}"
         );
+        // libtorch 2.13's own text, found at run time (`last_shim_error`).
+        assert!(!err.to_string().contains("no message"), "{err}");
     }
 }
