@@ -19,7 +19,8 @@
 #      tau, and the teacher better than a flat map;
 #   3. predicts the same images on CUDA and on the CPU: maps within 0.05 (--format npy);
 #   4. runs `bench-train --device cuda --json` at 240x424: batch-1 latency in fp32 and bf16,
-#      training img/s, and the GEMM ceiling, for docs/benchmarks.md.
+#      training img/s, and the GEMM ceiling, then the step's phases in both precisions
+#      (`--profile-loop phases`), for docs/benchmarks.md.
 # A failed step is reported and the others still run (2 and 3 need 1); the exit status is 1 if
 # any failed. Everything it measures lands in OUT_DIR (default $OUT, else /tmp/gpu-check).
 set -euo pipefail
@@ -34,10 +35,10 @@ say() { echo "gpu-check: $*"; }
 fail() { echo "gpu-check: FAILED: $*"; exit 1; }
 
 if [ "$rehearse" = 1 ]; then
-  dev=cpu bin="${WRIZZ_GPU_BIN:-target/release/wrizz}" size=64x112 scenes=12 epochs=2 bench=(--size 64x112 --runs 3 --steps 1 --scenes 4)
+  dev=cpu bin="${WRIZZ_GPU_BIN:-target/release/wrizz}" size=64x112 scenes=12 epochs=2 bench=(--size 64x112 --runs 3 --steps 1 --scenes 4) phases=(--size 64x112 --runs 1)
   say "rehearsal: every step on the CPU with $bin, at $size"
 else
-  dev=cuda size=240x424 scenes=96 epochs=12 bench=(--runs 50 --steps 10 --scenes 64)
+  dev=cuda size=240x424 scenes=96 epochs=12 bench=(--runs 50 --steps 10 --scenes 64) phases=(--runs 5)
   torch_version=$(python3 -c 'import torch; print(torch.__version__.split("+")[0])') ||
     fail "python3 has no PyTorch here: its CUDA libraries are what wrizz loads"
   bin="${WRIZZ_GPU_BIN:-.gpu/wrizz-$torch_version}"
@@ -125,6 +126,13 @@ for row in r["inference"]:
 for row in r["training"]:
     print(f"gpu-check:    {row['precision']}: pure step {row['pure_img_s']:.1f} img/s, end to end {row['end_to_end_img_s']:.1f} img/s")
 PY
+  # The step by phase (forwards, backward, Adam, EMA): the profile that runs on a GPU machine
+  # without perf.
+  for p in fp32 bf16; do
+    "$bin" bench-train --device "$dev" "${phases[@]}" --profile-loop phases --precision "$p" \
+      > "$out/phases-$dev-$p.txt"
+    sed "s/^/gpu-check:    $p /" "$out/phases-$dev-$p.txt"
+  done
 }
 
 # Each step in a subshell with -e, so that one failing ends that step alone.

@@ -598,7 +598,7 @@ fn bench_train_on_cuda_says_what_it_needs() {
     let text = common::stderr(&cpu_only);
     assert!(!cpu_only.status.success(), "{text}");
     assert!(
-        text.contains("--profile-loop and --stream-images run on the CPU"),
+        text.contains("--profile-loop infer|step and --stream-images run on the CPU"),
         "{text}"
     );
     if tch::Cuda::is_available() {

@@ -68,9 +68,9 @@ pub struct Args {
     /// Measure only this precision (default: fp32, then bf16).
     #[arg(long, value_enum)]
     pub precision: Option<crate::train::config::Precision>,
-    /// Where the throughput figures run (--compare-precision, --profile-loop and the streaming
-    /// measurement stay on the CPU). `cuda` needs a wrizz built against a CUDA libtorch (`make
-    /// build-cuda`).
+    /// Where the throughput figures and `--profile-loop phases` run (--compare-precision, the
+    /// perf loops and the streaming measurement stay on the CPU). `cuda` needs a wrizz built
+    /// against a CUDA libtorch (`make build-cuda`).
     #[arg(long, value_enum, default_value_t = crate::train::config::DeviceChoice::Cpu)]
     pub device: crate::train::config::DeviceChoice,
     /// Print the figures as one JSON object on stdout (gemm_bf16_gflops, net_gflop, infer_ms,
@@ -129,11 +129,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         tch::get_num_threads(),
         if crate::train::malloc::is_kept() { "kept for reuse" } else { "returned (glibc defaults)" }
     ));
-    let on_cpu_only =
-        args.compare_precision || args.profile_loop.is_some() || args.stream_images.is_some();
+    // `--profile-loop phases` times on CUDA too; the perf loops and the rest are CPU work.
+    let on_cpu_only = args.compare_precision
+        || matches!(
+            args.profile_loop,
+            Some(ProfileLoop::Infer | ProfileLoop::Step)
+        )
+        || args.stream_images.is_some();
     if on_cpu_only && args.device != crate::train::config::DeviceChoice::Cpu {
         anyhow::bail!(
-            "--device cuda measures throughput only; --compare-precision, --profile-loop and --stream-images run on the CPU (use `wrizz train --device cuda` for a CUDA run)"
+            "--device cuda measures throughput and `--profile-loop phases` only; --compare-precision, --profile-loop infer|step and --stream-images run on the CPU (use `wrizz train --device cuda` for a CUDA run)"
         );
     }
     let device = args.device.resolve()?;
@@ -142,7 +147,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(what) = args.profile_loop {
         let p = args.precision.unwrap_or(Precision::Bf16);
-        return bench::profile_loop(what, size, args.runs, p);
+        return bench::profile_loop(what, size, args.runs, p, device);
     }
     if let (Some(images), Some(labels)) = (&args.stream_images, &args.stream_labels) {
         let p = args.precision.unwrap_or(Precision::Bf16);

@@ -231,12 +231,14 @@ pub fn end_to_end(
 }
 
 /// Runs `what` `runs` times at `size` in `precision` after one warm-up, printing only a line at
-/// the start and the end (so a profiler's samples between them are the loop's).
+/// the start and the end (so a profiler's samples between them are the loop's). The perf loops
+/// (`Infer`, `Step`) run on the CPU; `Phases` times on `device`.
 pub fn profile_loop(
     what: ProfileLoop,
     size: Size,
     runs: usize,
     precision: Precision,
+    device: Device,
 ) -> Result<()> {
     let _rng = super::torch_rng::seeded(0);
     let (h, w) = (size.height as i64, size.width as i64);
@@ -259,8 +261,8 @@ pub fn profile_loop(
             pure_step(size, 16, runs, precision, Device::Cpu)?;
         }
         ProfileLoop::Phases => {
-            for (phase, ms) in step_phases(size, 16, runs, precision)? {
-                println!("{phase}: {ms:.0} ms (median of {runs}, 16 images)");
+            for (phase, ms) in step_phases(size, 16, runs, precision, device)? {
+                println!("{phase}: {ms:.1} ms (median of {runs}, 16 images)");
             }
         }
     }
@@ -272,7 +274,8 @@ pub fn profile_loop(
 }
 
 /// Median milliseconds of each phase of a mean-teacher step on `images` random images, timed
-/// one after another (the CPU runs libtorch ops synchronously, so each phase's time is its own):
+/// one after another (the CPU runs libtorch ops synchronously, and CUDA is synced at each mark,
+/// so each phase's time is its own):
 /// student forward, teacher forward, losses, backward, Adam, EMA. The same calls as
 /// `mean_teacher::step`, taken apart; a profile by phase rather than by operator.
 pub fn step_phases(
@@ -280,14 +283,15 @@ pub fn step_phases(
     images: i64,
     steps: usize,
     precision: Precision,
+    device: Device,
 ) -> Result<Vec<(&'static str, f64)>> {
-    let (nets, mut opt, x) = random_step_setup(size, images, Device::Cpu)?;
+    let (nets, mut opt, x) = random_step_setup(size, images, device)?;
     let (h, w) = (size.height as i64, size.width as i64);
     let (ia, ib) = (
-        Tensor::randint(images * h * w, [64], (Kind::Int64, Device::Cpu)),
-        Tensor::randint(images * h * w, [64], (Kind::Int64, Device::Cpu)),
+        Tensor::randint(images * h * w, [64], (Kind::Int64, device)),
+        Tensor::randint(images * h * w, [64], (Kind::Int64, device)),
     );
-    let t = Tensor::randint(3, [64], (Kind::Int64, Device::Cpu)) - 1;
+    let t = Tensor::randint(3, [64], (Kind::Int64, device)) - 1;
     let pairwise = LossConfig {
         kind: LossKind::Rizz,
         margin: 0.5,
@@ -306,6 +310,7 @@ pub fn step_phases(
         let mut lap = Vec::new();
         let mut clock = Instant::now();
         let mut mark = |lap: &mut Vec<f64>| {
+            sync(device);
             lap.push(clock.elapsed().as_secs_f64() * 1000.0);
             clock = Instant::now();
         };
@@ -713,6 +718,31 @@ mod tests {
         for key in ["pure_img_s", "pure_full_res_tail_img_s"] {
             let v = json["training"][0][key].as_f64();
             assert!(v.is_some_and(|v| v > 0.0), "{key}: {v:?}");
+        }
+    }
+
+    #[test]
+    fn step_phases_times_each_phase_of_a_step() {
+        let size = Size {
+            height: 32,
+            width: 48,
+        };
+        let phases = step_phases(size, 2, 1, Precision::Fp32, Device::Cpu).unwrap();
+        let names: Vec<_> = phases.iter().map(|(name, _)| *name).collect();
+        assert_eq!(
+            names,
+            [
+                "student forward",
+                "teacher forward",
+                "losses",
+                "backward",
+                "Adam",
+                "EMA"
+            ]
+        );
+        // Every phase does work: a phase that times nothing would read 0 ms here.
+        for (name, ms) in phases {
+            assert!(ms > 0.0, "{name}: {ms} ms");
         }
     }
 }
