@@ -11,8 +11,7 @@
 # It needs .gpu/wrizz-VERSION for that PyTorch's VERSION, which `scripts/gpu-bundle.sh VERSION`
 # builds beside the checkout (stripped, about 10 MB: small enough to carry to a machine that
 # reaches no network; it loads that machine's torch libraries). A device session carries it
-# (`carry: [".gpu/wrizz-2.11.0"]`, say) and runs `scripts/gpu-check.sh` as one command. It then,
-# failing loudly at the first check that does not hold:
+# (`carry: [".gpu/wrizz-2.11.0"]`, say) and runs `scripts/gpu-check.sh` as one command. It then:
 #   1. trains a mean-teacher run with --device cuda on synthetic scenes (fp32, the CUDA default,
 #      12 epochs of 96 scenes at 240x424), and a short bf16 one;
 #   2. scores the CUDA-trained checkpoint on CUDA and on the CPU: HDR equal within 0.01 at every
