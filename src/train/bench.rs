@@ -219,11 +219,7 @@ pub fn end_to_end(
     cfg.val_fraction = 0.0;
     cfg.rebalance = false;
     cfg.precision = precision;
-    cfg.device = if device.is_cuda() {
-        DeviceChoice::Cuda
-    } else {
-        DeviceChoice::Cpu
-    };
+    cfg.device = DeviceChoice::of(device);
     let s = super::trainer::train(&cfg, Arc::new(AtomicBool::new(false)), &|m| {
         eprintln!("{m}")
     })?;
@@ -536,14 +532,6 @@ fn layout(p: Precision, device: Device) -> &'static str {
     }
 }
 
-fn device_name(device: Device) -> &'static str {
-    if device.is_cuda() {
-        "cuda"
-    } else {
-        "cpu"
-    }
-}
-
 /// Runs the measurements of `opts`, telling `say` each figure as it comes.
 pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     let (size, device) = (opts.size, opts.device);
@@ -555,7 +543,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     let mut gemm = gemm_bf16_samples(side, 5, device);
     say(format!(
         "bf16 GEMM ceiling ({side}^3 matmul on {}): {:.0} GFLOP/s; TravNet forward at {size}: {net_gflop:.2} GFLOP",
-        device_name(device),
+        DeviceChoice::of(device).name(),
         median(gemm.clone())
     ));
     let mut inference = Vec::new();
@@ -648,7 +636,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     ));
     Ok(Report {
         size: size.to_string(),
-        device: device_name(device).into(),
+        device: DeviceChoice::of(device).name().into(),
         threads: tch::get_num_threads() as i64,
         malloc_kept: super::malloc::is_kept(),
         gemm_bf16_gflops: ceiling,

@@ -158,8 +158,27 @@ pub enum DeviceChoice {
     Cuda,
 }
 
+impl DeviceChoice {
+    /// As `--device` spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceChoice::Cpu => "cpu",
+            DeviceChoice::Cuda => "cuda",
+        }
+    }
+}
+
 #[cfg(feature = "train")]
 impl DeviceChoice {
+    /// The choice a resolved device came from.
+    pub fn of(device: tch::Device) -> DeviceChoice {
+        if device.is_cuda() {
+            DeviceChoice::Cuda
+        } else {
+            DeviceChoice::Cpu
+        }
+    }
+
     /// The libtorch device, or an error saying why CUDA is not usable.
     pub fn resolve(self) -> Result<tch::Device> {
         match self {
@@ -344,6 +363,16 @@ mod tests {
         for p in Precision::value_variants() {
             assert_eq!(p.name(), flag(&|| p.to_possible_value()));
         }
+        for d in DeviceChoice::value_variants() {
+            assert_eq!(d.name(), flag(&|| d.to_possible_value()));
+        }
+    }
+
+    #[cfg(feature = "train")]
+    #[test]
+    fn a_resolved_device_maps_back_to_its_choice() {
+        assert_eq!(DeviceChoice::of(tch::Device::Cpu), DeviceChoice::Cpu);
+        assert_eq!(DeviceChoice::of(tch::Device::Cuda(0)), DeviceChoice::Cuda);
     }
 
     #[test]
