@@ -275,10 +275,35 @@ impl PhaseTail {
     /// height and width.
     fn run(&self, xs: &Tensor, k: Kernels) -> Tensor {
         let y = self.conv.run(xs, Epilogue::Relu, None, k);
-        self.head
-            .run(&y, Epilogue::Sigmoid, None, k)
-            .pixel_shuffle(2)
+        pixel_shuffle_2(&self.head.run(&y, Epilogue::Sigmoid, None, k))
     }
+}
+
+/// `pixel_shuffle(2)`, for a channels-last map as one permuted copy of element pairs. Output
+/// pixels (2i+a, 2j) and (2i+a, 2j+1) are adjacent both in the input's channels and in the
+/// output's row, so each pair moves as one 32-bit (bf16) or 64-bit (fp32) element, and the
+/// copy's inner loop runs along a row. ATen's channels-last kernel moves one element at a
+/// time: 0.27 ms against 0.11 ms for the head's 4 channels at 120x212 in bf16
+/// (docs/benchmarks.md). Anything else goes to `pixel_shuffle`.
+fn pixel_shuffle_2(h: &Tensor) -> Tensor {
+    let pair = match h.kind() {
+        Kind::BFloat16 => Kind::Int,
+        Kind::Float => Kind::Int64,
+        _ => return h.pixel_shuffle(2),
+    };
+    let s = h.size();
+    let nhwc = h.permute([0, 2, 3, 1]);
+    if s.len() != 4 || s[1] % 4 != 0 || !nhwc.is_contiguous() {
+        return h.pixel_shuffle(2);
+    }
+    let (n, c, hh, wh) = (s[0], s[1] / 4, s[2], s[3]);
+    // Channel 4k + 2a + b holds output pixel (2i+a, 2j+b) of map k: as pairs, [n, hh, wh, k, a].
+    nhwc.view_dtype(pair)
+        .view([n, hh, wh, c, 2])
+        .permute([0, 3, 1, 4, 2])
+        .contiguous()
+        .view_dtype(h.kind())
+        .view([n, c, 2 * hh, 2 * wh])
 }
 
 impl FoldedNet {
@@ -436,6 +461,23 @@ mod tests {
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
         (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn pairs_shuffle_like_pixel_shuffle() {
+        let opts = (Kind::Float, Device::Cpu);
+        for kind in [Kind::Float, Kind::BFloat16] {
+            for (n, c4, h, w) in [(1, 4, 5, 7), (2, 12, 3, 4)] {
+                let x = Tensor::randn([n, c4, h, w], opts).to_kind(kind);
+                let want = x.pixel_shuffle(2);
+                for input in [channels_last(&x), x.shallow_clone()] {
+                    let got = pixel_shuffle_2(&input);
+                    assert_eq!(got.size(), want.size());
+                    assert_eq!(got.kind(), kind);
+                    assert!(got.equal(&want), "{kind:?} {:?}", input.stride());
+                }
+            }
+        }
     }
 
     #[test]
