@@ -93,6 +93,13 @@ fn merge_counts_resolves_conflicts_and_is_idempotent() {
     let drop = t.path().join("drop.json");
     ok(&["merge", s(&shards), "-o", s(&drop), "--conflicts", "drop"]);
     assert_eq!(read_labels_file(&drop).unwrap().len(), 9);
+
+    // A shard's name for the merged file is refused before anything is written, since every
+    // reader would then take it for a shard.
+    let misnamed = t.path().join("merged.jsonl");
+    let e = fails(&["merge", s(&shards), "-o", s(&misnamed)]);
+    assert!(e.contains("name it .json"), "{e}");
+    assert!(!misnamed.exists());
 }
 
 #[test]

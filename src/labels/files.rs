@@ -73,13 +73,41 @@ pub fn load_labels<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<PairLabel>> {
         .collect())
 }
 
+/// Whether `bytes` begin as a labels file does: a first line that opens a JSON object naming
+/// `LABELS_KIND`. No shard line does (a shard line's `kind` is `intra` or `cross`), so this
+/// tells apart a labels file that was given a shard's `.jsonl` name.
+pub fn starts_as_labels_file(bytes: &[u8]) -> bool {
+    let first = bytes.split(|&b| b == b'\n').next().unwrap_or_default();
+    let first = first.trim_ascii();
+    first.starts_with(b"{")
+        && memchr::memmem::find(first, format!("\"{LABELS_KIND}\"").as_bytes()).is_some()
+}
+
+/// `starts_as_labels_file` on the first bytes of the file at `path` (false if unreadable: the
+/// caller's own read then reports why).
+pub fn opens_as_labels_file(path: &Path) -> bool {
+    use std::io::Read;
+    let mut head = [0u8; 512];
+    let Ok(mut f) = std::fs::File::open(path) else {
+        return false;
+    };
+    let n = f.read(&mut head).unwrap_or(0);
+    starts_as_labels_file(&head[..n])
+}
+
+fn is_shard_name(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case(SHARD_EXTENSION))
+}
+
 fn load_one(path: &Path) -> Result<LabelSource> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase());
     match ext.as_deref() {
-        Some(SHARD_EXTENSION) => {
+        Some(SHARD_EXTENSION) if !opens_as_labels_file(path) => {
             let mut s = shard::read_shard(path)?;
             let warnings = std::mem::take(&mut s.warnings);
             Ok(LabelSource {
@@ -250,8 +278,16 @@ pub fn encode_label(out: &mut Vec<u8>, l: &PairLabel) {
     out.push(b'}');
 }
 
-/// Writes a labels file atomically.
+/// Writes a labels file atomically. A `.jsonl` name is refused: wrizz reads `.jsonl` files as
+/// shards, one record per line, and a labels file is one JSON document.
 pub fn write_labels_file(path: &Path, labels: &[PairLabel]) -> Result<()> {
+    if is_shard_name(path) {
+        bail!(
+            "{}: .{SHARD_EXTENSION} names a label shard (one record per line), and a labels file is one JSON document; name it .json, e.g. {}",
+            path.display(),
+            path.with_extension("json").display()
+        );
+    }
     crate::fsio::write_atomic_parts(path, &encode_labels_file_parts(labels))
         .with_context(|| format!("writing labels to {}", path.display()))
 }
@@ -330,8 +366,46 @@ mod tests {
     }
 
     #[test]
-    fn training_labels_leave_repeat_answers_out() {
+    fn a_labels_file_named_like_a_shard_is_read_as_what_it_is() {
         let dir = tempfile::tempdir().unwrap();
+        let label = sample_label();
+        let json = dir.path().join("merged.json");
+        write_labels_file(&json, std::slice::from_ref(&label)).unwrap();
+
+        // Writing one under a shard's name is refused, naming the fix.
+        let jsonl = dir.path().join("merged.jsonl");
+        let e = write_labels_file(&jsonl, &[]).unwrap_err().to_string();
+        assert!(
+            e.contains("merged.jsonl") && e.ends_with("merged.json"),
+            "{e}"
+        );
+        assert!(!jsonl.exists());
+
+        // One that got such a name anyway (renamed, or from an older wrizz) still loads as a
+        // labels file...
+        std::fs::copy(&json, &jsonl).unwrap();
+        let sources = load_label_files(&[&jsonl]).unwrap();
+        assert_eq!(sources[0].kind, SourceKind::LabelsFile);
+        assert_eq!(sources[0].labels, vec![label]);
+        // ...and where only shards belong (the labeler's shard directory) it is named for what
+        // it is, not reported as a bad shard line.
+        let e = super::shard::read_shard(&jsonl).unwrap_err().to_string();
+        assert!(
+            e.contains("a labels file") && e.contains(".json name"),
+            "{e}"
+        );
+        // A shard still reads as a shard.
+        let mut w = super::shard::ShardWriter::create(dir.path(), "ann").unwrap();
+        w.append(&Record::Label(sample_label())).unwrap();
+        let shard = w.path().to_path_buf();
+        drop(w);
+        assert_eq!(
+            load_label_files(&[&shard]).unwrap()[0].kind,
+            SourceKind::Shard
+        );
+    }
+
+    fn sample_label() -> PairLabel {
         let ep = |x: u32| Endpoint {
             image: "a.png".into(),
             x,
@@ -340,7 +414,7 @@ mod tests {
             h: 8,
             fp: "sha256:0f".into(),
         };
-        let first = PairLabel {
+        PairLabel {
             pair: PairId::of("a.png", Point::new(0, 1), "a.png", Point::new(5, 1)),
             kind: PairKind::Intra,
             a: ep(0),
@@ -350,7 +424,13 @@ mod tests {
             time: "2026-12-13T06:00:00.123Z".into(),
             shown_ms: 900,
             repeat: false,
-        };
+        }
+    }
+
+    #[test]
+    fn training_labels_leave_repeat_answers_out() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = sample_label();
         let again = PairLabel {
             answer: Answer::Ordinal(Ordinal::Equal),
             time: "2026-12-13T06:01:00.123Z".into(),

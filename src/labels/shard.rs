@@ -215,6 +215,10 @@ fn parse_lines(
                 "{}:{line_no}: torn last line (a write interrupted by a crash); skipped",
                 path.display()
             )),
+            Err(_) if line_no == 1 && super::files::starts_as_labels_file(bytes) => bail!(
+                "{}: a labels file (as `wrizz merge` and `wrizz import` write), where a shard was expected; give it a .json name, and keep it out of shard directories",
+                path.display()
+            ),
             Err(why) => {
                 let msg = format!("{}:{line_no}: {why}", path.display());
                 match errors.as_deref_mut() {
