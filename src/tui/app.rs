@@ -280,6 +280,21 @@ impl State {
         }
     }
 
+    /// The first image of the pair on screen that failed to load (corrupt, missing, changed
+    /// since planning), if any: failed now, or failed before and not shown since (a reviewed
+    /// pair's image is decoded again, and until then only its earlier failure is known).
+    fn unshowable_image(&self) -> Option<String> {
+        let shown = self.shown()?;
+        [&shown.pair.a.image, &shown.pair.b.image]
+            .into_iter()
+            .find(|name| match self.images.get(name.as_str()) {
+                Some(ImageSlot::Failed(_)) => true,
+                Some(ImageSlot::Ready(_)) => false,
+                Some(ImageSlot::Loading) | None => self.bad_images.contains_key(name.as_str()),
+            })
+            .cloned()
+    }
+
     /// The front pending pair once it may be shown: claimed, or claims are off.
     fn front(&self) -> Option<&Pending> {
         self.pending.front().filter(|p| p.claimed || !self.claims)
@@ -468,6 +483,11 @@ impl State {
         // Any answer closes the help screen rather than labeling a pair the user could not see.
         if self.help {
             self.help = false;
+            return vec![];
+        }
+        // A pair with an image that cannot be shown cannot be judged: only a skip labels it.
+        if let (Answer::Ordinal(_), Some(bad)) = (answer, self.unshowable_image()) {
+            self.message = Some(format!("{bad} cannot be shown: x skips this pair"));
             return vec![];
         }
         match self.view {

@@ -160,6 +160,31 @@ fn pairs_labeled_elsewhere_are_dropped_but_not_the_one_on_screen() {
 }
 
 #[test]
+fn a_pair_whose_image_failed_takes_only_a_skip() {
+    let mut s = state(3);
+    s.set_image("img0.png", ImageSlot::Failed("img0.png: corrupt".into()));
+    for key in [A, B, EQ] {
+        assert!(appended(&s.update(key, &at(500))).is_empty());
+        assert!(s.message.as_deref().unwrap().contains("x skips this pair"));
+    }
+    assert_eq!(s.shown().unwrap().pair.a.image, "img0.png");
+    let fx = s.update(Action::Answer(Answer::Skip), &at(900));
+    match appended(&fx)[..] {
+        [Record::Label(l)] => {
+            assert_eq!((l.answer, l.a.image.as_str()), (Answer::Skip, "img0.png"))
+        }
+        ref other => panic!("{other:?}"),
+    }
+    // The next pair's images are fine, so it takes any answer; reviewing the skipped pair
+    // cannot turn the skip into a judgement either.
+    assert_eq!(appended(&s.update(A, &at(1500))).len(), 1);
+    s.update(Action::Back, &at(1600));
+    s.update(Action::Back, &at(1700));
+    assert_eq!(s.shown().unwrap().pair.a.image, "img0.png");
+    assert!(appended(&s.update(B, &at(1800))).is_empty());
+}
+
+#[test]
 fn rate_eta_and_wanted_images() {
     let mut s = state(4);
     assert_eq!(s.rate_per_min(1000), None);
