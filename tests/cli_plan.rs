@@ -137,9 +137,45 @@ fn bad_input_is_one_clear_error() {
     let err = fails(&["plan", s(&empty), "-o", s(&out), "--bottom-bias", "2"]);
     assert!(err.contains("--bottom-bias"), "{err}");
     std::fs::write(empty.join("broken.png"), b"not a png").unwrap();
+    std::fs::write(empty.join("cut.png"), b"\x89PNG\r\n").unwrap();
     let err = fails(&["plan", s(&empty), "-o", s(&out)]);
-    assert!(err.contains("broken.png"), "{err}");
+    // Every unreadable image is named in the one error, with the way on.
+    assert!(
+        err.contains("2 of 4 images could not be read")
+            && err.contains("broken.png")
+            && err.contains("cut.png")
+            && err.contains("--skip-unreadable"),
+        "{err}"
+    );
     assert!(!out.exists(), "nothing written on error");
+    // Labeling the folder directly plans it on the fly, and stops the same way, before any
+    // terminal is touched.
+    let err = fails(&["label", s(&empty), "-n", "ann"]);
+    assert!(
+        err.contains("2 of 4 images")
+            && err.contains("cut.png")
+            && err.contains("--skip-unreadable"),
+        "{err}"
+    );
+    // Skipping them plans the others, and naming them again; once fixed, planning again adds
+    // their pairs.
+    let o = wrizz(&["plan", s(&empty), "-o", s(&out), "--skip-unreadable"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("cut.png"), "{}", stderr(&o));
+    let names = |p: &Plan| p.images.iter().map(|i| i.path.clone()).collect::<Vec<_>>();
+    assert_eq!(
+        names(&Plan::load(&out).unwrap()),
+        ["img00.png", "img01.png"]
+    );
+    write_png(&empty.join("broken.png"), 8, 8, 9);
+    write_png(&empty.join("cut.png"), 8, 8, 3);
+    ok(&["plan", s(&empty), "-o", s(&out)]);
+    let plan = Plan::load(&out).unwrap();
+    assert_eq!(plan.images.len(), 4);
+    assert!(plan.pairs.iter().any(|p| p.a.image == "cut.png"));
+    std::fs::remove_file(&out).unwrap();
+    std::fs::remove_file(empty.join("cut.png")).unwrap();
+    std::fs::write(empty.join("broken.png"), b"not a png").unwrap();
     // A corrupt plan given to --extend names the file.
     std::fs::write(&out, b"{\"schema\":1,").unwrap();
     std::fs::remove_file(empty.join("broken.png")).unwrap();

@@ -1,6 +1,6 @@
 //! `wrizz label`: label point pairs in the terminal.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 
@@ -55,6 +55,23 @@ pub struct Args {
 /// Pairs `label --model` adds to a finished plan: about ten minutes at a few seconds a pair.
 pub const DEFAULT_ROUND: usize = 200;
 
+/// The default plan of a folder given to `label` directly. Unreadable images stop it, all named,
+/// with the way to label the rest.
+fn plan_on_the_fly(dir: &Path) -> Result<Plan> {
+    let scan = crate::labels::plan::scan_images_with(dir, &|_| {}, &|| {})?;
+    if !scan.unreadable.is_empty() {
+        bail!(
+            "{} of {} images in {} could not be read:\n{}\nfix or remove them, or plan the others with `wrizz plan {} -o plan.json --skip-unreadable` and label plan.json",
+            scan.unreadable.len(),
+            scan.unreadable.len() + scan.images.len(),
+            dir.display(),
+            super::plan::listed(&scan.unreadable),
+            dir.display()
+        );
+    }
+    Plan::new(scan.images, PlanSettings::default())
+}
+
 pub fn run(args: Args) -> Result<()> {
     if args.annotator.trim().is_empty() {
         bail!("--annotator is empty; pass your name, e.g. --annotator alice");
@@ -67,10 +84,7 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     let (plan, default_root) = if args.input.is_dir() {
-        (
-            Plan::for_directory(&args.input, PlanSettings::default())?,
-            args.input.clone(),
-        )
+        (plan_on_the_fly(&args.input)?, args.input.clone())
     } else if args.input.is_file() {
         let parent = args
             .input

@@ -47,6 +47,11 @@ pub struct Args {
     /// Plan from scratch even if -o exists (labels of the old pairs will match no planned pair).
     #[arg(long, conflicts_with = "extend")]
     pub overwrite: bool,
+    /// Plan the readable images when some cannot be read (corrupt, truncated, not an image),
+    /// naming each; without it they stop the plan. `wrizz plan` again adds their pairs once they
+    /// are fixed.
+    #[arg(long)]
+    pub skip_unreadable: bool,
     /// Random seed [default: 0].
     #[arg(long)]
     pub seed: Option<u64>,
@@ -183,8 +188,24 @@ pub fn run(args: Args) -> Result<()> {
     }
 
     let bar = crate::cli::progress::bar("reading images");
-    let images = scan_images_with(&args.images, &|n| bar.set_length(n as u64), &|| bar.inc(1))?;
+    let scan = scan_images_with(&args.images, &|n| bar.set_length(n as u64), &|| bar.inc(1))?;
     bar.finish_and_clear();
+    if !scan.unreadable.is_empty() && !args.skip_unreadable {
+        bail!(
+            "{} of {} images could not be read:\n{}\nfix or remove them, or pass --skip-unreadable to plan the others",
+            scan.unreadable.len(),
+            scan.unreadable.len() + scan.images.len(),
+            listed(&scan.unreadable)
+        );
+    }
+    if !scan.unreadable.is_empty() {
+        eprintln!(
+            "warning: {} images could not be read and get no pairs (--skip-unreadable):\n{}\nonce they are fixed, `wrizz plan` again adds their pairs",
+            scan.unreadable.len(),
+            listed(&scan.unreadable)
+        );
+    }
+    let images = scan.images;
 
     if let Some(select) = args.select {
         return run_round(&args, select, old, base.as_deref(), images);
@@ -205,6 +226,20 @@ pub fn run(args: Args) -> Result<()> {
         _ => Plan::new(images, args.settings())?,
     };
     save_and_summarise(&mut plan, &args.images, &args.output)
+}
+
+/// The first few of `unreadable`, one per line, and how many more there are.
+pub(crate) fn listed(unreadable: &[String]) -> String {
+    const SHOWN: usize = 10;
+    let mut lines: Vec<String> = unreadable
+        .iter()
+        .take(SHOWN)
+        .map(|why| format!("  {why}"))
+        .collect();
+    if unreadable.len() > SHOWN {
+        lines.push(format!("  ... and {} more", unreadable.len() - SHOWN));
+    }
+    lines.join("\n")
 }
 
 fn warn_about(report: &crate::labels::plan::ExtendReport, images: &Path) {

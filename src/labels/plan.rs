@@ -140,16 +140,35 @@ pub struct ExtendReport {
 
 /// Lists the images under `root` and reads their sizes and fingerprints, in parallel.
 pub fn scan_images(root: &Path) -> Result<Vec<PlanImage>> {
-    scan_images_with(root, &|_| {}, &|| {})
+    let scan = scan_images_with(root, &|_| {}, &|| {})?;
+    if let Some(first) = scan.unreadable.first() {
+        bail!(
+            "{first}{}",
+            match scan.unreadable.len() {
+                1 => String::new(),
+                n => format!(" (and {} more unreadable images)", n - 1),
+            }
+        );
+    }
+    Ok(scan.images)
 }
 
-/// As `scan_images`, calling `found(n)` once the n images are listed and `tick()` after each is
-/// read (for a progress bar).
+/// The images of a folder that could be read, and why each of the others could not.
+pub struct Scan {
+    pub images: Vec<PlanImage>,
+    /// "path: why", sorted by path.
+    pub unreadable: Vec<String>,
+}
+
+/// As `scan_images`, but an unreadable image is set aside in `unreadable` rather than failing
+/// the scan (one corrupt file among thousands need not stop a plan); only a folder with no
+/// readable image fails. Calls `found(n)` once the n images are listed and `tick()` after each
+/// is read (for a progress bar).
 pub fn scan_images_with(
     root: &Path,
     found: &dyn Fn(usize),
     tick: &(dyn Fn() + Sync),
-) -> Result<Vec<PlanImage>> {
+) -> Result<Scan> {
     let paths = crate::images::find_images(root)?;
     found(paths.len());
     if paths.is_empty() {
@@ -159,19 +178,34 @@ pub fn scan_images_with(
             crate::images::IMAGE_EXTENSIONS.join(", ")
         );
     }
-    paths
+    let read: Vec<Result<PlanImage, String>> = paths
         .into_par_iter()
         .map(|rel| {
-            let info = crate::images::image_info(&crate::images::resolve(root, &rel))?;
+            let info = crate::images::image_info(&crate::images::resolve(root, &rel));
             tick();
-            Ok(PlanImage {
+            info.map(|info| PlanImage {
                 path: rel,
                 w: info.width,
                 h: info.height,
                 fp: info.fingerprint,
             })
+            .map_err(|e| format!("{e:#}"))
         })
-        .collect()
+        .collect();
+    let (images, unreadable): (Vec<_>, Vec<_>) = read.into_iter().partition(Result::is_ok);
+    let scan = Scan {
+        images: images.into_iter().filter_map(Result::ok).collect(),
+        unreadable: unreadable.into_iter().filter_map(Result::err).collect(),
+    };
+    if scan.images.is_empty() {
+        bail!(
+            "{}: none of its {} images could be read; the first: {}",
+            root.display(),
+            scan.unreadable.len(),
+            scan.unreadable[0]
+        );
+    }
+    Ok(scan)
 }
 
 impl Plan {
