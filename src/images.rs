@@ -103,7 +103,9 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
         .with_guessed_format()
         .with_context(|| format!("cannot read image {}", path.display()))?
         .decode()
-        .with_context(|| format!("{}: corrupt or unsupported image", path.display()))?;
+        // As text, not as a cause: the image crate's decoding errors print their own source
+        // too, so a cause chain would say it twice.
+        .map_err(|e| anyhow::anyhow!("{}: corrupt or unsupported image: {e}", path.display()))?;
     Ok(img.into_rgb8())
 }
 

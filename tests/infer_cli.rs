@@ -96,6 +96,7 @@ fn eval_and_predict_agree_across_precisions() {
     };
     let (full, half) = (map("fp32"), map("bf16"));
     npy_is_the_float_map(&run, &img, &full, &dir.path().join("pred-npy"));
+    an_unreadable_image_costs_only_its_own_map(&run, &images, &dir.path().join("mixed"));
     assert_eq!(full.dimensions(), (48, 32));
     assert_eq!(half.dimensions(), (48, 32));
     let worst = full
@@ -121,6 +122,32 @@ fn eval_and_predict_agree_across_precisions() {
         String::from_utf8_lossy(&bad.stderr).contains("fp16"),
         "the error names the bad value"
     );
+}
+
+/// A folder with one corrupt image among good ones: every good image gets its maps, then the run
+/// fails naming the bad one.
+fn an_unreadable_image_costs_only_its_own_map(run: &Path, images: &Path, dir: &Path) {
+    let folder = dir.join("frames");
+    std::fs::create_dir_all(&folder).unwrap();
+    for name in ["scene_0001.png", "scene_0002.png"] {
+        std::fs::copy(images.join(name), folder.join(name)).unwrap();
+    }
+    std::fs::write(folder.join("scene_0000.png"), b"not a png").unwrap();
+    let out = dir.join("out");
+    let o = wrizz(&["predict", "--model", s(run), s(&folder), "-o", s(&out)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("1 of 3 images could not be read") && err.contains("scene_0000.png"),
+        "{err}"
+    );
+    for stem in ["scene_0001", "scene_0002"] {
+        assert!(
+            out.join(format!("{stem}.trav.png")).exists(),
+            "{stem}: {err}"
+        );
+    }
+    assert!(!out.join("scene_0000.trav.png").exists());
 }
 
 /// `eval --json` carries the reference test.py's keys, equal to our HDR, HDR= and HDR≠ at each

@@ -52,8 +52,22 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
     anyhow::bail!(super::train::NO_TRAIN_FEATURE)
 }
 
+/// Draws a heatmap in the terminal (`--show`).
+#[cfg(feature = "train")]
+fn show(heatmap: &std::path::Path) -> anyhow::Result<()> {
+    let conf = viuer::Config {
+        absolute_offset: false,
+        width: Some(60),
+        ..Default::default()
+    };
+    let img = image::open(heatmap)?;
+    viuer::print(&img, &conf).map_err(|e| anyhow::anyhow!("showing {}: {e}", heatmap.display()))?;
+    Ok(())
+}
+
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
+    use crate::train::predict::Predicted;
     let outputs = crate::train::predict::Outputs {
         png: args.format.contains(&MapFormat::Png),
         npy: args.format.contains(&MapFormat::Npy),
@@ -78,36 +92,58 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         anyhow::bail!("no images found in the given paths");
     }
     let model = crate::train::checkpoint::load(&args.model, device)?;
-    let written = crate::train::predict::predict_images_as(
+    let bar = crate::cli::progress::bar("predicting");
+    bar.set_length(files.len() as u64);
+    let mut shown: Result<(), anyhow::Error> = Ok(());
+    let done = crate::train::predict::predict_images_as(
         &model,
         &files,
         &args.out,
         device,
         args.precision,
         outputs,
-    )?;
-    for w in &written {
-        let mut files: Vec<String> = Vec::new();
-        if let Some(p) = &w.png {
-            files.extend([
-                p.heatmap.display().to_string(),
-                p.overlay.display().to_string(),
-            ]);
-        }
-        if let Some(n) = &w.npy {
-            files.push(n.display().to_string());
-        }
-        println!("{} -> {}", w.source.display(), files.join(", "));
-        if let (true, Some(p)) = (args.show, &w.png) {
-            let conf = viuer::Config {
-                absolute_offset: false,
-                width: Some(60),
-                ..Default::default()
+        &mut |p| {
+            bar.inc(1);
+            let w = match p {
+                Predicted::Written(w) => w,
+                Predicted::Unreadable { why, .. } => {
+                    bar.suspend(|| eprintln!("skipped {why}"));
+                    return;
+                }
             };
-            let img = image::open(&p.heatmap)?;
-            viuer::print(&img, &conf)
-                .map_err(|e| anyhow::anyhow!("showing {}: {e}", p.heatmap.display()))?;
-        }
+            let mut written: Vec<String> = Vec::new();
+            if let Some(p) = &w.png {
+                written.extend([
+                    p.heatmap.display().to_string(),
+                    p.overlay.display().to_string(),
+                ]);
+            }
+            if let Some(n) = &w.npy {
+                written.push(n.display().to_string());
+            }
+            bar.suspend(|| println!("{} -> {}", w.source.display(), written.join(", ")));
+            if let (true, Some(p), Ok(())) = (args.show, &w.png, &shown) {
+                shown = bar.suspend(|| show(&p.heatmap));
+            }
+        },
+    )?;
+    bar.finish_and_clear();
+    shown?;
+    let unreadable: Vec<String> = done
+        .iter()
+        .filter_map(|p| match p {
+            Predicted::Unreadable { why, .. } => Some(why.clone()),
+            Predicted::Written(_) => None,
+        })
+        .collect();
+    if !unreadable.is_empty() {
+        anyhow::bail!(
+            "{} of {} images could not be read, and have no maps (the other {} do):\n{}",
+            unreadable.len(),
+            done.len(),
+            done.len() - unreadable.len(),
+            super::plan::listed(&unreadable)
+        );
     }
     Ok(())
 }

@@ -76,6 +76,30 @@ impl ImageCache {
         })
     }
 
+    /// A cache of images already decoded (at any size), resized to `size`; `names` label them.
+    pub fn from_photos<'a>(
+        names: Vec<String>,
+        photos: impl IntoIterator<Item = &'a RgbImage>,
+        size: Size,
+    ) -> ImageCache {
+        let photos: Vec<&RgbImage> = photos.into_iter().collect();
+        let (images, source_sizes) = photos
+            .par_iter()
+            .map(|img| {
+                (
+                    crate::images::resize_rgb(img, size.width, size.height),
+                    img.dimensions(),
+                )
+            })
+            .unzip();
+        ImageCache {
+            names,
+            images,
+            source_sizes,
+            size,
+        }
+    }
+
     pub fn index_of(&self, name: &str) -> Option<usize> {
         self.names.iter().position(|n| n == name)
     }

@@ -81,7 +81,7 @@ pub struct WrittenAs {
 
 /// For each image: `<stem>.heatmap.png`, `<stem>.overlay.png` (both at the image's size) and
 /// `<stem>.trav.png` (8-bit grayscale, v / 255 = predicted traversability) in `out_dir`.
-/// The model runs with BatchNorm folded, in `precision`.
+/// The model runs with BatchNorm folded, in `precision`. Any unreadable image is an error.
 pub fn predict_images(
     model: &Loaded,
     images: &[PathBuf],
@@ -93,15 +93,37 @@ pub fn predict_images(
         png: true,
         npy: false,
     };
-    Ok(
-        predict_images_as(model, images, out_dir, device, precision, png_only)?
-            .into_iter()
-            .filter_map(|w| w.png)
-            .collect(),
-    )
+    let mut written = Vec::new();
+    for p in predict_images_as(
+        model,
+        images,
+        out_dir,
+        device,
+        precision,
+        png_only,
+        &mut |_| {},
+    )? {
+        match p {
+            Predicted::Written(w) => written.extend(w.png),
+            Predicted::Unreadable { why, .. } => anyhow::bail!("{why}"),
+        }
+    }
+    Ok(written)
 }
 
-/// `predict_images` writing the chosen `outputs`.
+/// One image's outcome in `predict_images_as`.
+pub enum Predicted {
+    Written(WrittenAs),
+    /// Missing, corrupt or not an image: nothing written for it; `why` names the file.
+    Unreadable {
+        source: PathBuf,
+        why: String,
+    },
+}
+
+/// `predict_images` writing the chosen `outputs`, calling `each` as each image is done. An
+/// image that cannot be read is reported as `Unreadable` and the others go on (one bad frame
+/// among thousands should not cost the rest); errors writing the outputs stop the run.
 pub fn predict_images_as(
     model: &Loaded,
     images: &[PathBuf],
@@ -109,48 +131,87 @@ pub fn predict_images_as(
     device: Device,
     precision: Precision,
     outputs: Outputs,
-) -> Result<Vec<WrittenAs>> {
+    each: &mut dyn FnMut(&Predicted),
+) -> Result<Vec<Predicted>> {
+    use rayon::prelude::*;
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let size = model.sidecar.size;
     let net = FoldedNet::new(&model.net, precision);
-    let mut written = Vec::new();
+    let mut done = Vec::new();
     for chunk in images.chunks(8) {
-        let names: Vec<String> = chunk.iter().map(|p| p.display().to_string()).collect();
-        let cache = ImageCache::load_paths(chunk, names, size)?;
-        let idx: Vec<usize> = (0..chunk.len()).collect();
-        let maps = infer::predict_cached(&net, &cache, &idx, device, 8);
-        for (src, map) in chunk.iter().zip(&maps) {
+        // Each image is decoded once: resized for the network, and kept for the overlay.
+        let photos: Vec<Result<RgbImage, String>> = chunk
+            .par_iter()
+            .map(|p| crate::images::load_rgb(p).map_err(|e| format!("{e:#}")))
+            .collect();
+        let readable: Vec<(&PathBuf, &RgbImage)> = chunk
+            .iter()
+            .zip(&photos)
+            .filter_map(|(p, r)| r.as_ref().ok().map(|img| (p, img)))
+            .collect();
+        let cache = ImageCache::from_photos(
+            readable
+                .iter()
+                .map(|(p, _)| p.display().to_string())
+                .collect(),
+            readable.iter().map(|(_, img)| *img),
+            size,
+        );
+        let idx: Vec<usize> = (0..readable.len()).collect();
+        let mut maps = infer::predict_cached(&net, &cache, &idx, device, 8).into_iter();
+        for (src, photo) in chunk.iter().zip(&photos) {
+            let photo = match photo {
+                Ok(photo) => photo,
+                Err(why) => {
+                    let p = Predicted::Unreadable {
+                        source: src.clone(),
+                        why: why.clone(),
+                    };
+                    each(&p);
+                    done.push(p);
+                    continue;
+                }
+            };
+            let map = maps.next().expect("a map per readable image");
             let stem = src
                 .file_stem()
                 .unwrap_or_default()
                 .to_string_lossy()
                 .into_owned();
             let png = match outputs.png {
-                true => Some(write_pngs(src, map, size, out_dir, &stem)?),
+                true => Some(write_pngs(src, photo, &map, size, out_dir, &stem)?),
                 false => None,
             };
             let npy = match outputs.npy {
                 true => {
                     let path = out_dir.join(format!("{stem}.npy"));
                     let shape = [size.height as usize, size.width as usize];
-                    crate::fsio::write_atomic(&path, &npy_f32(shape, map))?;
+                    crate::fsio::write_atomic(&path, &npy_f32(shape, &map))?;
                     Some(path)
                 }
                 false => None,
             };
-            written.push(WrittenAs {
+            let p = Predicted::Written(WrittenAs {
                 source: src.clone(),
                 png,
                 npy,
             });
+            each(&p);
+            done.push(p);
         }
     }
-    Ok(written)
+    Ok(done)
 }
 
-/// The three PNGs of one image's map (`size` values, row-major).
-fn write_pngs(src: &Path, map: &[f32], size: Size, out_dir: &Path, stem: &str) -> Result<Written> {
-    let photo = crate::images::load_rgb(src)?;
+/// The three PNGs of one image's map (`size` values, row-major) over its `photo`.
+fn write_pngs(
+    src: &Path,
+    photo: &RgbImage,
+    map: &[f32],
+    size: Size,
+    out_dir: &Path,
+    stem: &str,
+) -> Result<Written> {
     let (w, h) = photo.dimensions();
     let heat_small = heatmap(map, size.width, size.height);
     let heat = crate::images::resize_rgb(&heat_small, w, h);
@@ -166,7 +227,7 @@ fn write_pngs(src: &Path, map: &[f32], size: Size, out_dir: &Path, stem: &str) -
     save_atomic(&out.heatmap, &image::DynamicImage::ImageRgb8(heat.clone()))?;
     save_atomic(
         &out.overlay,
-        &image::DynamicImage::ImageRgb8(overlay(&photo, &heat)),
+        &image::DynamicImage::ImageRgb8(overlay(photo, &heat)),
     )?;
     save_atomic(&out.map, &image::DynamicImage::ImageLuma8(gray))?;
     Ok(out)
