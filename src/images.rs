@@ -96,6 +96,20 @@ pub fn image_info(path: &Path) -> Result<ImageInfo> {
     })
 }
 
+/// The first few of `unreadable`, one per line, and how many more there are.
+pub fn listed(unreadable: &[String]) -> String {
+    const SHOWN: usize = 10;
+    let mut lines: Vec<String> = unreadable
+        .iter()
+        .take(SHOWN)
+        .map(|why| format!("  {why}"))
+        .collect();
+    if unreadable.len() > SHOWN {
+        lines.push(format!("  ... and {} more", unreadable.len() - SHOWN));
+    }
+    lines.join("\n")
+}
+
 /// Decodes an image to 8-bit RGB. The error names the file and says why.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     let img = image::ImageReader::open(path)

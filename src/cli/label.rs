@@ -65,7 +65,7 @@ fn plan_on_the_fly(dir: &Path) -> Result<Plan> {
             scan.unreadable.len(),
             scan.unreadable.len() + scan.images.len(),
             dir.display(),
-            super::plan::listed(&scan.unreadable),
+            crate::images::listed(&scan.unreadable),
             dir.display()
         );
     }

@@ -195,14 +195,14 @@ pub fn run(args: Args) -> Result<()> {
             "{} of {} images could not be read:\n{}\nfix or remove them, or pass --skip-unreadable to plan the others",
             scan.unreadable.len(),
             scan.unreadable.len() + scan.images.len(),
-            listed(&scan.unreadable)
+            crate::images::listed(&scan.unreadable)
         );
     }
     if !scan.unreadable.is_empty() {
         eprintln!(
             "warning: {} images could not be read and get no pairs (--skip-unreadable):\n{}\nonce they are fixed, `wrizz plan` again adds their pairs",
             scan.unreadable.len(),
-            listed(&scan.unreadable)
+            crate::images::listed(&scan.unreadable)
         );
     }
     let images = scan.images;
@@ -226,20 +226,6 @@ pub fn run(args: Args) -> Result<()> {
         _ => Plan::new(images, args.settings())?,
     };
     save_and_summarise(&mut plan, &args.images, &args.output)
-}
-
-/// The first few of `unreadable`, one per line, and how many more there are.
-pub(crate) fn listed(unreadable: &[String]) -> String {
-    const SHOWN: usize = 10;
-    let mut lines: Vec<String> = unreadable
-        .iter()
-        .take(SHOWN)
-        .map(|why| format!("  {why}"))
-        .collect();
-    if unreadable.len() > SHOWN {
-        lines.push(format!("  ... and {} more", unreadable.len() - SHOWN));
-    }
-    lines.join("\n")
 }
 
 fn warn_about(report: &crate::labels::plan::ExtendReport, images: &Path) {

@@ -142,7 +142,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             unreadable.len(),
             done.len(),
             done.len() - unreadable.len(),
-            super::plan::listed(&unreadable)
+            crate::images::listed(&unreadable)
         );
     }
     Ok(())

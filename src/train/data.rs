@@ -56,18 +56,35 @@ impl ImageCache {
         names: Vec<String>,
         size: Size,
     ) -> Result<ImageCache> {
-        let loaded: Vec<(RgbImage, (u32, u32))> = paths
+        // Each image resized, with its size on disk; or why it could not be read.
+        type Decoded = Result<(RgbImage, (u32, u32)), String>;
+        let loaded: Vec<Decoded> = paths
             .par_iter()
             .map(|path| {
-                let img = crate::images::load_rgb(path)?;
+                let img = crate::images::load_rgb(path).map_err(|e| format!("{e:#}"))?;
                 let src = img.dimensions();
                 Ok((
                     crate::images::resize_rgb(&img, size.width, size.height),
                     src,
                 ))
             })
-            .collect::<Result<_>>()?;
-        let (images, source_sizes) = loaded.into_iter().unzip();
+            .collect();
+        // Every unreadable image in one error, so that fixing them takes one pass, not one run
+        // per file.
+        let unreadable: Vec<String> = loaded
+            .iter()
+            .filter_map(|r| r.as_ref().err().cloned())
+            .collect();
+        match unreadable.len() {
+            0 => {}
+            1 => anyhow::bail!("{}", unreadable[0]),
+            n => anyhow::bail!(
+                "{n} of {} images could not be read:\n{}",
+                paths.len(),
+                crate::images::listed(&unreadable)
+            ),
+        }
+        let (images, source_sizes) = loaded.into_iter().filter_map(Result::ok).unzip();
         Ok(ImageCache {
             names,
             images,
@@ -343,6 +360,41 @@ pub fn count_kinds(labels: &[PairLabel]) -> (usize, usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_unreadable_image_is_named_in_one_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let good = dir.path().join("good.png");
+        RgbImage::new(6, 4).save(&good).unwrap();
+        let corrupt = dir.path().join("corrupt.png");
+        std::fs::write(&corrupt, b"not a png").unwrap();
+        let missing = dir.path().join("missing.png");
+        let size = Size {
+            height: 4,
+            width: 6,
+        };
+        let load = |paths: &[&std::path::Path]| {
+            let paths: Vec<std::path::PathBuf> = paths.iter().map(|p| p.to_path_buf()).collect();
+            let names = paths.iter().map(|p| p.display().to_string()).collect();
+            ImageCache::load_paths(&paths, names, size)
+                .err()
+                .map(|e| e.to_string())
+        };
+        let e = load(&[&good, &corrupt, &missing]).unwrap();
+        assert!(
+            e.starts_with("2 of 3 images could not be read")
+                && e.contains("corrupt.png")
+                && e.contains("missing.png")
+                && !e.contains("good.png"),
+            "{e}"
+        );
+        let one = load(&[&missing, &good]).unwrap();
+        assert!(
+            one.starts_with("cannot open image") && one.contains("missing.png"),
+            "{one}"
+        );
+        assert_eq!(load(&[&good, &good]), None);
+    }
 
     #[test]
     fn items_group_cross_pairs_and_rebalance() {
