@@ -96,14 +96,16 @@ pub fn image_info(path: &Path) -> Result<ImageInfo> {
     })
 }
 
-/// The first few of `unreadable`, one per line, and how many more there are.
-pub fn listed(unreadable: &[String]) -> String {
+/// "N of M images could not be read:", then the first few reasons of `unreadable` ("path:
+/// why"), one per line, and how many more there are: the one report of unreadable images that
+/// `plan`, `label`, `predict` and the trainer give, each adding what to do.
+pub fn unreadable_report(unreadable: &[String], total: usize) -> String {
     const SHOWN: usize = 10;
-    let mut lines: Vec<String> = unreadable
-        .iter()
-        .take(SHOWN)
-        .map(|why| format!("  {why}"))
-        .collect();
+    let mut lines = vec![format!(
+        "{} of {total} images could not be read:",
+        unreadable.len()
+    )];
+    lines.extend(unreadable.iter().take(SHOWN).map(|why| format!("  {why}")));
     if unreadable.len() > SHOWN {
         lines.push(format!("  ... and {} more", unreadable.len() - SHOWN));
     }

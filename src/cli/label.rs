@@ -61,11 +61,8 @@ fn plan_on_the_fly(dir: &Path) -> Result<Plan> {
     let scan = crate::labels::plan::scan_images_with(dir, &|_| {}, &|| {})?;
     if !scan.unreadable.is_empty() {
         bail!(
-            "{} of {} images in {} could not be read:\n{}\nfix or remove them, or plan the others with `wrizz plan {} -o plan.json --skip-unreadable` and label plan.json",
-            scan.unreadable.len(),
-            scan.unreadable.len() + scan.images.len(),
-            dir.display(),
-            crate::images::listed(&scan.unreadable),
+            "{}\nfix or remove them, or plan the others with `wrizz plan {} -o plan.json --skip-unreadable` and label plan.json",
+            crate::images::unreadable_report(&scan.unreadable, scan.total()),
             dir.display()
         );
     }

@@ -192,17 +192,14 @@ pub fn run(args: Args) -> Result<()> {
     bar.finish_and_clear();
     if !scan.unreadable.is_empty() && !args.skip_unreadable {
         bail!(
-            "{} of {} images could not be read:\n{}\nfix or remove them, or pass --skip-unreadable to plan the others",
-            scan.unreadable.len(),
-            scan.unreadable.len() + scan.images.len(),
-            crate::images::listed(&scan.unreadable)
+            "{}\nfix or remove them, or pass --skip-unreadable to plan the others",
+            crate::images::unreadable_report(&scan.unreadable, scan.total())
         );
     }
     if !scan.unreadable.is_empty() {
         eprintln!(
-            "warning: {} images could not be read and get no pairs (--skip-unreadable):\n{}\nonce they are fixed, `wrizz plan` again adds their pairs",
-            scan.unreadable.len(),
-            crate::images::listed(&scan.unreadable)
+            "warning: {}\nthey get no pairs (--skip-unreadable); once they are fixed, `wrizz plan` again adds their pairs",
+            crate::images::unreadable_report(&scan.unreadable, scan.total())
         );
     }
     let images = scan.images;

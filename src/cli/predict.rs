@@ -138,11 +138,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .collect();
     if !unreadable.is_empty() {
         anyhow::bail!(
-            "{} of {} images could not be read, and have no maps (the other {} do):\n{}",
-            unreadable.len(),
-            done.len(),
-            done.len() - unreadable.len(),
-            crate::images::listed(&unreadable)
+            "{}\nthey have no maps; the other {} images do",
+            crate::images::unreadable_report(&unreadable, done.len()),
+            done.len() - unreadable.len()
         );
     }
     Ok(())

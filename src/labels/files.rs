@@ -85,7 +85,7 @@ pub fn starts_as_labels_file(bytes: &[u8]) -> bool {
 
 /// `starts_as_labels_file` on the first bytes of the file at `path` (false if unreadable: the
 /// caller's own read then reports why).
-pub fn opens_as_labels_file(path: &Path) -> bool {
+fn opens_as_labels_file(path: &Path) -> bool {
     use std::io::Read;
     let mut head = [0u8; 512];
     let Ok(mut f) = std::fs::File::open(path) else {
@@ -101,13 +101,19 @@ fn is_shard_name(path: &Path) -> bool {
         .is_some_and(|e| e.eq_ignore_ascii_case(SHARD_EXTENSION))
 }
 
+/// Whether a label file given by path is read as a shard: a `.jsonl` name that is not a labels
+/// file under that name. Every reader of label files decides by this.
+pub fn reads_as_shard(path: &Path) -> bool {
+    is_shard_name(path) && !opens_as_labels_file(path)
+}
+
 fn load_one(path: &Path) -> Result<LabelSource> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase());
     match ext.as_deref() {
-        Some(SHARD_EXTENSION) if !opens_as_labels_file(path) => {
+        _ if reads_as_shard(path) => {
             let mut s = shard::read_shard(path)?;
             let warnings = std::mem::take(&mut s.warnings);
             Ok(LabelSource {

@@ -160,6 +160,13 @@ pub struct Scan {
     pub unreadable: Vec<String>,
 }
 
+impl Scan {
+    /// Images found, readable or not.
+    pub fn total(&self) -> usize {
+        self.images.len() + self.unreadable.len()
+    }
+}
+
 /// As `scan_images`, but an unreadable image is set aside in `unreadable` rather than failing
 /// the scan (one corrupt file among thousands need not stop a plan); only a folder with no
 /// readable image fails. Calls `found(n)` once the n images are listed and `tick()` after each

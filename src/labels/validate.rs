@@ -189,16 +189,14 @@ fn check_file(path: &Path) -> Checked {
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase());
     match ext.as_deref() {
-        Some(shard::SHARD_EXTENSION) if !files::opens_as_labels_file(path) => {
-            match shard::check_shard(path) {
-                Ok((contents, errors)) => {
-                    out.problems.extend(errors);
-                    out.warnings.extend(contents.warnings.iter().cloned());
-                    add_labels(&mut out, Ok(contents.effective_labels()));
-                }
-                Err(e) => out.problems.push(format!("{e:#}")),
+        _ if files::reads_as_shard(path) => match shard::check_shard(path) {
+            Ok((contents, errors)) => {
+                out.problems.extend(errors);
+                out.warnings.extend(contents.warnings.iter().cloned());
+                add_labels(&mut out, Ok(contents.effective_labels()));
             }
-        }
+            Err(e) => out.problems.push(format!("{e:#}")),
+        },
         Some("csv") => {
             let parsed = crate::fsio::read_named(path)
                 .and_then(|b| wcsv::import_csv(path, &b, &wcsv::ImportOptions::default(), None));

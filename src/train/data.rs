@@ -78,10 +78,9 @@ impl ImageCache {
         match unreadable.len() {
             0 => {}
             1 => anyhow::bail!("{}", unreadable[0]),
-            n => anyhow::bail!(
-                "{n} of {} images could not be read:\n{}",
-                paths.len(),
-                crate::images::listed(&unreadable)
+            _ => anyhow::bail!(
+                "{}",
+                crate::images::unreadable_report(&unreadable, paths.len())
             ),
         }
         let (images, source_sizes) = loaded.into_iter().filter_map(Result::ok).unzip();
