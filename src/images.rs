@@ -80,20 +80,40 @@ pub struct ImageInfo {
     pub fingerprint: String,
 }
 
-/// Reads the file once: fingerprint over its bytes, size from its header.
+/// Reads the file once: fingerprint over its bytes, size from its header, and whether the file
+/// ends as its format must (a PNG or JPEG cut short by an interrupted copy keeps a good header).
 pub fn image_info(path: &Path) -> Result<ImageInfo> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let reader = image::ImageReader::new(std::io::Cursor::new(&bytes))
         .with_guessed_format()
         .with_context(|| format!("{}: cannot tell the image format", path.display()))?;
+    let format = reader.format();
     let (width, height) = reader
         .into_dimensions()
         .with_context(|| format!("{}: not a readable image", path.display()))?;
+    if let Some(missing) = format.and_then(|f| missing_end(&bytes, f)) {
+        anyhow::bail!("{}: truncated or corrupt image: {missing}", path.display());
+    }
     Ok(ImageInfo {
         width,
         height,
         fingerprint: fingerprint_bytes(&bytes),
     })
+}
+
+/// What a file of `format` lacks at its end, if anything: PNG's IEND chunk, JPEG's end of
+/// image marker. Looked for near the end, not at the last byte, as decoders ignore a trailer
+/// (some cameras append one). A full decode would also tell, at ten times the cost of reading.
+fn missing_end(bytes: &[u8], format: image::ImageFormat) -> Option<&'static str> {
+    const NEAR_END: usize = 4096;
+    let tail = &bytes[bytes.len().saturating_sub(NEAR_END)..];
+    let (marker, what): (&[u8], _) = match format {
+        image::ImageFormat::Png => (b"IEND\xAE\x42\x60\x82", "no IEND chunk at its end"),
+        // Entropy-coded data stuffs a zero after every 0xFF, so FF D9 there is the marker.
+        image::ImageFormat::Jpeg => (b"\xFF\xD9", "no end-of-image marker at its end"),
+        _ => return None,
+    };
+    memchr::memmem::find(tail, marker).is_none().then_some(what)
 }
 
 /// "N of M images could not be read:", then the first few reasons of `unreadable` ("path:
@@ -166,6 +186,33 @@ mod tests {
             find_images(dir.path()).unwrap(),
             vec!["a.JPG", "b.png", "sub/c.tif"]
         );
+    }
+
+    #[test]
+    fn an_image_cut_short_is_told_apart_from_a_whole_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let noise = RgbImage::from_fn(64, 48, |x, y| {
+            image::Rgb([(x * 37 + y * 11) as u8, (x * y) as u8, (y * 53) as u8])
+        });
+        for ext in ["png", "jpg"] {
+            let whole = dir.path().join(format!("whole.{ext}"));
+            noise.save(&whole).unwrap();
+            let bytes = std::fs::read(&whole).unwrap();
+            assert!(image_info(&whole).is_ok(), "{ext}");
+            // A trailer after the end (some cameras write one) is fine.
+            let trailed = dir.path().join(format!("trailed.{ext}"));
+            std::fs::write(&trailed, [&bytes[..], b"trailer"].concat()).unwrap();
+            assert!(image_info(&trailed).is_ok(), "{ext} with a trailer");
+            // Half the file: the header still reads, the end is missing.
+            let cut = dir.path().join(format!("cut.{ext}"));
+            std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+            assert!(
+                image::image_dimensions(&cut).is_ok(),
+                "{ext}: header intact"
+            );
+            let err = format!("{:#}", image_info(&cut).unwrap_err());
+            assert!(err.contains("cut.") && err.contains("truncated"), "{err}");
+        }
     }
 
     #[test]
