@@ -326,6 +326,14 @@ fn a_terminal_that_goes_away_ends_the_session_and_keeps_the_shard() {
     let got = effective(&shards);
     assert_eq!(got.len(), 1, "the acknowledged label is in the shard");
     assert_eq!(got[0].1, Answer::Ordinal(Ordinal::BMore));
+    // The pair on screen went back to the team: no claim or session file is left behind to
+    // hold it for the lease.
+    let left: Vec<String> = std::fs::read_dir(dir.join("labels/.claims"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".claim") || n.ends_with(".session"))
+        .collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
 }
 
 #[test]
@@ -460,4 +468,15 @@ fn an_image_directory_is_planned_on_the_fly_and_resumes() {
     assert_eq!(shown_pair(&screen), expected.pairs[1].id);
     tmux.keys("dir2", "q");
     tmux.wait_text("dir2", "WRIZZ-EXIT=0");
+}
+
+#[test]
+fn a_missing_plan_or_folder_is_named_as_missing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let gone = tmp.path().join("nonexist.json");
+    let err = common::fails(&["label", common::s(&gone), "-n", "x"]);
+    assert!(
+        err.contains("nonexist.json does not exist") && err.contains("wrizz plan"),
+        "{err}"
+    );
 }

@@ -98,6 +98,11 @@ pub fn run(args: Args) -> Result<()> {
         // The folder the plan remembers; older plans fall back to the plan's own folder.
         let root = plan.images_dir_from(&args.input).unwrap_or(parent);
         (plan, root)
+    } else if !args.input.exists() {
+        bail!(
+            "{} does not exist: give a plan file (wrizz plan writes one) or a folder of images",
+            args.input.display()
+        );
     } else {
         bail!(
             "{} is neither a plan file nor a directory of images",

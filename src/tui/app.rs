@@ -18,6 +18,15 @@ use crate::tui::resume::{is_done_for, labeled_by};
 /// Pairs decoded (and pictures encoded) ahead of the one on screen.
 pub const LOOKAHEAD: usize = 4;
 
+/// Smallest usable terminal, in cells (`screen` lays out in it; smaller shows only a notice).
+pub const MIN_WIDTH: u16 = 60;
+pub const MIN_HEIGHT: u16 = 16;
+
+/// Whether a terminal of `width` x `height` cells is too small to show a pair.
+pub fn too_small(width: u16, height: u16) -> bool {
+    width < MIN_WIDTH || height < MIN_HEIGHT
+}
+
 /// The time as `update` needs it, given by the caller so tests can fake it.
 #[derive(Clone, Debug)]
 pub struct Clock {
@@ -45,6 +54,8 @@ pub enum Event {
     Tick,
     /// What claiming the pair `State::to_claim` named found (team hand-out, `claims`).
     Claimed(PairId, ClaimOutcome),
+    /// The terminal's size in cells, before each draw.
+    Resized(u16, u16),
 }
 
 impl From<Action> for Event {
@@ -111,7 +122,6 @@ pub enum View {
 /// An image as the prefetcher delivers it.
 #[derive(Clone, Debug)]
 pub enum ImageSlot {
-    Loading,
     Ready(Arc<Picture>),
     /// Unreadable, corrupt or changed since planning: the reason, shown in a placeholder.
     Failed(String),
@@ -135,6 +145,8 @@ pub struct State {
     /// Whether pairs are claimed before they are shown (the run loop's sessions; tests may
     /// leave it off).
     claims: bool,
+    /// Whether an answer waits for the pair's pictures (always, but in logic tests).
+    answers_need_pictures: bool,
     history: Vec<Done>,
     view: View,
     /// When the pair on screen appeared (Clock::ms).
@@ -166,6 +178,8 @@ pub struct State {
     pub protocols: HashMap<ProtoKey, ProtoSlot>,
     /// Bumped by every update that changes what is drawn.
     revision: u64,
+    /// The terminal's size in cells, once the run loop told it (`Event::Resized`).
+    screen: Option<(u16, u16)>,
 }
 
 impl State {
@@ -184,6 +198,7 @@ impl State {
                 .collect(),
             held_elsewhere: Vec::new(),
             claims: false,
+            answers_need_pictures: true,
             history: Vec::new(),
             view: View::Next,
             shown_at_ms: clock.ms,
@@ -202,7 +217,15 @@ impl State {
             graphics: None,
             protocols: HashMap::new(),
             revision: 0,
+            screen: None,
         }
+    }
+
+    /// The same state, taking answers before the pair's images arrive: for tests and benches
+    /// of the logic alone, which feed no images. A labeling session never does this.
+    pub fn answering_unseen(mut self) -> Self {
+        self.answers_need_pictures = false;
+        self
     }
 
     /// The same state, drawn in `color_mode` and with `graphics` (set up before the first frame).
@@ -290,7 +313,19 @@ impl State {
             .find(|name| match self.images.get(name.as_str()) {
                 Some(ImageSlot::Failed(_)) => true,
                 Some(ImageSlot::Ready(_)) => false,
-                Some(ImageSlot::Loading) | None => self.bad_images.contains_key(name.as_str()),
+                None => self.bad_images.contains_key(name.as_str()),
+            })
+            .cloned()
+    }
+
+    /// The first image of the pair on screen not decoded yet (nor known to have failed).
+    fn loading_image(&self) -> Option<String> {
+        let shown = self.shown()?;
+        [&shown.pair.a.image, &shown.pair.b.image]
+            .into_iter()
+            .find(|name| {
+                !self.images.contains_key(name.as_str())
+                    && !self.bad_images.contains_key(name.as_str())
             })
             .cloned()
     }
@@ -425,6 +460,7 @@ impl State {
                 false
             }
             Event::Claimed(id, outcome) => self.claimed(id, outcome, clock),
+            Event::Resized(w, h) => self.screen.replace((w, h)) != Some((w, h)),
         };
         if changed {
             self.revision += 1;
@@ -433,6 +469,10 @@ impl State {
     }
 
     fn key(&mut self, action: Action, clock: &Clock) -> Vec<Effect> {
+        // A terminal too small shows no pair, only a notice: no key may act on what is unseen.
+        if self.screen.is_some_and(|(w, h)| too_small(w, h)) && action != Action::Quit {
+            return vec![];
+        }
         self.message = None;
         self.now_ms = clock.ms;
         let effects = match action {
@@ -490,6 +530,16 @@ impl State {
             self.message = Some(format!("{bad} cannot be shown: x skips this pair"));
             return vec![];
         }
+        // Nor can a pair still loading: a key typed ahead (or a key repeat) would label it
+        // unseen.
+        if self.answers_need_pictures {
+            if let (Answer::Ordinal(_), Some(name)) = (answer, self.loading_image()) {
+                self.message = Some(format!(
+                    "{name} is still loading: answer once both pictures are on screen"
+                ));
+                return vec![];
+            }
+        }
         match self.view {
             View::Next => {
                 let Some(front) = self.front() else {
@@ -518,18 +568,28 @@ impl State {
             }
             View::Review(i) => {
                 let old = &self.history[i];
-                let effects = if old.answer == answer {
-                    vec![]
-                } else {
-                    let (pair, repeat) = (old.pair.clone(), old.repeat);
-                    vec![
-                        Effect::Append(self.retraction(&pair, clock)),
-                        Effect::Append(self.label_record(&pair, answer, repeat, clock)),
-                    ]
-                };
-                self.history[i].answer = answer;
+                if old.answer == answer {
+                    // Nothing to write: on to the next label under review.
+                    let next = if i + 1 < self.history.len() {
+                        View::Review(i + 1)
+                    } else {
+                        View::Next
+                    };
+                    self.show(next, clock);
+                    return vec![];
+                }
+                let (pair, repeat) = (old.pair.clone(), old.repeat);
+                let effects = vec![
+                    Effect::Append(self.retraction(&pair, clock)),
+                    Effect::Append(self.label_record(&pair, answer, repeat, clock)),
+                ];
+                // The changed answer is this session's latest label now: it moves to the end
+                // of the history, where undo looks, and the label after it slides into i.
+                let mut relabeled = self.history.remove(i);
+                relabeled.answer = answer;
+                self.history.push(relabeled);
                 let next = if i + 1 < self.history.len() {
-                    View::Review(i + 1)
+                    View::Review(i)
                 } else {
                     View::Next
                 };

@@ -17,7 +17,7 @@ const B: Action = Action::Answer(Answer::Ordinal(Ordinal::BMore));
 const EQ: Action = Action::Answer(Answer::Ordinal(Ordinal::Equal));
 
 fn state(n: u32) -> State {
-    State::new("me", (0..n).map(|i| pair(i, false)).collect(), 2, &at(0))
+    State::new("me", (0..n).map(|i| pair(i, false)).collect(), 2, &at(0)).answering_unseen()
 }
 
 fn appended(effects: &[Effect]) -> Vec<&Record> {
@@ -121,6 +121,31 @@ fn back_and_forward_review_and_relabel_with_a_retraction() {
 }
 
 #[test]
+fn undo_after_a_relabel_in_review_undoes_that_relabel() {
+    let mut s = state(3);
+    let ids: Vec<_> = s.pending().map(|p| p.pair.id.clone()).collect();
+    for key in [B, B, B] {
+        s.update(key, &at(10));
+    }
+    for _ in 0..3 {
+        s.update(Action::Back, &at(20));
+    }
+    assert_eq!(s.shown().unwrap().pair.id, ids[0]);
+    // Re-label the first pair: on to the second under review, which slides into its place.
+    assert_eq!(appended(&s.update(A, &at(30))).len(), 2);
+    assert_eq!(s.view(), View::Review(0));
+    assert_eq!(s.shown().unwrap().pair.id, ids[1]);
+    // u undoes the latest label, the re-label, not the third pair's.
+    let fx = s.update(Action::Undo, &at(40));
+    assert!(matches!(appended(&fx)[..], [Record::Retract(r)] if r.pair == ids[0]));
+    let shown = s.shown().unwrap();
+    assert_eq!(shown.pair.id, ids[0]);
+    assert_eq!(shown.answer, Some(Answer::Ordinal(Ordinal::AMore)));
+    assert_eq!(s.history().len(), 2);
+    assert!(s.history().iter().all(|d| d.pair.id != ids[0]));
+}
+
+#[test]
 fn undo_while_reviewing_retracts_the_latest_label() {
     let mut s = state(3);
     let ids: Vec<_> = s.pending().map(|p| p.pair.id.clone()).collect();
@@ -182,6 +207,57 @@ fn a_pair_whose_image_failed_takes_only_a_skip() {
     s.update(Action::Back, &at(1700));
     assert_eq!(s.shown().unwrap().pair.a.image, "img0.png");
     assert!(appended(&s.update(B, &at(1800))).is_empty());
+}
+
+#[test]
+fn a_pair_still_loading_takes_no_judgement_only_a_skip() {
+    // A labeling session's state: answers wait for the pictures.
+    let mut s = State::new("me", (0..2).map(|i| pair(i, false)).collect(), 0, &at(0));
+    for key in [A, B, EQ] {
+        assert!(appended(&s.update(key, &at(100))).is_empty());
+        let msg = s.message.clone().unwrap();
+        assert!(msg.contains("img0.png is still loading"), "{msg}");
+    }
+    let picture = || {
+        ImageSlot::Ready(Arc::new(crate::tui::halfblock::Picture::new(
+            image::RgbImage::new(10, 10),
+        )))
+    };
+    s.set_image("img0.png", picture());
+    assert_eq!(appended(&s.update(B, &at(900))).len(), 1);
+    // The next pair is not decoded yet: no judgement, but a skip is always taken.
+    assert!(appended(&s.update(A, &at(1000))).is_empty());
+    assert_eq!(s.shown().unwrap().pair.a.image, "img1.png");
+    let fx = s.update(Action::Answer(Answer::Skip), &at(1100));
+    assert!(matches!(appended(&fx)[..], [Record::Label(l)] if l.answer == Answer::Skip));
+}
+
+#[test]
+fn a_terminal_too_small_to_show_a_pair_takes_only_quit() {
+    let mut s = state(3);
+    let first = s.shown().unwrap().pair.id.clone();
+    s.update(Event::Resized(40, 10), &at(0));
+    for key in [
+        A,
+        B,
+        EQ,
+        Action::Answer(Answer::Skip),
+        Action::Undo,
+        Action::Back,
+    ] {
+        assert!(s.update(key, &at(100)).is_empty());
+    }
+    assert_eq!(s.shown().unwrap().pair.id, first);
+    assert_eq!(s.records_written, 0);
+    // Big enough again: keys act.
+    s.update(Event::Resized(80, 24), &at(200));
+    assert_eq!(appended(&s.update(A, &at(300))).len(), 1);
+    s.update(Event::Resized(59, 16), &at(400));
+    assert!(s.update(A, &at(500)).is_empty());
+    assert!(matches!(
+        s.update(Action::Quit, &at(600))[..],
+        [Effect::Quit]
+    ));
 }
 
 #[test]
@@ -301,7 +377,7 @@ fn a_repeat_pair_comes_back_later_marked_and_does_not_count_twice() {
     pairs[0].repeat = true;
     let gap = repeat_gap(&pairs[0]);
     assert!((5..=15).contains(&gap));
-    let mut s = State::new("me", pairs.clone(), 0, &at(0));
+    let mut s = State::new("me", pairs.clone(), 0, &at(0)).answering_unseen();
     let fx = s.update(A, &at(10));
     assert!(matches!(appended(&fx)[..], [Record::Label(l)] if !l.repeat));
     let mut shown_after = None;
@@ -325,10 +401,12 @@ fn a_repeat_pair_comes_back_later_marked_and_does_not_count_twice() {
     // The last pair of a session is not repeated back to back; a later session does it.
     let mut last = vec![pair(40, false)];
     last[0].repeat = true;
-    let mut s = State::new("me", last.clone(), 0, &at(0));
+    let mut s = State::new("me", last.clone(), 0, &at(0)).answering_unseen();
     s.update(A, &at(1));
     assert!(s.shown().is_none());
-    let mut later = State::new("me", vec![], 1, &at(0)).with_repeats(last.clone());
+    let mut later = State::new("me", vec![], 1, &at(0))
+        .answering_unseen()
+        .with_repeats(last.clone());
     assert_eq!(later.shown().unwrap().pair.id, last[0].id);
     let fx = later.update(B, &at(5));
     assert!(matches!(appended(&fx)[..], [Record::Label(l)] if l.repeat));
@@ -339,7 +417,7 @@ fn a_repeat_pair_comes_back_later_marked_and_does_not_count_twice() {
 fn undoing_a_repeat_pairs_first_answer_unschedules_its_second_showing() {
     let mut pairs: Vec<PlannedPair> = (0..20).map(|i| pair(i, false)).collect();
     pairs[0].repeat = true;
-    let mut s = State::new("me", pairs.clone(), 0, &at(0));
+    let mut s = State::new("me", pairs.clone(), 0, &at(0)).answering_unseen();
     s.update(A, &at(1));
     s.update(Action::Undo, &at(2));
     s.update(A, &at(3));

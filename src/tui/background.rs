@@ -36,10 +36,16 @@ impl Background {
     /// Asks for what the screen at `area` and the next pairs want, and hands what is ready to
     /// `state`.
     pub fn pump(&mut self, state: &mut State, area: Rect, clock: &Clock) {
-        let wanted = state.wanted_images(LOOKAHEAD);
+        // What the state lacks, not what was asked for before: the look-ahead window moves
+        // between pumps (a claim settled, a repeat queued), and an image it dropped and wants
+        // again in that time must be decoded again.
+        let missing: Vec<String> = state
+            .wanted_images(LOOKAHEAD)
+            .into_iter()
+            .filter(|n| !state.images.contains_key(n))
+            .collect();
         self.prefetch
-            .request(&wanted, &picture_rects(area, state.loupe));
-        self.prefetch.forget_except(&wanted);
+            .request(&missing, &picture_rects(area, state.loupe));
         for (name, slot) in self.prefetch.ready() {
             state.update(Event::ImageReady(name, slot), clock);
         }
@@ -94,5 +100,99 @@ pub fn prepare_now(state: &mut State, area: Rect) {
             Err(e) => ProtoSlot::Failed(e),
         };
         state.update(Event::PictureEncoded(key, slot), &clock);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::labels::format::{Answer, Endpoint, Ordinal, PairKind, PlannedPair};
+    use crate::tui::app::Effect;
+    use crate::tui::claims::store::ClaimStore;
+    use crate::tui::keys::Action;
+    use image::{Rgb, RgbImage};
+    use std::time::Instant;
+
+    /// A team session (claims) with every pair shown twice (repeats): settling a claim moves
+    /// the look-ahead window between two pumps, so an image it had just dropped is wanted
+    /// again at once. Every pair shown must still get its images, and so take an answer.
+    #[test]
+    fn every_pair_shown_gets_its_images_as_claims_and_repeats_move_the_window() {
+        let dir = tempfile::tempdir().unwrap();
+        let ep = |n: u32, x: u32| {
+            let path = dir.path().join(format!("img{n}.png"));
+            if !path.exists() {
+                RgbImage::from_pixel(40, 30, Rgb([9, 9, 9 + n as u8]))
+                    .save(&path)
+                    .unwrap();
+            }
+            Endpoint {
+                image: format!("img{n}.png"),
+                x,
+                y: 5,
+                w: 40,
+                h: 30,
+                fp: crate::images::fingerprint_file(&path).unwrap(),
+            }
+        };
+        let mut pairs = Vec::new();
+        for (a, b) in [(2, 2), (1, 1), (2, 1), (0, 0), (3, 3), (0, 3)] {
+            let kind = if a == b {
+                PairKind::Intra
+            } else {
+                PairKind::Cross
+            };
+            let mut p = PlannedPair::new(kind, ep(a, 3), ep(b, 30));
+            p.repeat = true;
+            pairs.push(p);
+        }
+        let expected = crate::tui::prefetch::Expected::for_pairs(&pairs, dir.path());
+        let t0 = Instant::now();
+        let clock = || Clock {
+            ms: t0.elapsed().as_millis() as u64,
+            utc: "2026-12-18T20:00:00.000Z".into(),
+        };
+        let shards = tempfile::tempdir().unwrap();
+        let mut claims = ClaimStore::open(shards.path(), "me").unwrap();
+        let mut state = State::new("me", pairs, 0, &clock()).claiming();
+        let mut background = Background::new(expected, None, 2);
+        let area = Rect::new(0, 0, 120, 40);
+        let mut answered = 0;
+        loop {
+            // As the run loop: claims settled, then a pump, until the pair on screen is whole.
+            let deadline = Instant::now() + Duration::from_secs(20);
+            loop {
+                while let Some((id, key)) = state.to_claim() {
+                    let outcome = claims.claim(&key).unwrap();
+                    state.update(Event::Claimed(id, outcome), &clock());
+                }
+                background.pump(&mut state, area, &clock());
+                if !background.loading(&state) {
+                    break;
+                }
+                assert!(
+                    Instant::now() < deadline,
+                    "pair {answered}: its images never arrived"
+                );
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            if state.shown().is_none() {
+                break;
+            }
+            let action = Action::Answer(Answer::Ordinal(Ordinal::BMore));
+            let effects = state.update(action, &clock());
+            assert!(
+                effects.iter().any(|e| matches!(e, Effect::Append(_))),
+                "pair {answered} took no answer: {:?}",
+                state.message
+            );
+            for e in effects {
+                if let Effect::FinishClaim(key) = e {
+                    claims.finish(&key).unwrap();
+                }
+            }
+            answered += 1;
+        }
+        assert_eq!(answered, 12, "6 pairs, each shown twice");
     }
 }

@@ -88,11 +88,12 @@ fn tty_fd() -> Option<RawFd> {
 }
 
 /// Starts the watcher. `signals` are the labeler's stop flags (SIGTERM, SIGHUP, …);
-/// `restore` puts the terminal back before a forced exit; `message` is printed to stderr then.
+/// `before_exit` runs before a forced exit (the terminal put back, the session's claims
+/// released); `message` is printed to stderr then.
 pub fn watch(
     shared: &Shared,
     signals: Vec<(&'static str, Arc<AtomicBool>)>,
-    restore: fn(),
+    before_exit: Box<dyn Fn() + Send>,
     message: String,
 ) -> Watcher {
     let fd = tty_fd();
@@ -120,7 +121,7 @@ pub fn watch(
                         if s.stopped.load(Ordering::SeqCst) {
                             return;
                         }
-                        restore();
+                        before_exit();
                         // Not eprintln!: it panics when stderr is a dead tty (EIO).
                         let _ = writeln!(std::io::stderr(), "{message}");
                         std::process::exit(status);
@@ -183,7 +184,12 @@ mod tests {
     fn a_stopped_main_loop_lets_the_watcher_end_quietly() {
         let shared = Shared::new();
         let flag = Arc::new(AtomicBool::new(true));
-        let w = watch(&shared, vec![("SIGTERM", flag)], || {}, String::new());
+        let w = watch(
+            &shared,
+            vec![("SIGTERM", flag)],
+            Box::new(|| {}),
+            String::new(),
+        );
         // Dropping marks the loop stopped and joins: the raised flag must not end the process.
         drop(w);
         assert!(shared.stopped.load(Ordering::SeqCst));

@@ -90,7 +90,10 @@ pub fn load_picture(expected: &Expected, rects: &[Rect]) -> Result<Picture, Stri
 pub struct Prefetcher {
     pool: WorkerPool<String, Job, ImageSlot>,
     expected: HashMap<String, Expected>,
-    requested: HashSet<String>,
+    /// Asked for and not yet handed back. Only this, not "ever asked for": an image handed back
+    /// and later dropped by `State` (it left the look-ahead) must be asked for again when it
+    /// comes back, however quickly.
+    in_flight: HashSet<String>,
 }
 
 impl Prefetcher {
@@ -110,18 +113,18 @@ impl Prefetcher {
         Prefetcher {
             pool,
             expected,
-            requested: HashSet::new(),
+            in_flight: HashSet::new(),
         }
     }
 
-    /// Asks for `names` (in priority order) not asked for yet. Returns the names newly asked.
+    /// Asks for `names` (in priority order) not in flight already. Returns the names newly
+    /// asked. The caller leaves out what it holds already.
     pub fn request(&mut self, names: &[String], rects: &[Rect]) -> Vec<String> {
         let mut asked = Vec::new();
         for name in names {
-            if self.requested.contains(name) {
+            if !self.in_flight.insert(name.clone()) {
                 continue;
             }
-            self.requested.insert(name.clone());
             asked.push(name.clone());
             let job = match self.expected.get(name) {
                 Some(e) => Job {
@@ -143,19 +146,20 @@ impl Prefetcher {
         asked
     }
 
-    /// Forgets images not in `keep`, so they are decoded again if they come back.
-    pub fn forget_except(&mut self, keep: &[String]) {
-        self.requested.retain(|n| keep.contains(n));
-    }
-
     /// Results ready now.
-    pub fn ready(&self) -> Vec<(String, ImageSlot)> {
-        self.pool.ready()
+    pub fn ready(&mut self) -> Vec<(String, ImageSlot)> {
+        let done = self.pool.ready();
+        for (name, _) in &done {
+            self.in_flight.remove(name);
+        }
+        done
     }
 
     /// Waits up to `timeout` for one result.
-    pub fn wait(&self, timeout: Duration) -> Option<(String, ImageSlot)> {
-        self.pool.wait(timeout)
+    pub fn wait(&mut self, timeout: Duration) -> Option<(String, ImageSlot)> {
+        let done = self.pool.wait(timeout)?;
+        self.in_flight.remove(&done.0);
+        Some(done)
     }
 }
 
@@ -199,7 +203,10 @@ mod tests {
         .collect();
         let rect = Rect::new(0, 0, 20, 10);
         assert_eq!(pf.request(&names, &[rect]).len(), 5);
-        assert!(pf.request(&names, &[rect]).is_empty(), "asked once only");
+        assert!(
+            pf.request(&names, &[rect]).is_empty(),
+            "asked once while in flight"
+        );
         let mut got = HashMap::new();
         while got.len() < 5 {
             let (n, slot) = pf.wait(Duration::from_secs(10)).expect("a result");

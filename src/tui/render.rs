@@ -16,7 +16,7 @@ use crate::tui::graphics::encode::ProtoSlot;
 use crate::tui::halfblock::{self, Fit, Half};
 use crate::tui::keys::KEYS;
 use crate::tui::screen::{image_groups, layout, marker_colors, proto_key, Layout, Mark};
-use crate::tui::screen::{MIN_HEIGHT, MIN_WIDTH};
+use crate::tui::screen::{too_small, MIN_HEIGHT, MIN_WIDTH};
 
 fn answer_text(a: Answer) -> &'static str {
     match a {
@@ -29,7 +29,7 @@ fn answer_text(a: Answer) -> &'static str {
 
 pub fn draw(state: &State, frame: &mut Frame) {
     let area = frame.area();
-    if area.width < MIN_WIDTH || area.height < MIN_HEIGHT {
+    if too_small(area.width, area.height) {
         draw_too_small(frame, area);
         return;
     }
@@ -65,21 +65,25 @@ pub fn draw(state: &State, frame: &mut Frame) {
 }
 
 fn draw_too_small(frame: &mut Frame, area: Rect) {
-    let text = vec![
-        Line::from(format!(
-            "Terminal too small: {} x {}.",
-            area.width, area.height
-        )),
-        Line::from(format!("Enlarge to at least {MIN_WIDTH} x {MIN_HEIGHT}.")),
-        Line::from("(q quits; labels so far are saved)"),
+    // The size to aim for comes first, so the smallest terminals still show it.
+    let lines = [
+        format!("Too small: {} x {}.", area.width, area.height),
+        format!("Enlarge to {MIN_WIDTH} x {MIN_HEIGHT}."),
+        "Only q works; labels so far are saved.".to_string(),
     ];
-    let y = area.y + area.height.saturating_sub(3) / 2;
-    let r = Rect::new(area.x, y, area.width, area.height.min(3));
+    let width = usize::from(area.width.max(1));
+    let rows: usize = lines
+        .iter()
+        .map(|l| l.chars().count().div_ceil(width).max(1))
+        .sum();
+    let rows = (rows as u16).min(area.height);
+    let y = area.y + area.height.saturating_sub(rows) / 2;
     frame.render_widget(
-        Paragraph::new(text)
+        Paragraph::new(lines.map(Line::from).to_vec())
             .alignment(Alignment::Center)
             .wrap(Wrap { trim: true }),
-        r,
+        // Word wrapping may take a row more than the estimate: the rest of the screen is free.
+        Rect::new(area.x, y, area.width, area.height - (y - area.y)),
     );
 }
 
@@ -153,12 +157,23 @@ fn draw_status(state: &State, shown: Option<Shown>, frame: &mut Frame, r: Rect, 
         ));
     }
     frame.render_widget(Paragraph::new(Line::from(spans)), r);
-    let hint_text: Vec<&str> = KEYS.iter().filter_map(|b| b.hint).collect();
     frame.render_widget(
-        Paragraph::new(format!(" {}", hint_text.join("  ")))
-            .style(Style::default().fg(Color::DarkGray)),
+        Paragraph::new(hint_line(hints.width)).style(Style::default().fg(Color::DarkGray)),
         hints,
     );
+}
+
+/// The key hints that fit in `width`: the answers come first and help and quit last, and
+/// what lies between (undo, review, zoom) gives way from the right; the help screen lists all.
+fn hint_line(width: u16) -> String {
+    let mut hints: Vec<&str> = KEYS.iter().filter_map(|b| b.hint).collect();
+    let line = |h: &[&str]| format!(" {}", h.join("  "));
+    const ANSWERS: usize = 4;
+    const LAST: usize = 2;
+    while line(&hints).chars().count() > usize::from(width) && hints.len() > ANSWERS + LAST {
+        hints.remove(hints.len() - LAST - 1);
+    }
+    line(&hints)
 }
 
 fn draw_pair(state: &State, s: Shown, frame: &mut Frame, lay: &Layout) {
@@ -217,7 +232,7 @@ fn draw_image(state: &State, frame: &mut Frame, r: Rect, name: &str, marks: &[Ma
             );
             return;
         }
-        Some(ImageSlot::Loading) | None => {
+        None => {
             placeholder(frame, r, vec![Line::from(format!("loading {name} ..."))]);
             return;
         }

@@ -178,7 +178,28 @@ fn too_small_terminal_says_how_big_and_recovers_on_resize() {
     let mut t = render(&s, 40, 10);
     insta::assert_snapshot!("too_small_40x10", t.backend());
     let text = format!("{}", t.backend());
-    assert!(text.contains("Enlarge to at least 60 x 16"), "{text}");
+    assert!(text.contains("Enlarge to 60 x 16"), "{text}");
+    assert!(
+        text.contains("Only q works; labels so far are saved."),
+        "{text}"
+    );
+    // The smallest terminals still show the size to aim for, whole.
+    for (w, h) in [(20, 6), (24, 4), (59, 3)] {
+        let text = format!("{}", render(&s, w, h).backend());
+        let flat: String = text
+            .lines()
+            .map(|l| l.trim_matches('"').trim())
+            .collect::<Vec<_>>()
+            .join(" ");
+        assert!(flat.contains("60 x 16"), "{w}x{h}:\n{text}");
+    }
+    // At the smallest size that shows a pair, help and quit stay on the hint line.
+    let text = format!("{}", render(&s, 60, 16).backend());
+    let hints = text.lines().rev().find(|l| l.contains("←/a A")).unwrap();
+    assert!(
+        hints.contains("? help") && hints.contains("q quit"),
+        "{hints}"
+    );
     t.backend_mut().resize(100, 30);
     t.draw(|f| draw(&s, f)).unwrap();
     let text = format!("{}", t.backend());
@@ -288,7 +309,7 @@ fn a_forced_protocol_draws_its_escape_in_the_image_area_and_keeps_the_rest() {
         assert!(format!("{}", t.backend()).contains("help (? closes)"));
         // Too small: the message, no image.
         let t = render(&s, 40, 10);
-        assert!(format!("{}", t.backend()).contains("Enlarge to at least 60 x 16"));
+        assert!(format!("{}", t.backend()).contains("Enlarge to 60 x 16"));
         // A bad image keeps its placeholder with a protocol on.
         let mut bad = protocol_state(protocol);
         bad.set_image("one.png", ImageSlot::Failed("one.png: corrupt".into()));

@@ -76,17 +76,26 @@ impl Summary {
         let _ = match &self.shard {
             Some(p) => writeln!(
                 out,
-                "{} labels this session ({} records) in {}; {}/{} pairs done",
+                "{} label{} this session ({} record{}) in {}; {}/{} pairs done",
                 self.labels,
+                if self.labels == 1 { "" } else { "s" },
                 self.records,
+                if self.records == 1 { "" } else { "s" },
                 p.display(),
                 self.done,
                 self.total
             ),
-            None => writeln!(
+            None if self.done >= self.total => writeln!(
                 out,
                 "nothing to label: {}/{} pairs done",
                 self.done, self.total
+            ),
+            None => writeln!(
+                out,
+                "0 labels this session; {}/{} pairs done, {} to go",
+                self.done,
+                self.total,
+                self.total - self.done
             ),
         };
         if !self.bad_images.is_empty() {
@@ -254,9 +263,14 @@ pub fn run(session: Session) -> Result<Summary> {
     // empty file; the directory is checked (and this session's claims file written) now, so a
     // bad path fails before the screen opens.
     prepare_shard_dir(&session.shard_dir)?;
-    let mut claims = ClaimStore::open(&session.shard_dir, &session.annotator)?;
+    // Shared with the hangup watcher, which releases the claims if it must end the process.
+    let claims = Arc::new(Mutex::new(ClaimStore::open(
+        &session.shard_dir,
+        &session.annotator,
+    )?));
+    let lock_claims = || claims.lock().unwrap_or_else(|e| e.into_inner());
     let mut warnings = warnings;
-    warnings.extend(claims.take_warnings());
+    warnings.extend(lock_claims().take_warnings());
     let mut writer: Option<ShardWriter> = None;
     let every_pair: Vec<PlannedPair> = start
         .pending
@@ -301,10 +315,22 @@ pub fn run(session: Session) -> Result<Summary> {
     // An SSH drop can leave crossterm spinning inside `event::poll` (see hangup.rs): a thread
     // watches the tty and the signal flags and ends the process if this loop cannot.
     let hangup = hangup::Shared::new();
+    let exit_claims = Arc::clone(&claims);
     let _watcher = hangup::watch(
         &hangup,
         flags.clone(),
-        restore_terminal,
+        Box::new(move || {
+            restore_terminal();
+            // The main loop is stuck (in crossterm, not in a claim call, which is a few
+            // syscalls): wait a moment for the lock, never forever.
+            for _ in 0..50 {
+                if let Ok(mut c) = exit_claims.try_lock() {
+                    c.close();
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }),
         format!(
             "wrizz label: the terminal went away or a stop signal went unanswered; every acknowledged label is saved under {}",
             session.shard_dir.display()
@@ -331,20 +357,20 @@ pub fn run(session: Session) -> Result<Summary> {
             break;
         }
         // Nothing is shown before it is claimed: claim the next pair now, before the draw.
-        if let Err(e) = settle_claims(&mut state, &mut claims, &clock()) {
+        if let Err(e) = settle_claims(&mut state, &mut lock_claims(), &clock()) {
             failure = Some(e.context(
                 "cannot claim the next pair; every acknowledged label is saved".to_string(),
             ));
             break;
         }
-        let news = claims.take_warnings();
+        let news = lock_claims().take_warnings();
         if let Some(last) = news.last() {
             state.message = Some(last.clone());
         }
         warnings.extend(news);
         if last_renew.elapsed() >= Duration::from_secs(RENEW_EVERY_S) {
             last_renew = Instant::now();
-            if let Err(e) = claims.renew() {
+            if let Err(e) = lock_claims().renew() {
                 state.message = Some(format!("{e:#}"));
             }
         }
@@ -392,6 +418,7 @@ pub fn run(session: Session) -> Result<Summary> {
         }
         let size = term.size()?;
         let area = Rect::new(0, 0, size.width, size.height);
+        state.update(Event::Resized(size.width, size.height), &clock());
         background.pump(&mut state, area, &clock());
         if let Some(enc) = &mut background.encoder {
             enc.write_deletes(term.backend_mut())?;
@@ -442,12 +469,12 @@ pub fn run(session: Session) -> Result<Summary> {
                             appended += 1;
                         }
                         Effect::FinishClaim(key) => {
-                            if let Err(e) = claims.finish(&key) {
+                            if let Err(e) = lock_claims().finish(&key) {
                                 state.message = Some(format!("{e:#}"));
                             }
                         }
                         Effect::ReopenClaim(key) => {
-                            if let Err(e) = claims.reopen(&key) {
+                            if let Err(e) = lock_claims().reopen(&key) {
                                 state.message = Some(format!("{e:#}"));
                             }
                         }
@@ -472,7 +499,7 @@ pub fn run(session: Session) -> Result<Summary> {
     drop(term);
     drop(guard);
     // Claims with no label go back to the team, on every way out.
-    claims.close();
+    lock_claims().close();
     if let Some(e) = failure {
         let saved = match writer.as_ref() {
             Some(w) => format!("every label before it is in {}", w.path().display()),
@@ -492,4 +519,39 @@ pub fn run(session: Session) -> Result<Summary> {
         warnings,
         signal,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn printed(done: usize, total: usize, shard: Option<&str>) -> String {
+        let summary = Summary {
+            labels: usize::from(shard.is_some()),
+            records: usize::from(shard.is_some()),
+            shard: shard.map(PathBuf::from),
+            done,
+            total,
+            bad_images: vec![],
+            warnings: vec![],
+            signal: None,
+        };
+        let mut out = Vec::new();
+        summary.print(&mut out);
+        String::from_utf8(out).unwrap()
+    }
+
+    #[test]
+    fn the_quit_summary_tells_no_labels_yet_from_nothing_left() {
+        assert_eq!(
+            printed(1, 18, None),
+            "0 labels this session; 1/18 pairs done, 17 to go\n"
+        );
+        assert_eq!(
+            printed(18, 18, None),
+            "nothing to label: 18/18 pairs done\n"
+        );
+        assert!(printed(2, 18, Some("labels/me.jsonl"))
+            .starts_with("1 label this session (1 record) in labels/me.jsonl; 2/18"));
+    }
 }

@@ -10,9 +10,7 @@ use crate::labels::format::{Answer, Endpoint, Ordinal, PairKind, PlannedPair};
 use crate::tui::app::State;
 use crate::tui::graphics::markers::{Marker, ProtoKey};
 
-/// Smallest usable terminal, in cells.
-pub const MIN_WIDTH: u16 = 60;
-pub const MIN_HEIGHT: u16 = 16;
+pub use crate::tui::app::{too_small, MIN_HEIGHT, MIN_WIDTH};
 
 /// Crosshair colours while a pair is open: two distinct ones, neither of the paper's three.
 pub const OPEN_A: Rgb<u8> = Rgb([0, 230, 255]);
@@ -158,7 +156,7 @@ pub fn proto_key(name: &str, picture: Rect, marks: &[Mark]) -> ProtoKey {
 /// ahead. Empty with half-blocks or when the terminal is too small. The help screen hides the
 /// pictures but keeps them wanted, so closing it costs no new encode.
 pub fn protocol_wants(state: &State, area: Rect, lookahead: usize) -> Vec<ProtoKey> {
-    if state.graphics.is_none() || area.width < MIN_WIDTH || area.height < MIN_HEIGHT {
+    if state.graphics.is_none() || too_small(area.width, area.height) {
         return vec![];
     }
     let mut out: Vec<ProtoKey> = Vec::new();

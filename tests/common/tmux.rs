@@ -84,8 +84,10 @@ impl Tmux {
         self.wait_for(name, text, |s| s.contains(text))
     }
 
-    /// Sends one key (tmux key name, e.g. `Left`, `q`).
+    /// Sends one key (tmux key name, e.g. `Left`, `q`), once the pictures on screen are
+    /// decoded: as a person would, since the labeler takes no judgement of a pair still loading.
     pub fn keys(&self, name: &str, key: &str) {
+        self.wait_for(name, "the pictures to load", |s| !s.contains("loading "));
         self.cmd(&["send-keys", "-t", name, key]);
     }
 }
