@@ -175,3 +175,142 @@ fn validate_checks_labels_against_images() {
     assert!(err.contains("img03.png changed"), "{err}");
     assert!(err.contains("merged.json"), "{err}");
 }
+
+#[test]
+fn no_command_replaces_a_file_of_another_kind() {
+    let t = tempfile::tempdir().unwrap();
+    let p = |name: &str| t.path().join(name);
+    ok(&[
+        "synth",
+        "-o",
+        s(&p("scenes")),
+        "--count",
+        "4",
+        "--size",
+        "32x24",
+    ]);
+    let images = p("scenes/images");
+    let plan = p("plan.json");
+    ok(&["plan", s(&images), "-o", s(&plan), "--seed", "1"]);
+    let sim = p("sim.json");
+    let simulate = |out: &Path| {
+        vec![
+            "simulate".to_string(),
+            "--scenes".into(),
+            s(&p("scenes")).into(),
+            "--plan".into(),
+            s(&plan).into(),
+            "-o".into(),
+            s(out).into(),
+        ]
+    };
+    let args = simulate(&sim);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let csv = p("x.csv");
+    ok(&["export", s(&sim), "-o", s(&csv)]);
+    let shard = {
+        let mut w = ShardWriter::create(&p("labels"), "ann").unwrap();
+        let l = read_labels_file(&sim).unwrap().remove(0);
+        w.append(&Record::Label(PairLabel {
+            annotator: "ann".into(),
+            ..l
+        }))
+        .unwrap();
+        w.path().to_path_buf()
+    };
+    let notes = p("notes.txt");
+    std::fs::write(&notes, "keep me\n").unwrap();
+
+    let files = [&plan, &sim, &csv, &shard, &notes];
+    let before: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(f).unwrap()).collect();
+    let autolabel = |out: &Path| {
+        vec![
+            "autolabel".to_string(),
+            "--images".into(),
+            s(&images).into(),
+            "--masks".into(),
+            s(&p("scenes/masks")).into(),
+            "--tiers".into(),
+            s(&p("scenes/tiers.json")).into(),
+            "-o".into(),
+            s(out).into(),
+        ]
+    };
+    let refused: Vec<(Vec<String>, &Path, &str)> = vec![
+        (
+            vec!["import".into(), s(&csv).into(), "-o".into(), s(&csv).into()],
+            &csv,
+            "a CSV file",
+        ),
+        (
+            vec!["export".into(), s(&sim).into(), "-o".into(), s(&sim).into()],
+            &sim,
+            "a labels file",
+        ),
+        (
+            vec![
+                "export".into(),
+                s(&sim).into(),
+                "-o".into(),
+                s(&shard).into(),
+            ],
+            &shard,
+            "a label shard",
+        ),
+        (simulate(&plan), &plan, "a plan"),
+        (
+            vec!["merge".into(), s(&sim).into(), "-o".into(), s(&plan).into()],
+            &plan,
+            "a plan",
+        ),
+        (
+            vec!["merge".into(), s(&sim).into(), "-o".into(), s(&csv).into()],
+            &csv,
+            "a CSV file",
+        ),
+        (
+            vec![
+                "merge".into(),
+                s(&sim).into(),
+                "-o".into(),
+                s(&notes).into(),
+            ],
+            &notes,
+            "a file wrizz does not recognise",
+        ),
+        (autolabel(&plan), &plan, "a plan"),
+        (
+            vec![
+                "plan".into(),
+                s(&images).into(),
+                "-o".into(),
+                s(&sim).into(),
+                "--overwrite".into(),
+            ],
+            &sim,
+            "a labels file",
+        ),
+    ];
+    for (args, target, held) in &refused {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let e = fails(&args);
+        assert!(
+            e.contains(&format!("{} already holds {held}", target.display()))
+                && e.contains("another name"),
+            "{args:?}: {e}"
+        );
+    }
+    for (f, b) in files.iter().zip(&before) {
+        assert_eq!(&std::fs::read(f).unwrap(), b, "{} changed", f.display());
+    }
+
+    // The same kind may be replaced: merge onto its own input, export over its CSV, a plan
+    // from scratch over the plan, autolabel and simulate over a labels file.
+    ok(&["merge", s(&sim), "-o", s(&sim)]);
+    ok(&["export", s(&sim), "-o", s(&csv)]);
+    ok(&["plan", s(&images), "-o", s(&plan), "--overwrite"]);
+    let args = autolabel(&sim);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let args = simulate(&sim);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+}

@@ -3,7 +3,7 @@
 use anyhow::Result;
 use std::path::PathBuf;
 
-use crate::labels::files::write_labels_file;
+use crate::labels::files::{check_labels_output, write_labels_file};
 use crate::labels::plan::PlanSettings;
 use crate::tiers::{autolabel::autolabel, TierMap};
 
@@ -48,6 +48,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    check_labels_output(&args.output)?;
     let map = TierMap::open(&args.tiers)?;
     let settings = PlanSettings {
         seed: args.seed,

@@ -4,6 +4,7 @@ use anyhow::{bail, Result};
 use std::path::PathBuf;
 
 use crate::labels::csv::export_csv;
+use crate::labels::files::{check_output, FileKind};
 use crate::labels::merge::{merge_paths, ConflictPolicy};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -35,6 +36,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    check_output(&args.output, FileKind::Csv)?;
     let merged = merge_paths(&args.inputs, args.conflicts)?;
     for w in &merged.warnings {
         eprintln!("warning: {w}");
@@ -53,6 +55,7 @@ pub fn run(args: Args) -> Result<()> {
             merged.labels.len()
         );
     }
+    check_output(&args.output, FileKind::Csv)?;
     crate::fsio::write_atomic(&args.output, &bytes)?;
     println!(
         "wrote {} labels in {} rows to {} ({} full rows of 3, {} partial rows)",

@@ -4,7 +4,7 @@ use anyhow::Result;
 use std::path::PathBuf;
 
 use crate::labels::csv::{import_csv_counted, ImageTable, ImportOptions};
-use crate::labels::files::write_labels_file;
+use crate::labels::files::{check_labels_output, write_labels_file};
 use crate::labels::merge::{merge, render_summary, ConflictPolicy};
 
 /// Arguments of `wrizz import`.
@@ -35,6 +35,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    check_labels_output(&args.output)?;
     let table: Option<ImageTable> = match &args.images {
         Some(root) => Some(
             crate::labels::plan::scan_images(root)?

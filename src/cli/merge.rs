@@ -3,7 +3,7 @@
 use anyhow::Result;
 use std::path::PathBuf;
 
-use crate::labels::files::write_labels_file;
+use crate::labels::files::{check_labels_output, write_labels_file};
 use crate::labels::merge::{merge_paths, render_summary, ConflictPolicy, Merged};
 
 /// Arguments of `wrizz merge`.
@@ -43,6 +43,7 @@ pub fn print_findings(merged: &Merged) {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    check_labels_output(&args.output)?;
     let merged = merge_paths(&args.inputs, args.conflicts)?;
     write_labels_file(&args.output, &merged.labels)?;
     print!("{}", render_summary(&merged.summary));

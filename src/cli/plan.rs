@@ -160,6 +160,8 @@ impl Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    // Before the images are read: a labels file or CSV at -o is never replaced by a plan.
+    crate::labels::files::check_output(&args.output, crate::labels::files::FileKind::Plan)?;
     let base = match (&args.extend, args.overwrite) {
         (Some(old), _) => Some(old.clone()),
         (None, false) if args.output.exists() => Some(args.output.clone()),

@@ -3,7 +3,7 @@
 use anyhow::{bail, Result};
 use std::path::PathBuf;
 
-use crate::labels::files::write_labels_file;
+use crate::labels::files::{check_labels_output, write_labels_file};
 use crate::labels::format::{Answer, Ordinal};
 use crate::labels::plan::Plan;
 use crate::simulate::{answer_plan, seconds, Annotator, GroundTruth, Source};
@@ -50,6 +50,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    check_labels_output(&args.output)?;
     let who = Annotator {
         noise: args.noise,
         equal_band: args.equal_band,

@@ -23,6 +23,10 @@ use super::format::{PairLabel, SCHEMA_VERSION};
 use super::io;
 use super::shard::{self, SHARD_EXTENSION};
 
+mod kind;
+
+pub use kind::{check_output, sniff, sniff_bytes, FileKind};
+
 /// The `kind` field of a labels file.
 pub const LABELS_KIND: &str = "wrizz-labels";
 
@@ -105,6 +109,20 @@ fn is_shard_name(path: &Path) -> bool {
 /// file under that name. Every reader of label files decides by this.
 pub fn reads_as_shard(path: &Path) -> bool {
     is_shard_name(path) && !opens_as_labels_file(path)
+}
+
+/// Whether a labels file may be written at `path`: not under a shard's `.jsonl` name, and not
+/// over a file of another kind. What `write_labels_file` checks; commands call it first too, to
+/// refuse before any work.
+pub fn check_labels_output(path: &Path) -> Result<()> {
+    if is_shard_name(path) {
+        bail!(
+            "{}: .{SHARD_EXTENSION} names a label shard (one record per line), and a labels file is one JSON document; name it .json, e.g. {}",
+            path.display(),
+            path.with_extension("json").display()
+        );
+    }
+    check_output(path, FileKind::Labels)
 }
 
 fn load_one(path: &Path) -> Result<LabelSource> {
@@ -285,15 +303,10 @@ pub fn encode_label(out: &mut Vec<u8>, l: &PairLabel) {
 }
 
 /// Writes a labels file atomically. A `.jsonl` name is refused: wrizz reads `.jsonl` files as
-/// shards, one record per line, and a labels file is one JSON document.
+/// shards, one record per line, and a labels file is one JSON document. So is a path that holds
+/// a file of another kind (`check_output`).
 pub fn write_labels_file(path: &Path, labels: &[PairLabel]) -> Result<()> {
-    if is_shard_name(path) {
-        bail!(
-            "{}: .{SHARD_EXTENSION} names a label shard (one record per line), and a labels file is one JSON document; name it .json, e.g. {}",
-            path.display(),
-            path.with_extension("json").display()
-        );
-    }
+    check_labels_output(path)?;
     crate::fsio::write_atomic_parts(path, &encode_labels_file_parts(labels))
         .with_context(|| format!("writing labels to {}", path.display()))
 }

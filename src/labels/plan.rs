@@ -429,8 +429,10 @@ impl Plan {
         Ok(())
     }
 
-    /// Writes the plan atomically (temp file, fsync, rename).
+    /// Writes the plan atomically (temp file, fsync, rename); refuses a path holding a file of
+    /// another kind (`files::check_output`).
     pub fn save(&self, path: &Path) -> Result<()> {
+        super::files::check_output(path, super::files::FileKind::Plan)?;
         let mut bytes = serde_json::to_vec_pretty(self).context("serializing the plan")?;
         bytes.push(b'\n');
         crate::fsio::write_atomic(path, &bytes)
