@@ -327,6 +327,48 @@ pub fn write_dataset(
     Ok(images)
 }
 
+/// Whether `wrizz synth` may write a scene set into `dir`: a folder that does not exist yet or
+/// is empty. A folder that holds anything is refused, naming a few of its entries: writing a
+/// set of another count, size or seed there would leave old scenes among the new ones and
+/// replace the tier map. (`write_dataset` itself overwrites; the demo and tests rely on that.)
+pub fn check_out_dir(dir: &Path) -> Result<()> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(_) if dir.exists() && !dir.is_dir() => anyhow::bail!(
+            "{} is a file, not a folder; give -o a new folder for the scenes",
+            dir.display()
+        ),
+        Err(e) => return Err(e).with_context(|| format!("cannot list {}", dir.display())),
+    };
+    let mut names: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| {
+            let mut n = e.file_name().to_string_lossy().into_owned();
+            if e.file_type().is_ok_and(|t| t.is_dir()) {
+                n.push('/');
+            }
+            n
+        })
+        .collect();
+    if names.is_empty() {
+        return Ok(());
+    }
+    names.sort();
+    let shown = names.len().min(4);
+    let more = match names.len() - shown {
+        0 => String::new(),
+        n => format!(" and {n} more"),
+    };
+    anyhow::bail!(
+        "{} already holds files ({}{more}); new scenes would mix with them. Give -o a new or \
+         empty folder, or remove {} first",
+        dir.display(),
+        names[..shown].join(", "),
+        dir.display()
+    )
+}
+
 /// File name of the tier map `write_dataset` writes beside images/.
 pub const TIER_MAP_FILE: &str = "tiers.json";
 
@@ -447,6 +489,23 @@ mod tests {
             ],
             [3, 2, 2, 1, 1, 0]
         );
+    }
+
+    #[test]
+    fn only_a_new_or_empty_folder_takes_a_scene_set() {
+        let dir = tempfile::tempdir().unwrap();
+        check_out_dir(&dir.path().join("new")).unwrap();
+        check_out_dir(dir.path()).unwrap();
+        write_dataset(dir.path(), 1, 16, 8, 0).unwrap();
+        let e = check_out_dir(dir.path()).unwrap_err().to_string();
+        assert!(
+            e.contains("already holds files (images/, masks/, tiers.json, traversability/)")
+                && e.contains("new or empty folder"),
+            "{e}"
+        );
+        let file = dir.path().join("tiers.json");
+        let e = check_out_dir(&file).unwrap_err().to_string();
+        assert!(e.contains("is a file, not a folder"), "{e}");
     }
 
     #[test]

@@ -68,3 +68,38 @@ fn synth_rejects_a_bad_size() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("WxH"));
 }
+
+#[test]
+fn synth_refuses_a_folder_that_already_holds_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenes = dir.path().join("scenes");
+    synth(&scenes, "4");
+    let listing = |sub: &str| {
+        let mut names: Vec<_> = std::fs::read_dir(scenes.join(sub))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        names.sort();
+        names
+    };
+    let images = listing("images");
+    let tiers = std::fs::read(scenes.join("tiers.json")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(["synth", "-o", scenes.to_str().unwrap(), "--count", "2"])
+        .args(["--size", "16x8", "--seed", "9"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        e.contains("scenes already holds files (images/, masks/")
+            && e.contains("new or empty folder"),
+        "{e}"
+    );
+    assert_eq!(listing("images"), images);
+    assert_eq!(
+        image::image_dimensions(scenes.join("images/scene_0000.png")).unwrap(),
+        (40, 24)
+    );
+    assert_eq!(std::fs::read(scenes.join("tiers.json")).unwrap(), tiers);
+}

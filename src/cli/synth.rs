@@ -5,7 +5,7 @@ use std::path::PathBuf;
 /// Arguments of `wrizz synth`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Writes DIR/images/scene_NNNN.png; DIR/traversability/scene_NNNN.png, an 8-bit grayscale map of the same size where value/255 is the ground-truth traversability (0 impassable, 255 best); DIR/masks/scene_NNNN.png, an 8-bit grey class mask (value = material); and DIR/tiers.json, their tier map, for `wrizz autolabel --tiers DIR/tiers.json`."
+    after_help = "Writes DIR/images/scene_NNNN.png; DIR/traversability/scene_NNNN.png, an 8-bit grayscale map of the same size where value/255 is the ground-truth traversability (0 impassable, 255 best); DIR/masks/scene_NNNN.png, an 8-bit grey class mask (value = material); and DIR/tiers.json, their tier map, for `wrizz autolabel --tiers DIR/tiers.json`. DIR must be new or empty: a folder that already holds files is refused, so two scene sets never mix."
 )]
 pub struct Args {
     /// Output directory.
@@ -37,6 +37,7 @@ pub fn parse_wxh(s: &str) -> anyhow::Result<(u32, u32)> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (w, h) = parse_wxh(&args.size)?;
+    crate::synth::check_out_dir(&args.out)?;
     let images = crate::synth::write_dataset(&args.out, args.count, w, h, args.seed)?;
     println!(
         "wrote {} scenes of {w}x{h} to {} (ground truth in {}, class masks in {}, tier map {})",
