@@ -7,15 +7,19 @@
 //! The files: `images/` (four 12x8 synth scenes), `plan.json` (made by `wrizz plan images
 //! --seed 5 --overlap 0.5`), `plan-before-images-dir.json` (the same plan as written before
 //! plans remembered their images), `shard-alice.jsonl` (labels, a skip, an undo and relabel, a
-//! torn last line), `shard-bob.jsonl`, `labels.json` (`wrizz merge` of both shards) and
-//! `paper.csv` (`wrizz export labels.json`, the paper's reference CSV).
+//! torn last line), `shard-bob.jsonl`, `labels.json` (`wrizz merge` of both shards, with the
+//! conflict it set aside), `labels-before-set-aside.json` (the same merge as written before
+//! labels files kept what a merge set aside) and `paper.csv` (`wrizz export labels.json`, the
+//! paper's reference CSV).
 
 mod common;
 
 use common::s;
 use std::path::{Path, PathBuf};
 use wrizz::labels::csv::{export_csv, import_csv, ImportOptions};
-use wrizz::labels::files::{encode_labels_file, read_labels_file};
+use wrizz::labels::files::{
+    encode_labels_file, encode_labels_file_parts_with, read_labels_file, read_labels_file_full,
+};
 use wrizz::labels::format::{Answer, PairKind, PairLabel, Record};
 use wrizz::labels::merge::{merge_paths, ConflictPolicy};
 use wrizz::labels::plan::{resolve_images_dir, scan_images, Plan, PlanSettings};
@@ -180,15 +184,35 @@ fn merged_labels_file_loads_and_is_what_merge_writes() {
             row(P0, "bob", t(1)),
         ]
     );
-    assert_eq!(encode_labels_file(&labels), bytes("labels.json"));
+    // The 1-1 conflict the majority dropped is kept apart, for later merges.
+    let full = read_labels_file_full(&golden("labels.json")).unwrap();
+    assert_eq!(full.labels, labels);
+    assert_eq!(
+        answers(&full.set_aside),
+        vec![row(P1, "alice", t(-1)), row(P1, "bob", t(1))]
+    );
+    assert_eq!(
+        encode_labels_file_parts_with(&full.labels, &full.set_aside).concat(),
+        bytes("labels.json")
+    );
     let merged = merge_paths(
         &[golden("shard-alice.jsonl"), golden("shard-bob.jsonl")],
         ConflictPolicy::Majority,
     )
     .unwrap();
     assert_eq!(merged.labels, labels);
+    assert_eq!(merged.set_aside, full.set_aside);
     assert_eq!(merged.summary.conflicts, 1);
     assert_eq!(merged.summary.dropped, 2);
+
+    // A labels file written before `set_aside` existed loads as it did: the same labels.
+    let old = read_labels_file_full(&golden("labels-before-set-aside.json")).unwrap();
+    assert_eq!(old.labels, labels);
+    assert!(old.set_aside.is_empty());
+    assert_eq!(
+        encode_labels_file(&old.labels),
+        bytes("labels-before-set-aside.json")
+    );
 }
 
 #[test]
@@ -226,12 +250,13 @@ fn every_golden_file_validates_against_the_images_the_plan_remembers() {
         "shard-alice.jsonl",
         "shard-bob.jsonl",
         "labels.json",
+        "labels-before-set-aside.json",
         "paper.csv",
     ];
     let paths: Vec<PathBuf> = files.iter().map(|f| golden(f)).collect();
     let mut args = vec!["validate"];
     args.extend(paths.iter().map(|p| s(p)));
     let out = common::ok_in(elsewhere.path(), &args);
-    assert!(out.contains("all 6 files agree with 4 images"), "{out}");
+    assert!(out.contains("all 7 files agree with 4 images"), "{out}");
     assert!(out.contains("remembered by"), "{out}");
 }

@@ -4,7 +4,7 @@ use anyhow::Result;
 use std::path::PathBuf;
 
 use crate::labels::csv::{import_csv_counted, ImageTable, ImportOptions};
-use crate::labels::files::{check_labels_output, write_labels_file};
+use crate::labels::files::{check_labels_output, write_labels_file_with};
 use crate::labels::merge::{merge, render_summary, ConflictPolicy};
 
 /// Arguments of `wrizz import`.
@@ -60,7 +60,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     // Sorted and deduplicated like a merge; conflicts in the CSV are kept as they are.
     let merged = merge(labels, ConflictPolicy::KeepAll);
-    write_labels_file(&args.output, &merged.labels)?;
+    write_labels_file_with(&args.output, &merged.labels, &merged.set_aside)?;
     print!("{}", render_summary(&merged.summary));
     if let Some(first) = first_clamped {
         println!(

@@ -3,7 +3,7 @@
 use anyhow::Result;
 use std::path::PathBuf;
 
-use crate::labels::files::{check_labels_output, write_labels_file};
+use crate::labels::files::{check_labels_output, write_labels_file_with};
 use crate::labels::merge::{merge_paths, render_summary, ConflictPolicy, Merged};
 
 /// Arguments of `wrizz merge`.
@@ -11,7 +11,10 @@ use crate::labels::merge::{merge_paths, render_summary, ConflictPolicy, Merged};
 #[command(after_help = "\
 Exact duplicates (same pair, annotator and answer) collapse to one. A pair with different \
 answers is a conflict, resolved by --conflicts. The output is sorted, so merging again with \
-nothing new gives the same bytes; the output may be one of the inputs.")]
+nothing new gives the same bytes; the output may be one of the inputs. The labels file keeps what \
+the policy dropped and the repeat answers apart (set_aside, not trained on), so merging it later \
+with new shards, or with its shards after more labeling or undo, gives what merging all the \
+shards gives.")]
 pub struct Args {
     /// Shards (*.jsonl), directories of shards (searched recursively) and labels files.
     #[arg(required = true, value_name = "SHARDS_OR_DIRS")]
@@ -31,6 +34,9 @@ pub fn print_findings(merged: &Merged) {
     for w in &merged.warnings {
         eprintln!("warning: {w}");
     }
+    for n in &merged.notes {
+        eprintln!("note: {n}");
+    }
     let list = &merged.summary.conflict_list;
     const SHOWN: usize = 10;
     for c in list.iter().take(SHOWN) {
@@ -45,7 +51,7 @@ pub fn print_findings(merged: &Merged) {
 pub fn run(args: Args) -> Result<()> {
     check_labels_output(&args.output)?;
     let merged = merge_paths(&args.inputs, args.conflicts)?;
-    write_labels_file(&args.output, &merged.labels)?;
+    write_labels_file_with(&args.output, &merged.labels, &merged.set_aside)?;
     print!("{}", render_summary(&merged.summary));
     print_findings(&merged);
     println!(

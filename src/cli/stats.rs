@@ -70,7 +70,11 @@ impl Report {
         let plan = args.plan.as_deref().map(Plan::load).transpose()?;
         let sources = load_label_files(&args.inputs)?;
         let (pace, progress) = {
-            let all: Vec<&PairLabel> = sources.iter().flat_map(|s| &s.labels).collect();
+            // A labels file's set-aside labels were answered too.
+            let all: Vec<&PairLabel> = sources
+                .iter()
+                .flat_map(|s| s.labels.iter().chain(&s.set_aside))
+                .collect();
             let pace = team_pace(&all);
             let rate = pace.team.labels_per_hour;
             (pace, plan.map(|p| progress(&p.pairs, &all, rate)))

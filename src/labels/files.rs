@@ -2,17 +2,22 @@
 //!
 //! A labels file (`kind: "wrizz-labels"`, schema 1) is what `wrizz merge` and `wrizz import`
 //! write: a JSON object whose `labels` array holds `PairLabel`s sorted by (pair, annotator,
-//! answer, time), one per line so diffs stay readable:
+//! answer, time), one per line so diffs stay readable, and, when a merge set any aside, a
+//! `set_aside` array of the labels it read but did not keep (those its conflict policy dropped,
+//! and repeat answers), so that merging the file again with new shards sees every vote:
 //!
 //! ```text
 //! {"schema":1,"kind":"wrizz-labels","labels":[
 //! {"pair":"…","kind":"intra","a":{…},"b":{…},"answer":1,"annotator":"ann","time":"…","shown_ms":830},
+//! …
+//! ],"set_aside":[
 //! …
 //! ]}
 //! ```
 //!
 //! `load_label_files` takes shards (`*.jsonl`), directories of shards (searched recursively)
 //! and labels files, and gives each source's effective labels (retractions applied per shard).
+//! Training reads `labels` only.
 
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
@@ -43,6 +48,11 @@ pub struct LabelSource {
     pub path: PathBuf,
     pub kind: SourceKind,
     pub labels: Vec<PairLabel>,
+    /// A labels file's `set_aside` labels (empty for a shard): votes to merge, not to train on.
+    pub set_aside: Vec<PairLabel>,
+    /// A shard's label lines no longer in effect (retracted or superseded within the shard):
+    /// a merge leaves copies of them in labels files out.
+    pub withdrawn: Vec<PairLabel>,
     /// Non-fatal findings, each "file:line: what" (torn last lines, empty retractions).
     pub warnings: Vec<String>,
 }
@@ -134,10 +144,13 @@ fn load_one(path: &Path) -> Result<LabelSource> {
         _ if reads_as_shard(path) => {
             let mut s = shard::read_shard(path)?;
             let warnings = std::mem::take(&mut s.warnings);
+            let (labels, withdrawn) = s.into_effective_and_withdrawn();
             Ok(LabelSource {
                 path: path.to_path_buf(),
                 kind: SourceKind::Shard,
-                labels: s.into_effective_labels(),
+                labels,
+                set_aside: Vec::new(),
+                withdrawn,
                 warnings,
             })
         }
@@ -146,30 +159,56 @@ fn load_one(path: &Path) -> Result<LabelSource> {
             path.display(),
             path.display()
         ),
-        _ => Ok(LabelSource {
-            path: path.to_path_buf(),
-            kind: SourceKind::LabelsFile,
-            labels: read_labels_file(path)?,
-            warnings: Vec::new(),
-        }),
+        _ => {
+            let file = read_labels_file_full(path)?;
+            Ok(LabelSource {
+                path: path.to_path_buf(),
+                kind: SourceKind::LabelsFile,
+                labels: file.labels,
+                set_aside: file.set_aside,
+                withdrawn: Vec::new(),
+                warnings: Vec::new(),
+            })
+        }
     }
 }
 
+/// A labels file as read: the labels to train on, and those a merge set aside.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LabelsFile {
+    pub labels: Vec<PairLabel>,
+    pub set_aside: Vec<PairLabel>,
+}
+
+// (No serde flatten: it buffers the whole document.)
 #[derive(Deserialize)]
 struct LabelsFileIn {
     schema: u32,
     kind: String,
     labels: Vec<PairLabel>,
+    #[serde(default)]
+    set_aside: Vec<PairLabel>,
 }
 
-/// Reads and validates a labels file. Errors name the file, and the line or label.
+/// Reads and validates a labels file: its `labels`, the ones to train on. Errors name the file,
+/// and the line or label.
 pub fn read_labels_file(path: &Path) -> Result<Vec<PairLabel>> {
+    Ok(read_labels_file_full(path)?.labels)
+}
+
+/// As `read_labels_file`, with the `set_aside` labels too.
+pub fn read_labels_file_full(path: &Path) -> Result<LabelsFile> {
     let bytes = crate::fsio::read_named(path)?;
-    parse_labels_file(path, &bytes)
+    parse_labels_file_full(path, &bytes)
 }
 
 /// `read_labels_file` on bytes in memory (`path` is for messages).
 pub fn parse_labels_file(path: &Path, bytes: &[u8]) -> Result<Vec<PairLabel>> {
+    Ok(parse_labels_file_full(path, bytes)?.labels)
+}
+
+/// `read_labels_file_full` on bytes in memory (`path` is for messages).
+pub fn parse_labels_file_full(path: &Path, bytes: &[u8]) -> Result<LabelsFile> {
     let file: LabelsFileIn = match serde_json::from_slice(bytes) {
         Ok(f) => f,
         Err(e) => {
@@ -180,6 +219,10 @@ pub fn parse_labels_file(path: &Path, bytes: &[u8]) -> Result<Vec<PairLabel>> {
     if file.schema != SCHEMA_VERSION || file.kind != LABELS_KIND {
         check_kind(path, bytes)?;
     }
+    let file = LabelsFile {
+        labels: file.labels,
+        set_aside: file.set_aside,
+    };
     for (i, l) in file.labels.iter().enumerate() {
         l.validate().map_err(|e| {
             anyhow::anyhow!(
@@ -187,16 +230,29 @@ pub fn parse_labels_file(path: &Path, bytes: &[u8]) -> Result<Vec<PairLabel>> {
                 path.display(),
                 i + 1,
                 l.pair,
-                line_hint(i)
+                line_hint(i + 2)
             )
         })?;
     }
-    Ok(file.labels)
+    // The set-aside labels follow the labels and the line that opens their array.
+    let first = file.labels.len() + 3;
+    for (i, l) in file.set_aside.iter().enumerate() {
+        l.validate().map_err(|e| {
+            anyhow::anyhow!(
+                "{}: set-aside label {} (pair {}{}): {e}",
+                path.display(),
+                i + 1,
+                l.pair,
+                line_hint(first + i)
+            )
+        })?;
+    }
+    Ok(file)
 }
 
 // Files wrizz writes have label i on line i + 2; say so, it is usually right.
-fn line_hint(i: usize) -> String {
-    format!(", line {} if written by wrizz", i + 2)
+fn line_hint(line: usize) -> String {
+    format!(", line {line} if written by wrizz")
 }
 
 fn check_kind(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -224,11 +280,31 @@ pub fn encode_labels_file(labels: &[PairLabel]) -> Vec<u8> {
 
 /// A labels file as consecutive byte blocks (header, label chunks, footer), encoded in
 /// parallel; written one after another they are the file. Serializing is a third of a big
-/// merge, and joining the blocks would copy the whole file once more.
+/// merge, and joining the blocks would copy the whole file once more. The `set_aside` array is
+/// written only when it has labels, so files without any keep their bytes.
 pub fn encode_labels_file_parts(labels: &[PairLabel]) -> Vec<Vec<u8>> {
-    let n = labels.len();
+    encode_labels_file_parts_with(labels, &[])
+}
+
+/// As `encode_labels_file_parts`, with the labels a merge set aside.
+pub fn encode_labels_file_parts_with(
+    labels: &[PairLabel],
+    set_aside: &[PairLabel],
+) -> Vec<Vec<u8>> {
     let header = format!("{{\"schema\":{SCHEMA_VERSION},\"kind\":\"{LABELS_KIND}\",\"labels\":[\n");
     let mut parts = vec![header.into_bytes()];
+    encode_array(&mut parts, labels);
+    if !set_aside.is_empty() {
+        parts.push(b"],\"set_aside\":[\n".to_vec());
+        encode_array(&mut parts, set_aside);
+    }
+    parts.push(b"]}\n".to_vec());
+    parts
+}
+
+// The labels one per line, comma-separated, as blocks encoded in parallel.
+fn encode_array(parts: &mut Vec<Vec<u8>>, labels: &[PairLabel]) {
+    let n = labels.len();
     parts.par_extend(labels.par_chunks(8192).enumerate().map(|(c, chunk)| {
         let mut out = Vec::with_capacity(chunk.len() * 400);
         for (i, l) in chunk.iter().enumerate() {
@@ -238,8 +314,6 @@ pub fn encode_labels_file_parts(labels: &[PairLabel]) -> Vec<Vec<u8>> {
         }
         out
     }));
-    parts.push(b"]}\n".to_vec());
-    parts
 }
 
 /// Appends `l` as JSON, byte for byte what `serde_json::to_writer(out, l)` writes (a test checks
@@ -299,6 +373,10 @@ pub fn encode_label(out: &mut Vec<u8>, l: &PairLabel) {
     string(out, &l.time);
     out.extend_from_slice(b",\"shown_ms\":");
     number(out, l.shown_ms);
+    if l.repeat {
+        // Only set-aside labels can be repeats; serde skips the field when false.
+        out.extend_from_slice(b",\"repeat\":true");
+    }
     out.push(b'}');
 }
 
@@ -306,8 +384,17 @@ pub fn encode_label(out: &mut Vec<u8>, l: &PairLabel) {
 /// shards, one record per line, and a labels file is one JSON document. So is a path that holds
 /// a file of another kind (`check_output`).
 pub fn write_labels_file(path: &Path, labels: &[PairLabel]) -> Result<()> {
+    write_labels_file_with(path, labels, &[])
+}
+
+/// As `write_labels_file`, with the labels a merge set aside (see the module docs).
+pub fn write_labels_file_with(
+    path: &Path,
+    labels: &[PairLabel],
+    set_aside: &[PairLabel],
+) -> Result<()> {
     check_labels_output(path)?;
-    crate::fsio::write_atomic_parts(path, &encode_labels_file_parts(labels))
+    crate::fsio::write_atomic_parts(path, &encode_labels_file_parts_with(labels, set_aside))
         .with_context(|| format!("writing labels to {}", path.display()))
 }
 
@@ -326,24 +413,27 @@ mod tests {
             h: u32::MAX,
             fp: "sha256:0f".into(),
         };
-        for (image, annotator, answer, kind) in [
+        for (image, annotator, answer, kind, repeat) in [
             (
                 "plain.png",
                 "ann",
                 Answer::Ordinal(Ordinal::AMore),
                 PairKind::Intra,
+                false,
             ),
             (
                 "quo\"te\\back.png",
                 "tab\there",
                 Answer::Skip,
                 PairKind::Cross,
+                true,
             ),
             (
                 "ünïcödé/ctrl\u{1}.png",
                 "new\nline",
                 Answer::Ordinal(Ordinal::BMore),
                 PairKind::Cross,
+                false,
             ),
         ] {
             let l = PairLabel {
@@ -355,7 +445,7 @@ mod tests {
                 annotator: annotator.into(),
                 time: "2026-12-13T06:00:00.123Z".into(),
                 shown_ms: u64::MAX,
-                repeat: false,
+                repeat,
             };
             let mut ours = Vec::new();
             encode_label(&mut ours, &l);

@@ -13,9 +13,12 @@
 //!   the pair twice counts with their latest answer). Percent agreement and Cohen's kappa over
 //!   the three classes, the first rater being the name that sorts first.
 //! - A `repeat` label is an annotator's second answer to a pair the plan marked `repeat`. It is
-//!   neither a duplicate nor a conflict of their first answer and is not in the output: it only
-//!   feeds self-agreement, (first answer, repeat answer) per pair and annotator, each side the
-//!   latest such answer, both ordinal.
+//!   neither a duplicate nor a conflict of their first answer and is not among the labels to
+//!   train on: it only feeds self-agreement, (first answer, repeat answer) per pair and
+//!   annotator, each side the latest such answer, both ordinal.
+//! - Incremental merges: what the policy dropped and the repeat answers are the output's
+//!   `set_aside`, which a labels file keeps; merging that file later with new shards (or with
+//!   its shards after more labeling, undo included) gives what merging all the shards gives.
 
 use anyhow::Result;
 use rayon::prelude::*;
@@ -24,7 +27,7 @@ use std::cmp::Ordering;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use super::files::{load_label_files, LabelSource};
+use super::files::{load_label_files, LabelSource, SourceKind};
 use super::format::{Answer, Ordinal, PairId, PairKind, PairLabel};
 
 mod repeats;
@@ -94,9 +97,16 @@ pub struct Summary {
 #[derive(Debug, Clone)]
 pub struct Merged {
     pub labels: Vec<PairLabel>,
+    /// What the merge read but did not keep, sorted: the ordinal labels the conflict policy
+    /// dropped and the repeat answers. A labels file keeps them (`set_aside`), so a later merge
+    /// of it with new shards sees every vote, as a merge of all the shards would.
+    pub set_aside: Vec<PairLabel>,
     pub summary: Summary,
     /// Warnings from reading the sources ("file:line: what").
     pub warnings: Vec<String>,
+    /// Things a merge did that the user should know of (no problem): labels of a labels file
+    /// left out because their shard has since retracted or relabeled them.
+    pub notes: Vec<String>,
 }
 
 /// The total order merged files are sorted in.
@@ -117,17 +127,62 @@ pub fn merge_paths<P: AsRef<Path> + Sync>(paths: &[P], policy: ConflictPolicy) -
     Ok(merge_sources(load_label_files(paths)?, policy))
 }
 
-/// Merges already-loaded sources.
+/// Merges already-loaded sources. A labels file gives its labels and its set-aside labels, so
+/// a merged file merged again with new shards sees every vote; a label it copied from a shard
+/// that has since withdrawn it (retracted, or relabeled in the same shard) is left out when
+/// that shard is among the sources, so the shard's undo reaches the merged copy.
 pub fn merge_sources(sources: Vec<LabelSource>, policy: ConflictPolicy) -> Merged {
     let mut warnings = Vec::new();
-    let mut all = Vec::with_capacity(sources.iter().map(|s| s.labels.len()).sum());
+    let mut notes = Vec::new();
+    let withdrawn: std::collections::HashSet<Identity> = sources
+        .iter()
+        .flat_map(|s| &s.withdrawn)
+        .map(identity)
+        .collect();
+    let total = sources
+        .iter()
+        .map(|s| s.labels.len() + s.set_aside.len())
+        .sum();
+    let mut all = Vec::with_capacity(total);
     for s in sources {
         warnings.extend(s.warnings);
-        all.extend(s.labels);
+        if s.set_aside.is_empty() && (withdrawn.is_empty() || s.kind == SourceKind::Shard) {
+            all.extend(s.labels);
+            continue;
+        }
+        let mut left_out = 0;
+        for l in s.labels.into_iter().chain(s.set_aside) {
+            if !withdrawn.is_empty() && withdrawn.contains(&identity(&l)) {
+                left_out += 1;
+            } else {
+                all.push(l);
+            }
+        }
+        if left_out > 0 {
+            notes.push(format!(
+                "{}: {left_out} label(s) left out: their shard, given too, has since retracted or relabeled them",
+                s.path.display()
+            ));
+        }
     }
     let mut merged = merge(all, policy);
     merged.warnings = warnings;
+    merged.notes = notes;
     merged
+}
+
+// What makes a label the same label line: a shard's withdrawn line and its copy in a labels
+// file agree on all of it (times have milliseconds, so no two lines of a session share one).
+type Identity = (String, String, Answer, String, bool);
+
+fn identity(l: &PairLabel) -> Identity {
+    (
+        l.pair.0.clone(),
+        l.annotator.clone(),
+        l.answer,
+        l.time.clone(),
+        l.repeat,
+    )
 }
 
 /// Merges effective labels (retractions already applied per shard).
@@ -137,10 +192,20 @@ pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
     } else {
         (labels, Vec::new())
     };
+    // A repeat read twice (from a merged file and its shard) is one answer.
+    let mut repeats = repeats;
+    repeats.sort_by(label_order);
+    repeats.dedup();
     let self_agreement = repeats::self_agreement(&labels, &repeats);
     let mut merged = merge_firsts(labels, policy);
     merged.summary.repeats = repeats.len();
     merged.summary.self_agreement = self_agreement;
+    if !repeats.is_empty() {
+        merged.set_aside.extend(repeats);
+        merged
+            .set_aside
+            .sort_by(|x, y| label_order(x, y).then_with(|| x.repeat.cmp(&y.repeat)));
+    }
     merged
 }
 
@@ -202,8 +267,8 @@ fn merge_firsts(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
     summary.agreement = agreement(&ratings);
     let kept_keys: Vec<&Key> = keys
         .iter()
-        .zip(keep)
-        .filter(|(_, k)| *k)
+        .zip(&keep)
+        .filter(|(_, k)| **k)
         .map(|(key, _)| key)
         .collect();
     let kept_ranks: Vec<u32> = kept_keys.iter().map(|k| k.1).collect();
@@ -212,11 +277,23 @@ fn merge_firsts(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
         .iter()
         .map(|key| slots[key.3 as usize].take().expect("each index once"))
         .collect();
+    // Dropped by the policy: set aside, in the same order.
+    let set_aside: Vec<PairLabel> = if summary.dropped == 0 {
+        Vec::new()
+    } else {
+        keys.iter()
+            .zip(&keep)
+            .filter(|(_, k)| !**k)
+            .map(|(key, _)| slots[key.3 as usize].take().expect("each index once"))
+            .collect()
+    };
     count_output(&kept, &kept_ranks, &annotators, &mut summary);
     Merged {
         labels: kept,
+        set_aside,
         summary,
         warnings: Vec::new(),
+        notes: Vec::new(),
     }
 }
 
@@ -562,6 +639,109 @@ mod tests {
         again_in.extend(labels);
         let again = merge(again_in, ConflictPolicy::Majority);
         assert_eq!(encode_labels_file(&again.labels), bytes);
+    }
+
+    #[test]
+    fn a_merged_file_merged_again_with_new_and_changed_shards_is_the_full_merge() {
+        use crate::labels::files::write_labels_file_with;
+        use crate::labels::format::{Record, Retraction};
+        use crate::labels::shard::ShardWriter;
+        let dir = tempfile::tempdir().unwrap();
+        let shards = dir.path().join("labels");
+        let t = |s: u32| format!("2026-01-01T00:00:{s:02}.000Z");
+        let write = |who: &str, labels: &[PairLabel]| {
+            let mut w = ShardWriter::create(&shards, who).unwrap();
+            for l in labels {
+                w.append(&Record::Label(l.clone())).unwrap();
+            }
+            w
+        };
+        // Pair 1: alice 1, bob -1 (a tie the majority drops); pair 2: alice 1, bob 1; pair 3
+        // a repeat pair alice answered twice.
+        let mut alice = write(
+            "alice",
+            &[
+                lab(1, Some(1), "alice", &t(1)),
+                lab(2, Some(1), "alice", &t(2)),
+                lab(3, Some(0), "alice", &t(3)),
+                PairLabel {
+                    repeat: true,
+                    ..lab(3, Some(1), "alice", &t(4))
+                },
+            ],
+        );
+        write(
+            "bob",
+            &[
+                lab(1, Some(-1), "bob", &t(1)),
+                lab(2, Some(1), "bob", &t(2)),
+            ],
+        );
+        let merged = dir.path().join("merged.json");
+        let merge_into = |inputs: &[&Path], out: &Path| {
+            let m = merge_paths(inputs, ConflictPolicy::Majority).unwrap();
+            write_labels_file_with(out, &m.labels, &m.set_aside).unwrap();
+            m
+        };
+        let first = merge_into(&[&shards], &merged);
+        assert_eq!(first.summary.dropped, 2);
+        assert_eq!(first.set_aside.len(), 3, "two dropped, one repeat");
+
+        // Then: cat breaks the tie on pair 1, and alice undoes her pair-2 answer and gives -1
+        // in the same session, which makes pair 2 a 1:1 tie.
+        let cat_dir = dir.path().join("new");
+        let mut cat = ShardWriter::create(&cat_dir, "cat").unwrap();
+        cat.append(&Record::Label(lab(1, Some(1), "cat", &t(5))))
+            .unwrap();
+        alice
+            .append(&Record::Retract(Retraction {
+                pair: lab(2, None, "", T0).pair,
+                annotator: "alice".into(),
+                time: t(6),
+            }))
+            .unwrap();
+        alice
+            .append(&Record::Label(lab(2, Some(-1), "alice", &t(7))))
+            .unwrap();
+        let all = merge_into(&[&shards, &cat_dir], &dir.path().join("all.json"));
+        // The merged file with every shard, and with only the new one (alice's change not
+        // seen then): pair 1 is 2:1 for t = 1 either way, as in the full merge.
+        let again = merge_into(
+            &[&merged, &shards, &cat_dir],
+            &dir.path().join("again.json"),
+        );
+        assert_eq!(again.labels, all.labels);
+        assert_eq!(again.set_aside, all.set_aside);
+        assert_eq!(again.summary.self_agreement, all.summary.self_agreement);
+        assert_eq!(again.summary.conflicts, all.summary.conflicts);
+        assert_eq!(
+            std::fs::read(dir.path().join("again.json")).unwrap(),
+            std::fs::read(dir.path().join("all.json")).unwrap()
+        );
+        assert_eq!(again.notes.len(), 1, "{:?}", again.notes);
+        assert!(
+            again.notes[0].contains("1 label(s) left out"),
+            "{:?}",
+            again.notes
+        );
+        let pair1 = |m: &Merged| -> Vec<String> {
+            let id = lab(1, None, "", T0).pair;
+            m.labels
+                .iter()
+                .filter(|l| l.pair == id)
+                .map(|l| l.annotator.clone())
+                .collect()
+        };
+        assert_eq!(pair1(&all), ["alice", "cat"]);
+        let only_new = merge_into(&[&merged, &cat_dir], &dir.path().join("new.json"));
+        assert_eq!(pair1(&only_new), ["alice", "cat"]);
+        assert_eq!(only_new.summary.repeats, 1);
+        // Merging the merged file alone changes nothing.
+        let alone = merge_into(&[&merged], &dir.path().join("alone.json"));
+        assert_eq!(
+            (alone.labels, alone.set_aside),
+            (first.labels, first.set_aside)
+        );
     }
 
     #[test]

@@ -157,6 +157,25 @@ impl ShardContents {
     pub fn into_effective_labels(self) -> Vec<PairLabel> {
         apply_retractions(self.records).0
     }
+
+    /// The effective labels and the labels the shard no longer has in effect (retracted, or
+    /// superseded by a later answer of the same annotator): a merge leaves the latter out of
+    /// labels files that copied them before the shard changed.
+    pub fn into_effective_and_withdrawn(self) -> (Vec<PairLabel>, Vec<PairLabel>) {
+        let (keep, _) = effective_indices(&self.records);
+        let mut effective = Vec::with_capacity(self.records.len());
+        let mut withdrawn = Vec::new();
+        for (r, k) in self.records.into_iter().zip(keep) {
+            if let Record::Label(l) = r {
+                if k {
+                    effective.push(l);
+                } else {
+                    withdrawn.push(l);
+                }
+            }
+        }
+        (effective, withdrawn)
+    }
 }
 
 /// Reads one shard. Blank lines are ignored. A torn last line (no trailing newline and not
@@ -548,6 +567,35 @@ mod tests {
         let (eff, unmatched) = apply_retractions(more);
         assert_eq!(eff, vec![l2]);
         assert_eq!(unmatched, 1);
+    }
+
+    #[test]
+    fn withdrawn_labels_are_the_retracted_and_the_superseded() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.jsonl");
+        let l1 = label(1, 1, "ann");
+        let l1b = PairLabel {
+            time: "2026-12-13T06:00:05.000Z".into(),
+            ..label(1, -1, "ann")
+        };
+        let l2 = label(2, 0, "ann");
+        let l3 = label(3, 0, "ann");
+        let recs = [
+            Record::Label(l1.clone()),
+            Record::Label(l2.clone()),
+            Record::Label(l1b.clone()),
+            Record::Label(l3.clone()),
+            retract(&l3),
+        ];
+        let bytes: Vec<u8> = recs.iter().flat_map(encode_record).collect();
+        std::fs::write(&p, &bytes).unwrap();
+        let (effective, withdrawn) = read_shard(&p).unwrap().into_effective_and_withdrawn();
+        assert_eq!(effective, vec![l2.clone(), l1b]);
+        assert_eq!(withdrawn, vec![l1, l3]);
+        // A shard of first answers only withdraws nothing.
+        std::fs::write(&p, encode_record(&Record::Label(l2.clone()))).unwrap();
+        let (effective, withdrawn) = read_shard(&p).unwrap().into_effective_and_withdrawn();
+        assert_eq!((effective, withdrawn), (vec![l2], vec![]));
     }
 
     #[test]

@@ -224,7 +224,19 @@ fn check_file(path: &Path) -> Checked {
             }
             Err(e) => out.problems.push(format!("{e:#}")),
         },
-        _ => add_labels(&mut out, files::read_labels_file(path)),
+        _ => match files::read_labels_file_full(path) {
+            Ok(file) => {
+                // Set-aside labels name images too; they are checked alike.
+                let (kept, aside) = (file.labels.len(), file.set_aside.len());
+                let mut all = file.labels;
+                all.extend(file.set_aside);
+                add_labels(&mut out, Ok(all));
+                if aside > 0 {
+                    out.what = format!("{kept} labels, {aside} set aside");
+                }
+            }
+            Err(e) => add_labels(&mut out, Err(e)),
+        },
     }
     out
 }
