@@ -363,6 +363,42 @@ impl PairLabel {
     }
 }
 
+/// The instant a label's `time` names; None for "" (untimed, as CSV imports are) or a text that
+/// is not RFC 3339.
+pub fn instant(time: &str) -> Option<time::OffsetDateTime> {
+    if time.is_empty() {
+        return None;
+    }
+    time::OffsetDateTime::parse(time, &time::format_description::well_known::Rfc3339).ok()
+}
+
+/// Orders two `time`s by the instants they name (`07:45+01:00` before `07:30Z`), an untimed
+/// one after every timed one; equal instants written differently by their text, so the order is
+/// total.
+pub fn time_order(a: &str, b: &str) -> std::cmp::Ordering {
+    use std::cmp::Ordering;
+    if a == b {
+        return Ordering::Equal;
+    }
+    match (instant(a), instant(b)) {
+        (Some(x), Some(y)) => x.cmp(&y).then_with(|| a.cmp(b)),
+        (Some(_), None) => Ordering::Less,
+        (None, Some(_)) => Ordering::Greater,
+        (None, None) => a.cmp(b),
+    }
+}
+
+/// Whether `time` is at least as late as `than`, by instant; an untimed answer is never later
+/// than a timed one. Which of an annotator's answers is their latest.
+pub fn not_earlier(time: &str, than: &str) -> bool {
+    match (instant(time), instant(than)) {
+        (Some(x), Some(y)) => x >= y,
+        (Some(_), None) => true,
+        (None, Some(_)) => false,
+        (None, None) => time >= than,
+    }
+}
+
 /// The current UTC time as RFC 3339 with milliseconds.
 pub fn now_utc() -> String {
     let now = time::OffsetDateTime::now_utc();

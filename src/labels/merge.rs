@@ -28,7 +28,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::files::{load_label_files, LabelSource, SourceKind};
-use super::format::{Answer, Ordinal, PairId, PairKind, PairLabel};
+use super::format::{not_earlier, time_order, Answer, Ordinal, PairId, PairKind, PairLabel};
 
 mod repeats;
 mod report;
@@ -109,13 +109,19 @@ pub struct Merged {
     pub notes: Vec<String>,
 }
 
-/// The total order merged files are sorted in.
+/// The total order merged files are sorted in. Copies of one answer (same pair, annotator and
+/// answer) come in the order a merge prefers them, the first being kept: the earliest instant,
+/// untimed copies (from a CSV import) last, then a copy with both fingerprints before one
+/// without.
 pub fn label_order(x: &PairLabel, y: &PairLabel) -> Ordering {
+    let unknown_fp = |l: &PairLabel| l.a.fp.is_empty() || l.b.fp.is_empty();
     x.pair
         .cmp(&y.pair)
         .then_with(|| x.annotator.cmp(&y.annotator))
         .then_with(|| x.answer.cmp(&y.answer))
-        .then_with(|| x.time.cmp(&y.time))
+        .then_with(|| time_order(&x.time, &y.time))
+        .then_with(|| unknown_fp(x).cmp(&unknown_fp(y)))
+        .then_with(|| y.shown_ms.min(1).cmp(&x.shown_ms.min(1)))
         .then_with(|| x.shown_ms.cmp(&y.shown_ms))
         .then_with(|| x.kind.cmp(&y.kind))
         .then_with(|| x.a.cmp(&y.a))
@@ -465,7 +471,7 @@ fn collect_ratings(group: &[&PairLabel], out: &mut Vec<(usize, usize)>) {
         };
         match per.last_mut() {
             Some(last) if last.0 == l.annotator => {
-                if l.time.as_str() >= last.1 {
+                if not_earlier(&l.time, last.1) {
                     *last = (&l.annotator, &l.time, o);
                 }
             }
@@ -530,6 +536,36 @@ mod tests {
             .labels
             .iter()
             .any(|l| l.time == T0 && l.answer != Answer::Skip));
+    }
+
+    #[test]
+    fn a_duplicate_keeps_the_earliest_instant_and_full_metadata() {
+        // 07:45+01:00 is 06:45Z: earlier than 07:30Z, though it sorts after it as text.
+        let east = lab(1, Some(1), "ann", "2026-01-01T07:45:00.000+01:00");
+        let utc = lab(1, Some(1), "ann", "2026-01-01T07:30:00.000Z");
+        // A CSV import of the same answer: no time, no fingerprints, no shown_ms.
+        let mut imported = lab(1, Some(1), "ann", "");
+        imported.a.fp.clear();
+        imported.b.fp.clear();
+        imported.shown_ms = 0;
+        for input in [
+            vec![utc.clone(), east.clone(), imported.clone()],
+            vec![imported.clone(), utc.clone(), east.clone()],
+        ] {
+            let m = merge(input, ConflictPolicy::Majority);
+            assert_eq!(m.labels, vec![east.clone()]);
+            assert_eq!(m.summary.duplicates, 2);
+        }
+        let m = merge(
+            vec![imported.clone(), utc.clone()],
+            ConflictPolicy::Majority,
+        );
+        assert_eq!(m.labels, vec![utc]);
+        // Same instant, one copy without fingerprints: the one with them is kept.
+        let mut bare = east.clone();
+        bare.a.fp.clear();
+        let m = merge(vec![bare, east.clone()], ConflictPolicy::Majority);
+        assert_eq!(m.labels, vec![east]);
     }
 
     #[test]

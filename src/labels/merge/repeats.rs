@@ -3,7 +3,7 @@
 use std::collections::{BTreeMap, HashMap};
 
 use super::{agreement, class, SelfAgreement};
-use crate::labels::format::{Ordinal, PairLabel};
+use crate::labels::format::{not_earlier, Ordinal, PairLabel};
 
 /// Self-agreement of the repeat answers against the same annotators' first answers.
 pub(super) fn self_agreement(firsts: &[PairLabel], repeats: &[PairLabel]) -> SelfAgreement {
@@ -23,7 +23,7 @@ pub(super) fn self_agreement(firsts: &[PairLabel], repeats: &[PairLabel]) -> Sel
                 continue;
             }
             match out.get(&key) {
-                Some((time, _)) if *time > l.time.as_str() => {}
+                Some((time, _)) if !not_earlier(&l.time, time) => {}
                 _ => {
                     out.insert(key, (l.time.as_str(), o));
                 }
