@@ -314,3 +314,43 @@ fn no_command_replaces_a_file_of_another_kind() {
     let args = simulate(&sim);
     ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
 }
+
+#[test]
+fn a_time_that_is_not_rfc_3339_is_an_error_naming_file_and_line() {
+    let t = tempfile::tempdir().unwrap();
+    setup(t.path());
+    let shards = t.path().join("shards");
+    let shard = std::fs::read_dir(&shards)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_str().unwrap().starts_with("bob-"))
+        .unwrap();
+    let text = std::fs::read_to_string(&shard).unwrap();
+    let second = text.lines().nth(1).unwrap();
+    let time = &second[second.find("2026-12-13T").unwrap()..][..24];
+    std::fs::write(&shard, text.replacen(time, "yesterday", 1)).unwrap();
+    let name = shard.file_name().unwrap().to_str().unwrap();
+    for args in [
+        vec!["merge", s(&shards), "-o", s(&t.path().join("m.json"))],
+        vec!["validate", s(&shards)],
+    ] {
+        let e = fails(&args);
+        assert!(
+            e.contains(&format!("{name}:2:")) && e.contains("time \"yesterday\""),
+            "{args:?}: {e}"
+        );
+    }
+    // In a labels file too.
+    let merged = t.path().join("merged.json");
+    std::fs::write(&shard, &text).unwrap();
+    ok(&["merge", s(&shards), "-o", s(&merged)]);
+    let bytes = std::fs::read_to_string(&merged).unwrap();
+    let at = bytes.find("\"time\":\"").unwrap() + 8;
+    let bad = format!("{}yesterday{}", &bytes[..at], &bytes[at + 24..]);
+    std::fs::write(&merged, bad).unwrap();
+    let e = fails(&["validate", s(&merged)]);
+    assert!(
+        e.contains("merged.json: label 1") && e.contains("line 2") && e.contains("yesterday"),
+        "{e}"
+    );
+}

@@ -288,6 +288,17 @@ pub enum Invalid {
     WrongId { got: String, expected: String },
     #[error("empty {0}")]
     Empty(&'static str),
+    #[error("time {0:?} is not an RFC 3339 time (such as \"2026-12-13T06:00:00.123Z\"); leave it \"\" when unknown")]
+    BadTime(String),
+}
+
+/// A `time` is "" (unknown) or RFC 3339.
+pub fn check_time(time: &str) -> Result<(), Invalid> {
+    if time.is_empty() || instant(time).is_some() {
+        Ok(())
+    } else {
+        Err(Invalid::BadTime(time.to_string()))
+    }
 }
 
 fn check_endpoint(which: char, e: &Endpoint) -> Result<(), Invalid> {
@@ -359,6 +370,7 @@ impl PairLabel {
         if self.annotator.is_empty() {
             return Err(Invalid::Empty("annotator"));
         }
+        check_time(&self.time)?;
         validate_pair(&self.pair, self.kind, &self.a, &self.b)
     }
 }
@@ -474,6 +486,29 @@ mod tests {
         let mut wrong_id = ok.clone();
         wrong_id.a.x = 2;
         assert!(matches!(wrong_id.validate(), Err(Invalid::WrongId { .. })));
+    }
+
+    #[test]
+    fn a_time_is_empty_or_rfc_3339() {
+        let mut l = PairLabel {
+            pair: PairId::of("a.png", Point::new(1, 1), "a.png", Point::new(9, 7)),
+            kind: PairKind::Intra,
+            a: ep("a.png", 1, 1),
+            b: ep("a.png", 9, 7),
+            answer: Answer::Skip,
+            annotator: "ann".into(),
+            time: String::new(),
+            shown_ms: 0,
+            repeat: false,
+        };
+        for ok in ["", "2026-12-13T06:00:00.123Z", "2026-12-13T07:45:00+01:00"] {
+            l.time = ok.into();
+            assert_eq!(l.validate(), Ok(()), "{ok}");
+        }
+        for bad in ["yesterday", "2026-13-01T00:00:00Z", "2026-12-13 06:00:00"] {
+            l.time = bad.into();
+            assert_eq!(l.validate(), Err(Invalid::BadTime(bad.into())), "{bad}");
+        }
     }
 
     #[test]

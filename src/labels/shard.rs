@@ -528,6 +528,10 @@ mod tests {
                 "t must be -1, 0 or 1",
             ),
             (good.replace("\"x\":1,", "\"x\":100,"), "outside"),
+            (
+                good.replace("2026-12-13T06:00:00.000Z", "yesterday"),
+                "time \"yesterday\" is not an RFC 3339 time",
+            ),
             (good.replace("\"schema\":1", "\"schema\":9"), "schema 9"),
             (good.replace("\"schema\":1,", ""), "schema"),
             ("not json\n".to_string(), "expected"),

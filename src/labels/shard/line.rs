@@ -134,7 +134,7 @@ pub fn validate_record(record: &Record) -> std::result::Result<(), Invalid> {
     match record {
         Record::Label(l) => l.validate(),
         Record::Retract(r) if r.annotator.is_empty() => Err(Invalid::Empty("annotator")),
-        Record::Retract(_) => Ok(()),
+        Record::Retract(r) => crate::labels::format::check_time(&r.time),
     }
 }
 
