@@ -91,6 +91,7 @@ pub fn load_labels<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<PairLabel>> {
 /// `LABELS_KIND`. No shard line does (a shard line's `kind` is `intra` or `cross`), so this
 /// tells apart a labels file that was given a shard's `.jsonl` name.
 pub fn starts_as_labels_file(bytes: &[u8]) -> bool {
+    let bytes = shard::strip_bom(bytes);
     let first = bytes.split(|&b| b == b'\n').next().unwrap_or_default();
     let first = first.trim_ascii();
     first.starts_with(b"{")
@@ -209,6 +210,7 @@ pub fn parse_labels_file(path: &Path, bytes: &[u8]) -> Result<Vec<PairLabel>> {
 
 /// `read_labels_file_full` on bytes in memory (`path` is for messages).
 pub fn parse_labels_file_full(path: &Path, bytes: &[u8]) -> Result<LabelsFile> {
+    let bytes = shard::strip_bom(bytes);
     let file: LabelsFileIn = match serde_json::from_slice(bytes) {
         Ok(f) => f,
         Err(e) => {

@@ -191,6 +191,11 @@ pub fn parse_shard(path: &Path, bytes: &[u8]) -> Result<ShardContents> {
     parse_lines(path, bytes, None)
 }
 
+/// `bytes` without a UTF-8 byte order mark at the start (editors on Windows add one).
+pub fn strip_bom(bytes: &[u8]) -> &[u8] {
+    bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes)
+}
+
 /// Reads a shard and reports every bad line ("file:line: why"), not just the first: what
 /// `wrizz validate` shows. The contents hold the good records.
 pub fn check_shard(path: &Path) -> Result<(ShardContents, Vec<String>)> {
@@ -206,6 +211,7 @@ fn parse_lines(
     bytes: &[u8],
     mut errors: Option<&mut Vec<String>>,
 ) -> Result<ShardContents> {
+    let bytes = strip_bom(bytes);
     let mut out = ShardContents {
         path: path.to_path_buf(),
         // Label lines are ~350 bytes; a close guess avoids regrowing big vectors.
@@ -544,6 +550,29 @@ mod tests {
                 "{e} (wanted {why})"
             );
         }
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.jsonl");
+        let mut bytes = b"\xEF\xBB\xBF".to_vec();
+        bytes.extend(encode_record(&Record::Label(label(1, 1, "ann"))));
+        std::fs::write(&p, &bytes).unwrap();
+        let read = read_shard(&p).unwrap();
+        assert_eq!(read.effective_labels(), vec![label(1, 1, "ann")]);
+        assert!(read.warnings.is_empty());
+        // A labels file too.
+        let json = dir.path().join("m.json");
+        let mut file = b"\xEF\xBB\xBF".to_vec();
+        file.extend(crate::labels::files::encode_labels_file(&[label(
+            1, 1, "ann",
+        )]));
+        std::fs::write(&json, &file).unwrap();
+        assert_eq!(
+            crate::labels::files::read_labels_file(&json).unwrap(),
+            vec![label(1, 1, "ann")]
+        );
     }
 
     #[test]
