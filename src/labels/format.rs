@@ -288,6 +288,17 @@ pub enum Invalid {
     WrongId { got: String, expected: String },
     #[error("empty {0}")]
     Empty(&'static str),
+    #[error("time {0:?} is not an RFC 3339 time (such as \"2026-12-13T06:00:00.123Z\"); leave it \"\" when unknown")]
+    BadTime(String),
+}
+
+/// A `time` is "" (unknown) or RFC 3339.
+pub fn check_time(time: &str) -> Result<(), Invalid> {
+    if time.is_empty() || instant(time).is_some() {
+        Ok(())
+    } else {
+        Err(Invalid::BadTime(time.to_string()))
+    }
 }
 
 fn check_endpoint(which: char, e: &Endpoint) -> Result<(), Invalid> {
@@ -359,7 +370,44 @@ impl PairLabel {
         if self.annotator.is_empty() {
             return Err(Invalid::Empty("annotator"));
         }
+        check_time(&self.time)?;
         validate_pair(&self.pair, self.kind, &self.a, &self.b)
+    }
+}
+
+/// The instant a label's `time` names; None for "" (untimed, as CSV imports are) or a text that
+/// is not RFC 3339.
+pub fn instant(time: &str) -> Option<time::OffsetDateTime> {
+    if time.is_empty() {
+        return None;
+    }
+    time::OffsetDateTime::parse(time, &time::format_description::well_known::Rfc3339).ok()
+}
+
+/// Orders two `time`s by the instants they name (`07:45+01:00` before `07:30Z`), an untimed
+/// one after every timed one; equal instants written differently by their text, so the order is
+/// total.
+pub fn time_order(a: &str, b: &str) -> std::cmp::Ordering {
+    use std::cmp::Ordering;
+    if a == b {
+        return Ordering::Equal;
+    }
+    match (instant(a), instant(b)) {
+        (Some(x), Some(y)) => x.cmp(&y).then_with(|| a.cmp(b)),
+        (Some(_), None) => Ordering::Less,
+        (None, Some(_)) => Ordering::Greater,
+        (None, None) => a.cmp(b),
+    }
+}
+
+/// Whether `time` is at least as late as `than`, by instant; an untimed answer is never later
+/// than a timed one. Which of an annotator's answers is their latest.
+pub fn not_earlier(time: &str, than: &str) -> bool {
+    match (instant(time), instant(than)) {
+        (Some(x), Some(y)) => x >= y,
+        (Some(_), None) => true,
+        (None, Some(_)) => false,
+        (None, None) => time >= than,
     }
 }
 
@@ -438,6 +486,29 @@ mod tests {
         let mut wrong_id = ok.clone();
         wrong_id.a.x = 2;
         assert!(matches!(wrong_id.validate(), Err(Invalid::WrongId { .. })));
+    }
+
+    #[test]
+    fn a_time_is_empty_or_rfc_3339() {
+        let mut l = PairLabel {
+            pair: PairId::of("a.png", Point::new(1, 1), "a.png", Point::new(9, 7)),
+            kind: PairKind::Intra,
+            a: ep("a.png", 1, 1),
+            b: ep("a.png", 9, 7),
+            answer: Answer::Skip,
+            annotator: "ann".into(),
+            time: String::new(),
+            shown_ms: 0,
+            repeat: false,
+        };
+        for ok in ["", "2026-12-13T06:00:00.123Z", "2026-12-13T07:45:00+01:00"] {
+            l.time = ok.into();
+            assert_eq!(l.validate(), Ok(()), "{ok}");
+        }
+        for bad in ["yesterday", "2026-13-01T00:00:00Z", "2026-12-13 06:00:00"] {
+            l.time = bad.into();
+            assert_eq!(l.validate(), Err(Invalid::BadTime(bad.into())), "{bad}");
+        }
     }
 
     #[test]

@@ -157,6 +157,25 @@ impl ShardContents {
     pub fn into_effective_labels(self) -> Vec<PairLabel> {
         apply_retractions(self.records).0
     }
+
+    /// The effective labels and the labels the shard no longer has in effect (retracted, or
+    /// superseded by a later answer of the same annotator): a merge leaves the latter out of
+    /// labels files that copied them before the shard changed.
+    pub fn into_effective_and_withdrawn(self) -> (Vec<PairLabel>, Vec<PairLabel>) {
+        let (keep, _) = effective_indices(&self.records);
+        let mut effective = Vec::with_capacity(self.records.len());
+        let mut withdrawn = Vec::new();
+        for (r, k) in self.records.into_iter().zip(keep) {
+            if let Record::Label(l) = r {
+                if k {
+                    effective.push(l);
+                } else {
+                    withdrawn.push(l);
+                }
+            }
+        }
+        (effective, withdrawn)
+    }
 }
 
 /// Reads one shard. Blank lines are ignored. A torn last line (no trailing newline and not
@@ -170,6 +189,11 @@ pub fn read_shard(path: &Path) -> Result<ShardContents> {
 /// `read_shard` on bytes already in memory (`path` is for messages).
 pub fn parse_shard(path: &Path, bytes: &[u8]) -> Result<ShardContents> {
     parse_lines(path, bytes, None)
+}
+
+/// `bytes` without a UTF-8 byte order mark at the start (editors on Windows add one).
+pub fn strip_bom(bytes: &[u8]) -> &[u8] {
+    bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes)
 }
 
 /// Reads a shard and reports every bad line ("file:line: why"), not just the first: what
@@ -187,6 +211,7 @@ fn parse_lines(
     bytes: &[u8],
     mut errors: Option<&mut Vec<String>>,
 ) -> Result<ShardContents> {
+    let bytes = strip_bom(bytes);
     let mut out = ShardContents {
         path: path.to_path_buf(),
         // Label lines are ~350 bytes; a close guess avoids regrowing big vectors.
@@ -509,6 +534,10 @@ mod tests {
                 "t must be -1, 0 or 1",
             ),
             (good.replace("\"x\":1,", "\"x\":100,"), "outside"),
+            (
+                good.replace("2026-12-13T06:00:00.000Z", "yesterday"),
+                "time \"yesterday\" is not an RFC 3339 time",
+            ),
             (good.replace("\"schema\":1", "\"schema\":9"), "schema 9"),
             (good.replace("\"schema\":1,", ""), "schema"),
             ("not json\n".to_string(), "expected"),
@@ -521,6 +550,29 @@ mod tests {
                 "{e} (wanted {why})"
             );
         }
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.jsonl");
+        let mut bytes = b"\xEF\xBB\xBF".to_vec();
+        bytes.extend(encode_record(&Record::Label(label(1, 1, "ann"))));
+        std::fs::write(&p, &bytes).unwrap();
+        let read = read_shard(&p).unwrap();
+        assert_eq!(read.effective_labels(), vec![label(1, 1, "ann")]);
+        assert!(read.warnings.is_empty());
+        // A labels file too.
+        let json = dir.path().join("m.json");
+        let mut file = b"\xEF\xBB\xBF".to_vec();
+        file.extend(crate::labels::files::encode_labels_file(&[label(
+            1, 1, "ann",
+        )]));
+        std::fs::write(&json, &file).unwrap();
+        assert_eq!(
+            crate::labels::files::read_labels_file(&json).unwrap(),
+            vec![label(1, 1, "ann")]
+        );
     }
 
     #[test]
@@ -548,6 +600,35 @@ mod tests {
         let (eff, unmatched) = apply_retractions(more);
         assert_eq!(eff, vec![l2]);
         assert_eq!(unmatched, 1);
+    }
+
+    #[test]
+    fn withdrawn_labels_are_the_retracted_and_the_superseded() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.jsonl");
+        let l1 = label(1, 1, "ann");
+        let l1b = PairLabel {
+            time: "2026-12-13T06:00:05.000Z".into(),
+            ..label(1, -1, "ann")
+        };
+        let l2 = label(2, 0, "ann");
+        let l3 = label(3, 0, "ann");
+        let recs = [
+            Record::Label(l1.clone()),
+            Record::Label(l2.clone()),
+            Record::Label(l1b.clone()),
+            Record::Label(l3.clone()),
+            retract(&l3),
+        ];
+        let bytes: Vec<u8> = recs.iter().flat_map(encode_record).collect();
+        std::fs::write(&p, &bytes).unwrap();
+        let (effective, withdrawn) = read_shard(&p).unwrap().into_effective_and_withdrawn();
+        assert_eq!(effective, vec![l2.clone(), l1b]);
+        assert_eq!(withdrawn, vec![l1, l3]);
+        // A shard of first answers only withdraws nothing.
+        std::fs::write(&p, encode_record(&Record::Label(l2.clone()))).unwrap();
+        let (effective, withdrawn) = read_shard(&p).unwrap().into_effective_and_withdrawn();
+        assert_eq!((effective, withdrawn), (vec![l2], vec![]));
     }
 
     #[test]
