@@ -349,8 +349,10 @@ fn a_second_trainer_into_the_same_directory_is_refused() {
     assert!(text.contains("epoch 1/1"), "{text}");
 
     // A trainer killed with SIGKILL leaves its lock file, but not its claim.
+    let mut args = train_args(&images, &labels, &run, "1000");
+    args.push("--overwrite");
     let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args(train_args(&images, &labels, &run, "1000"))
+        .args(args)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -364,6 +366,52 @@ fn a_second_trainer_into_the_same_directory_is_refused() {
     child.wait().unwrap();
     assert!(run.join(wrizz::fsio::LOCK_FILE).is_file());
     wrizz::fsio::lock_dir(&run, "the test").expect("a killed trainer's claim is gone");
+}
+
+#[test]
+fn a_directory_holding_a_run_is_refused_unless_overwritten() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    ok(&train_args(&images, &labels, &run, "1"));
+    let before = std::fs::read(run.join("last.json")).unwrap();
+    // A second run into it is refused before anything is written, naming both ways on.
+    let mut args = train_args(&images, &labels, &run, "1");
+    args.push("--no-mean-teacher");
+    let err = common::fails(&args);
+    assert!(
+        err.contains("already holds a run")
+            && err.contains(&format!("--resume {}", run.display()))
+            && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(run.join("last.json")).unwrap(), before);
+    // So is its dry run.
+    let mut dry = args.clone();
+    dry.push("--dry-run");
+    assert!(common::fails(&dry).contains("already holds a run"));
+    // --overwrite deletes the old run first: no student of the mean-teacher run stays.
+    args.push("--overwrite");
+    let text = ok(&args);
+    assert!(text.contains("--overwrite: removed"), "{text}");
+    assert!(!run.join("last.student.safetensors").exists());
+    assert_eq!(sidecar(&run.join("last.json"))["variant"], "init");
+    assert_eq!(sidecar(&run.join("best.json"))["variant"], "init");
+    // --overwrite does not go with --resume.
+    let err = common::fails(&[
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--resume",
+        s(&run),
+        "--overwrite",
+    ]);
+    assert!(
+        err.contains("--overwrite") && err.contains("--resume"),
+        "{err}"
+    );
 }
 
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.

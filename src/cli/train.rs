@@ -69,9 +69,19 @@ pub struct Args {
     /// labels between the two sets are left out of both).
     #[arg(long, default_value_t = defaults().val_fraction)]
     pub val_fraction: f64,
-    /// Run directory for checkpoints (created if missing).
-    #[arg(long, value_name = "RUN_DIR", required_unless_present_any = ["resume", "dry_run"])]
+    /// Run directory for checkpoints (created if missing). One that already holds a run is
+    /// refused: continue that run with --resume RUN_DIR, or replace it with --overwrite.
+    #[arg(
+        short = 'o',
+        long,
+        value_name = "RUN_DIR",
+        required_unless_present_any = ["resume", "dry_run"]
+    )]
     pub out: Option<PathBuf>,
+    /// With --out: when RUN_DIR already holds a run, delete its checkpoints, sidecars and resume
+    /// file first, so that nothing of the old run stays beside the new one.
+    #[arg(long, conflicts_with = "resume")]
+    pub overwrite: bool,
     /// Continue the run in RUN_DIR exactly where it stopped: weights, Adam state, epoch and
     /// step (pass the same other flags; --epochs may change).
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "out")]
@@ -173,6 +183,7 @@ impl Args {
             val_fraction: self.val_fraction,
             out,
             resume,
+            overwrite: self.overwrite,
             init: self.init.clone(),
             loss: self.loss,
             margin: self.margin,

@@ -126,6 +126,9 @@ impl CompareConfig {
         tc.progress = self.progress;
         // Validation happens afterwards on the held-out scenes; the last epoch is the model.
         tc.val_fraction = 0.0;
+        // A fresh run (one without `last`, killed before its first checkpoint, say) starts
+        // over in its folder; a run to continue gets `resume` instead (`train_args`).
+        tc.overwrite = true;
         tc
     }
 
@@ -154,6 +157,9 @@ impl CompareConfig {
         }
         if !tc.mean_teacher {
             args.push("--no-mean-teacher".into());
+        }
+        if !resume {
+            args.push("--overwrite".into());
         }
         args
     }
@@ -464,6 +470,7 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
             ));
         } else {
             tc.resume = state == Progress::Unfinished;
+            tc.overwrite = !tc.resume;
             say(format!(
                 "{} {name} (the same as: {})",
                 if tc.resume { "continuing" } else { "training" },
@@ -928,6 +935,7 @@ mod tests {
             let parsed = Train::try_parse_from(words).unwrap().args.config().unwrap();
             let resumed = TrainConfig {
                 resume: true,
+                overwrite: false,
                 ..ours.clone()
             };
             assert_eq!(show(&parsed), show(&resumed));

@@ -204,6 +204,9 @@ pub struct TrainConfig {
     pub out: PathBuf,
     /// Continue the run in `out` instead of starting one.
     pub resume: bool,
+    /// A new run in an `out` that holds a run deletes that run's files first (`--overwrite`);
+    /// without it such an `out` is refused.
+    pub overwrite: bool,
     pub init: Option<PathBuf>,
     pub loss: LossKind,
     pub margin: f64,
@@ -253,6 +256,7 @@ impl Default for TrainConfig {
             val_fraction: 0.1,
             out: PathBuf::new(),
             resume: false,
+            overwrite: false,
             init: None,
             loss: LossKind::Rizz,
             margin: 0.5,

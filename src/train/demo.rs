@@ -193,6 +193,8 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
     // pairs kept epoch 1, whose map is nearly flat and scores well at tau 0.1 only; the demo
     // reports tau 0.25, so it keeps the epoch best at that.
     tc.best_by = super::config::BestBy::Hdr025;
+    // Every demo run starts over in its folder: a second `wrizz demo` replaces the first's run.
+    tc.overwrite = true;
     let summary = trainer::train(&tc, stop, &|m| say(format!("      {m}")))?;
     if summary.interrupted {
         anyhow::bail!(

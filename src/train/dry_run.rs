@@ -39,6 +39,9 @@ pub struct RunPlan {
 pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
     cfg.check()?;
     cfg.device.resolve()?;
+    if !cfg.resume && !cfg.out.as_os_str().is_empty() {
+        super::run_dir::RunDir::new(&cfg.out).check_fresh(cfg.overwrite)?;
+    }
     let ds = Dataset::prepare(cfg, say)?;
     let labels = super::data::load_label_files(&cfg.labels)?;
     let (labels_intra, labels_cross) = super::data::count_kinds(&labels);

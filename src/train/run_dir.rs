@@ -8,7 +8,7 @@
 //! scored beside the teacher (bench-train's precision comparison does); runs written before the
 //! resume file existed also resume their student from it.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 
 use super::adam::{self, Adam};
@@ -24,6 +24,10 @@ pub const BEST: &str = "best.safetensors";
 pub const LAST: &str = "last.safetensors";
 pub const LAST_STUDENT: &str = "last.student.safetensors";
 pub const RESUME: &str = "last.resume.safetensors";
+
+/// Every file a run writes into its directory (the lock aside): what makes a directory hold a
+/// run, and what `--overwrite` removes before a new one starts there.
+pub const RUN_FILES: [&str; 6] = [BEST, "best.json", LAST, "last.json", LAST_STUDENT, RESUME];
 
 /// The files of one run directory.
 #[derive(Clone, Debug)]
@@ -62,6 +66,46 @@ impl RunDir {
     /// would interleave two runs' files. The claim lasts while the lock lives.
     pub fn create(&self) -> Result<crate::fsio::DirLock> {
         crate::fsio::lock_dir(&self.root, "wrizz train")
+    }
+
+    /// The names of the run files (`RUN_FILES`) already in the directory.
+    pub fn existing_run_files(&self) -> Vec<&'static str> {
+        RUN_FILES
+            .into_iter()
+            .filter(|f| self.root.join(f).exists())
+            .collect()
+    }
+
+    /// For a new run: an error when the directory already holds a run and `overwrite` is off,
+    /// saying how to continue that run or replace it. Changes nothing.
+    pub fn check_fresh(&self, overwrite: bool) -> Result<()> {
+        let found = self.existing_run_files();
+        if found.is_empty() || overwrite {
+            return Ok(());
+        }
+        anyhow::bail!(
+            "{dir} already holds a run ({}): continue it with --resume {dir}, or pass --overwrite to delete those files and start a new run there (or choose another --out)",
+            found.join(", "),
+            dir = self.root.display()
+        )
+    }
+
+    /// For a new run, under the run's claim: refuses a directory holding a run (see
+    /// `check_fresh`) or, with `overwrite`, deletes that run's files, so that nothing of the old
+    /// run stays beside the new one. Returns the files removed.
+    pub fn start_fresh(&self, overwrite: bool) -> Result<Vec<&'static str>> {
+        self.check_fresh(overwrite)?;
+        let found = self.existing_run_files();
+        for f in &found {
+            let path = self.root.join(f);
+            std::fs::remove_file(&path).with_context(|| {
+                format!("--overwrite: removing {} of the old run", path.display())
+            })?;
+        }
+        if !found.is_empty() {
+            crate::fsio::sync_dir(&self.root);
+        }
+        Ok(found)
     }
 }
 

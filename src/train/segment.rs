@@ -80,6 +80,7 @@ pub fn train(
     let resumed = if cfg.resume {
         Some(check_resume(cfg, &map, &dir)?)
     } else {
+        dir.check_fresh(cfg.overwrite)?;
         None
     };
     let data = SegmentData::load(&cfg.images, &task.masks, &map, cfg.size, cfg.val_fraction)?;
@@ -92,6 +93,9 @@ pub fn train(
         data.val.len()
     ));
     let _claim = dir.create()?;
+    if !cfg.resume {
+        super::trainer::say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
+    }
     let rng = super::torch_rng::seeded(cfg.seed);
     let mut vs = nn::VarStore::new(device);
     let net = TravNet::with_classes(&vs.root(), map.classes.len() as i64);

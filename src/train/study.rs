@@ -302,6 +302,8 @@ fn train_and_score(
     // The test pairs are the only score; the last epoch is the model, and the only one saved.
     tc.val_fraction = 0.0;
     tc.checkpoint_each_epoch = false;
+    // A study stopped in a seed trains that seed's models again from the start, in their folders.
+    tc.overwrite = true;
     let summary = super::trainer::train(&tc, stop.clone(), &|_| {})?;
     if summary.interrupted {
         bail!("interrupted while training {}", run.display());

@@ -44,13 +44,27 @@ pub struct TrainSummary {
     pub best_path: PathBuf,
 }
 
-/// The error for a non-finite loss.
+/// The error for a non-finite loss in the run writing to `out`.
 pub fn non_finite_loss(value: f64, epoch: usize, step: usize, out: &Path) -> anyhow::Error {
     anyhow::anyhow!(
-        "training loss became {} at epoch {epoch}, step {step}: the run diverged. Lower --lr (now too high for these labels) or check the labels; the last good checkpoint (if any) is in {}",
+        "training loss became {} at epoch {epoch}, step {step}: the run diverged. Lower --lr (now too high for these labels) or check the labels; {}",
         if value.is_nan() { "NaN" } else { "infinite" },
-        out.display()
+        last_good(out)
     )
+}
+
+/// Where a failed run's last good checkpoint is, if it wrote one.
+pub(super) fn last_good(out: &Path) -> String {
+    let last = RunDir::new(out).last();
+    if checkpoint::sidecar_path(&last).exists() {
+        format!(
+            "the last good checkpoint is {} (continue from it with --resume {})",
+            last.display(),
+            out.display()
+        )
+    } else {
+        format!("no checkpoint was written to {}", out.display())
+    }
 }
 
 /// Trains per `cfg`. `stop` is raised by Ctrl-C: the run writes `last` and returns.
@@ -123,8 +137,15 @@ impl<'a> Run<'a> {
         let device = cfg.device.resolve()?;
         let dir = RunDir::new(&cfg.out);
         let resumed = resume::check(cfg, &dir)?;
+        if !cfg.resume {
+            // Before the slow part; checked again under the claim, where the old run goes.
+            dir.check_fresh(cfg.overwrite)?;
+        }
         let ds = Dataset::prepare(cfg, say)?;
         let claim = dir.create()?;
+        if !cfg.resume {
+            say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
+        }
         let rng = super::torch_rng::seeded(cfg.seed);
         let mut nets = Networks::new(device);
         drop(rng);
@@ -267,6 +288,17 @@ impl<'a> Run<'a> {
         }
         summary.epochs_done = epoch + 1;
         Ok(())
+    }
+}
+
+/// The line saying what `--overwrite` deleted, if anything.
+pub(super) fn say_removed(dir: &RunDir, removed: &[&str], say: &dyn Fn(String)) {
+    if !removed.is_empty() {
+        say(format!(
+            "--overwrite: removed the earlier run's {} from {}",
+            removed.join(", "),
+            dir.root().display()
+        ));
     }
 }
 
