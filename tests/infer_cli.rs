@@ -227,3 +227,53 @@ fn npy_is_the_float_map(run: &Path, img: &Path, trav: &image::GrayImage, out: &P
     ]);
     assert!(both.join("scene_0001.npy").exists() && both.join("scene_0001.trav.png").exists());
 }
+
+/// An untrained checkpoint at 32x48 in `dir` (with its sidecar): enough to run predict and eval.
+fn untrained(dir: &Path) -> std::path::PathBuf {
+    let model = dir.join("untrained.safetensors");
+    let size = wrizz::train::config::Size {
+        height: 32,
+        width: 48,
+    };
+    wrizz::train::demo::save_untrained(&model, size, 1).unwrap();
+    model
+}
+
+#[test]
+fn predict_keeps_subfolders_and_refuses_clashing_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    let coll = dir.path().join("coll");
+    for sub in ["a", "b"] {
+        std::fs::create_dir_all(coll.join(sub)).unwrap();
+        common::write_png(&coll.join(sub).join("x.png"), 48, 32, sub.len() as u8);
+    }
+    common::write_png(&coll.join("top.png"), 48, 32, 9);
+    let out = dir.path().join("out");
+    let text = ok(&["predict", "--model", s(&model), s(&coll), "-o", s(&out)]);
+    for f in ["a/x.heatmap.png", "b/x.trav.png", "top.overlay.png"] {
+        assert!(out.join(f).is_file(), "no {f}: {text}");
+    }
+    assert!(!out.join("x.heatmap.png").exists());
+
+    // x.png and x.PNG, or x.png of two folders given apart, would write the same files.
+    let flat = dir.path().join("flat");
+    std::fs::create_dir_all(&flat).unwrap();
+    common::write_png(&flat.join("x.png"), 48, 32, 1);
+    common::write_png(&flat.join("x.PNG"), 48, 32, 2);
+    let none = dir.path().join("none");
+    for inputs in [vec![s(&flat)], vec![s(&coll.join("a")), s(&coll.join("b"))]] {
+        let mut args = vec!["predict", "--model", s(&model), "-o", s(&none)];
+        args.extend(inputs);
+        let err = common::fails(&args);
+        assert!(
+            err.contains("would both write x.*") && err.contains("nothing was written"),
+            "{err}"
+        );
+        assert!(!none.exists(), "{err}");
+    }
+    assert!(
+        common::fails(&["predict", "--model", s(&model), "-o", s(&none), s(&flat)])
+            .contains(&format!("{}", flat.join("x.PNG").display()))
+    );
+}

@@ -7,7 +7,7 @@ use crate::train::config::{DeviceChoice, Precision};
 /// Arguments of `wrizz predict`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "For each image writes into OUT_DIR, by --format:\n  png (the default): <stem>.heatmap.png (warm = more traversable), <stem>.overlay.png (heatmap over the photo) and <stem>.trav.png (8-bit grayscale map, value/255 = traversability);\n  npy: <stem>.npy, the float32 map at network resolution (H x W), for scripts (numpy.load).\n--format npy writes only the .npy; --format png,npy (or --format png --format npy) writes both."
+    after_help = "For each image writes into OUT_DIR, by --format:\n  png (the default): <stem>.heatmap.png (warm = more traversable), <stem>.overlay.png (heatmap over the photo) and <stem>.trav.png (8-bit grayscale map, value/255 = traversability);\n  npy: <stem>.npy, the float32 map at network resolution (H x W), for scripts (numpy.load).\n--format npy writes only the .npy; --format png,npy (or --format png --format npy) writes both.\nImages found in a folder keep their subfolder under OUT_DIR (coll/a/x.png -> OUT_DIR/a/x.*); two images that would write the same names are refused before anything is written."
 )]
 pub struct Args {
     /// Checkpoint (.safetensors), run directory (its best.safetensors), or the authors' model as
@@ -76,21 +76,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         anyhow::bail!("--show shows the heatmap PNG: add png to --format (e.g. --format png,npy)");
     }
     let device = args.device.resolve()?;
-    let mut files = Vec::new();
-    for p in &args.images {
-        if p.is_dir() {
-            for rel in crate::images::find_images(p)? {
-                files.push(crate::images::resolve(p, &rel));
-            }
-        } else if p.is_file() {
-            files.push(p.clone());
-        } else {
-            anyhow::bail!("{}: no such image or directory", p.display());
-        }
-    }
-    if files.is_empty() {
-        anyhow::bail!("no images found in the given paths");
-    }
+    let files = crate::train::predict::inputs(&args.images)?;
     let model = crate::train::checkpoint::load(&args.model, device)?;
     let bar = crate::cli::progress::bar("predicting");
     bar.set_length(files.len() as u64);

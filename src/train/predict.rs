@@ -79,6 +79,91 @@ pub struct WrittenAs {
     pub npy: Option<PathBuf>,
 }
 
+/// An image to predict, and the name its outputs get in the output folder (before
+/// `.heatmap.png`, `.npy`, ...): its path below the folder it was found in, without the
+/// extension (`a/x` for `coll/a/x.png` found in `coll`), or its stem for an image given as a file.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Input {
+    pub source: PathBuf,
+    pub name: String,
+}
+
+impl Input {
+    /// An image given as a file: its outputs are named after its stem.
+    pub fn file(source: &Path) -> Input {
+        Input {
+            source: source.to_path_buf(),
+            name: source
+                .file_stem()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .into_owned(),
+        }
+    }
+
+    /// The output at `out_dir` of this image with `suffix` (".heatmap.png").
+    fn output(&self, out_dir: &Path, suffix: &str) -> PathBuf {
+        crate::images::resolve(out_dir, &format!("{}{suffix}", self.name))
+    }
+}
+
+/// The images of `paths` (files, and folders searched for images), each named for its outputs
+/// (`Input`); an error for a path that is neither, for no images at all, or when two images
+/// would write the same outputs (`x.png` and `x.PNG`, or `x.png` in two folders given apart),
+/// naming them, before anything is written. A file listed twice counts once.
+pub fn inputs(paths: &[PathBuf]) -> Result<Vec<Input>> {
+    let mut found = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            for rel in crate::images::find_images(p)? {
+                let name = match rel.rsplit_once('.') {
+                    Some((name, _)) if !name.ends_with('/') && !name.is_empty() => name,
+                    _ => rel.as_str(),
+                };
+                found.push(Input {
+                    source: crate::images::resolve(p, &rel),
+                    name: name.to_string(),
+                });
+            }
+        } else if p.is_file() {
+            found.push(Input::file(p));
+        } else {
+            anyhow::bail!("{}: no such image or directory", p.display());
+        }
+    }
+    if found.is_empty() {
+        anyhow::bail!("no images found in the given paths");
+    }
+    let mut seen = std::collections::HashSet::new();
+    found.retain(|i| seen.insert(i.source.clone()));
+    check_distinct(&found)?;
+    Ok(found)
+}
+
+/// An error naming every two images whose outputs would have the same names.
+fn check_distinct(inputs: &[Input]) -> Result<()> {
+    let mut by_name: std::collections::HashMap<&str, &Path> = Default::default();
+    let mut clashes = Vec::new();
+    for i in inputs {
+        if let Some(first) = by_name.insert(&i.name, &i.source) {
+            clashes.push(format!(
+                "{} and {} would both write {}.*",
+                first.display(),
+                i.source.display(),
+                i.name
+            ));
+            by_name.insert(&i.name, first);
+        }
+    }
+    if !clashes.is_empty() {
+        anyhow::bail!(
+            "{}; nothing was written. Rename one of each, give their folder (its subfolders are kept in the output), or predict them into separate -o folders",
+            clashes.join("; ")
+        );
+    }
+    Ok(())
+}
+
 /// For each image: `<stem>.heatmap.png`, `<stem>.overlay.png` (both at the image's size) and
 /// `<stem>.trav.png` (8-bit grayscale, v / 255 = predicted traversability) in `out_dir`.
 /// The model runs with BatchNorm folded, in `precision`. Any unreadable image is an error.
@@ -94,9 +179,11 @@ pub fn predict_images(
         npy: false,
     };
     let mut written = Vec::new();
+    let inputs: Vec<Input> = images.iter().map(|p| Input::file(p)).collect();
+    check_distinct(&inputs)?;
     for p in predict_images_as(
         model,
-        images,
+        &inputs,
         out_dir,
         device,
         precision,
@@ -121,12 +208,13 @@ pub enum Predicted {
     },
 }
 
-/// `predict_images` writing the chosen `outputs`, calling `each` as each image is done. An
-/// image that cannot be read is reported as `Unreadable` and the others go on (one bad frame
-/// among thousands should not cost the rest); errors writing the outputs stop the run.
+/// `predict_images` writing the chosen `outputs` of `images` under their names (`inputs`,
+/// which checks that they differ), calling `each` as each image is done. An image that cannot
+/// be read is reported as `Unreadable` and the others go on (one bad frame among thousands
+/// should not cost the rest); errors writing the outputs stop the run.
 pub fn predict_images_as(
     model: &Loaded,
-    images: &[PathBuf],
+    images: &[Input],
     out_dir: &Path,
     device: Device,
     precision: Precision,
@@ -142,12 +230,12 @@ pub fn predict_images_as(
         // Each image is decoded once: resized for the network, and kept for the overlay.
         let photos: Vec<Result<RgbImage, String>> = chunk
             .par_iter()
-            .map(|p| crate::images::load_rgb(p).map_err(|e| format!("{e:#}")))
+            .map(|i| crate::images::load_rgb(&i.source).map_err(|e| format!("{e:#}")))
             .collect();
         let readable: Vec<(&PathBuf, &RgbImage)> = chunk
             .iter()
             .zip(&photos)
-            .filter_map(|(p, r)| r.as_ref().ok().map(|img| (p, img)))
+            .filter_map(|(i, r)| r.as_ref().ok().map(|img| (&i.source, img)))
             .collect();
         let cache = ImageCache::from_photos(
             readable
@@ -159,7 +247,8 @@ pub fn predict_images_as(
         );
         let idx: Vec<usize> = (0..readable.len()).collect();
         let mut maps = infer::predict_cached(&net, &cache, &idx, device, 8).into_iter();
-        for (src, photo) in chunk.iter().zip(&photos) {
+        for (input, photo) in chunk.iter().zip(&photos) {
+            let src = &input.source;
             let photo = match photo {
                 Ok(photo) => photo,
                 Err(why) => {
@@ -173,18 +262,13 @@ pub fn predict_images_as(
                 }
             };
             let map = maps.next().expect("a map per readable image");
-            let stem = src
-                .file_stem()
-                .unwrap_or_default()
-                .to_string_lossy()
-                .into_owned();
             let png = match outputs.png {
-                true => Some(write_pngs(src, photo, &map, size, out_dir, &stem)?),
+                true => Some(write_pngs(input, photo, &map, size, out_dir)?),
                 false => None,
             };
             let npy = match outputs.npy {
                 true => {
-                    let path = out_dir.join(format!("{stem}.npy"));
+                    let path = input.output(out_dir, ".npy");
                     let shape = [size.height as usize, size.width as usize];
                     crate::fsio::write_atomic(&path, &npy_f32(shape, &map))?;
                     Some(path)
@@ -205,12 +289,11 @@ pub fn predict_images_as(
 
 /// The three PNGs of one image's map (`size` values, row-major) over its `photo`.
 fn write_pngs(
-    src: &Path,
+    input: &Input,
     photo: &RgbImage,
     map: &[f32],
     size: Size,
     out_dir: &Path,
-    stem: &str,
 ) -> Result<Written> {
     let (w, h) = photo.dimensions();
     let heat_small = heatmap(map, size.width, size.height);
@@ -219,10 +302,10 @@ fn write_pngs(
         Luma([(map[(y * size.width + x) as usize].clamp(0.0, 1.0) * 255.0).round() as u8])
     });
     let out = Written {
-        source: src.to_path_buf(),
-        heatmap: out_dir.join(format!("{stem}.heatmap.png")),
-        overlay: out_dir.join(format!("{stem}.overlay.png")),
-        map: out_dir.join(format!("{stem}.trav.png")),
+        source: input.source.clone(),
+        heatmap: input.output(out_dir, ".heatmap.png"),
+        overlay: input.output(out_dir, ".overlay.png"),
+        map: input.output(out_dir, ".trav.png"),
     };
     save_atomic(&out.heatmap, &image::DynamicImage::ImageRgb8(heat.clone()))?;
     save_atomic(
