@@ -414,6 +414,31 @@ fn a_directory_holding_a_run_is_refused_unless_overwritten() {
     );
 }
 
+#[test]
+fn weights_gone_infinite_stop_the_run_unsaved() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    // At this rate the loss stays finite (the sigmoid saturates) while BatchNorm's running
+    // variance overflows.
+    let mut args = train_args(&images, &labels, &run, "3");
+    args.extend(["--lr", "1e6"]);
+    let err = common::fails(&args);
+    assert!(
+        err.contains("weights became NaN or infinite in epoch")
+            && err.contains("--lr")
+            && !err.contains("done:"),
+        "{err}"
+    );
+    for f in [
+        "best.safetensors",
+        "last.safetensors",
+        "last.resume.safetensors",
+    ] {
+        assert!(!run.join(f).exists(), "{f} was written: {err}");
+    }
+}
+
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.
 fn ok_in(cwd: &Path, args: &[&str]) -> String {
     let o = Command::new(env!("CARGO_BIN_EXE_wrizz"))

@@ -169,6 +169,10 @@ pub fn save_resume(
     adam: &Adam,
     pos: &Position,
 ) -> Result<()> {
+    ensure_finite(student, path)?;
+    if let Some(t) = teacher {
+        ensure_finite(t, path)?;
+    }
     let mut tensors: Vec<(String, Tensor)> = Vec::new();
     let mut add_vars = |prefix: &str, vs: &nn::VarStore| {
         let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
@@ -295,8 +299,54 @@ pub fn resolve_model(arg: &Path) -> Result<PathBuf> {
     Ok(p)
 }
 
-/// Writes the variables of `vs` to `path` (a `.safetensors` name) atomically.
+/// The names of `vs`'s floating-point tensors (parameters and BatchNorm statistics alike) that
+/// hold a NaN or an infinity, sorted.
+pub fn non_finite(vs: &nn::VarStore) -> Vec<String> {
+    let mut bad: Vec<String> = tch::no_grad(|| {
+        vs.variables()
+            .into_iter()
+            .filter(|(_, t)| {
+                t.is_floating_point()
+                    && t.isfinite()
+                        .all()
+                        .to_kind(tch::Kind::Int64)
+                        .int64_value(&[])
+                        == 0
+            })
+            .map(|(n, _)| n)
+            .collect()
+    });
+    bad.sort();
+    bad
+}
+
+/// An error when `vs` holds a NaN or an infinity: such weights are never written (they would
+/// replace a good checkpoint with one that predicts nothing).
+pub fn ensure_finite(vs: &nn::VarStore, path: &Path) -> Result<()> {
+    let bad = non_finite(vs);
+    if !bad.is_empty() {
+        bail!(
+            "not writing {}: the model's weights are not finite (NaN or infinite in {}): the run diverged; lower --lr",
+            path.display(),
+            few_names(&bad)
+        );
+    }
+    Ok(())
+}
+
+/// Up to 5 names, then how many more.
+pub fn few_names(names: &[String]) -> String {
+    let mut s = names[..names.len().min(5)].join(", ");
+    if names.len() > 5 {
+        s.push_str(&format!(" and {} more", names.len() - 5));
+    }
+    s
+}
+
+/// Writes the variables of `vs` to `path` (a `.safetensors` name) atomically; never weights
+/// that are not finite (`ensure_finite`).
 pub fn save_weights(vs: &nn::VarStore, path: &Path) -> Result<()> {
+    ensure_finite(vs, path)?;
     crate::fsio::write_atomic_with(path, |tmp| {
         vs.save(tmp)
             .with_context(|| format!("writing checkpoint {}", tmp.display()))
@@ -505,6 +555,44 @@ pub(crate) mod tests {
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         assert_eq!(names.len(), 2, "{names:?}");
+    }
+
+    #[test]
+    fn weights_that_are_not_finite_are_never_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _net = TravNet::new(&vs.root());
+        let path = dir.path().join("m.safetensors");
+        save(&vs, &path, &sidecar()).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        assert!(non_finite(&vs).is_empty());
+        tch::no_grad(|| {
+            let v = vs.variables();
+            let _ = v["decoder.1.0.bn.running_var"]
+                .shallow_clone()
+                .fill_(f64::INFINITY);
+            let _ = v["conv1.weight"].shallow_clone().fill_(f64::NAN);
+        });
+        assert_eq!(
+            non_finite(&vs),
+            vec!["conv1.weight", "decoder.1.0.bn.running_var"]
+        );
+        let err = format!("{:#}", save(&vs, &path, &sidecar()).unwrap_err());
+        assert!(
+            err.contains("not finite") && err.contains("decoder.1.0.bn.running_var"),
+            "{err}"
+        );
+        assert_eq!(std::fs::read(&path).unwrap(), good, "the good file stays");
+        let adam = Adam::new(&vs, 1e-3);
+        let pos = Position {
+            epoch: 1,
+            steps_done: 0,
+            loss_sum: 0.0,
+            best_hdr: 0.5,
+        };
+        let resume = dir.path().join("r.safetensors");
+        assert!(save_resume(&resume, &vs, None, &adam, &pos).is_err());
+        assert!(!resume.exists());
     }
 
     fn sidecar_with_time(s: &Sidecar) -> Sidecar {

@@ -53,6 +53,15 @@ pub fn non_finite_loss(value: f64, epoch: usize, step: usize, out: &Path) -> any
     )
 }
 
+/// The error for weights (`names`) that became NaN or infinite in `epoch` (1-based).
+pub fn non_finite_weights(names: &[String], epoch: usize, out: &Path) -> anyhow::Error {
+    anyhow::anyhow!(
+        "the model's weights became NaN or infinite in epoch {epoch} ({}): the run diverged, and this epoch was not saved. Lower --lr (now too high for these labels) or check the labels; {}",
+        checkpoint::few_names(names),
+        last_good(out)
+    )
+}
+
 /// Where a failed run's last good checkpoint is, if it wrote one.
 pub(super) fn last_good(out: &Path) -> String {
     let last = RunDir::new(out).last();
@@ -216,8 +225,24 @@ impl<'a> Run<'a> {
         run.steps(&mut self.adam, skip, carried_loss, on_step)
     }
 
+    /// An error, before anything is validated or saved, when a weight or BatchNorm statistic of
+    /// the student or teacher became NaN or infinite in `epoch` (the loss can stay finite
+    /// meanwhile: a saturated sigmoid hides them).
+    fn check_finite(&self, epoch: usize) -> Result<()> {
+        let mut bad = checkpoint::non_finite(&self.nets.student_vs);
+        if self.cfg.mean_teacher {
+            let teacher = checkpoint::non_finite(&self.nets.teacher_vs);
+            bad.extend(teacher.into_iter().map(|n| format!("teacher {n}")));
+        }
+        if bad.is_empty() {
+            return Ok(());
+        }
+        Err(non_finite_weights(&bad, epoch + 1, &self.cfg.out))
+    }
+
     /// `last` for a run stopped inside `epoch`, and the line saying how to continue it.
     fn save_interrupted(&self, epoch: usize, done: &EpochDone, say: &dyn Fn(String)) -> Result<()> {
+        self.check_finite(epoch)?;
         let pos = Position {
             epoch,
             steps_done: done.steps,
@@ -246,6 +271,7 @@ impl<'a> Run<'a> {
         say: &dyn Fn(String),
     ) -> Result<()> {
         let mean_loss = done.mean_loss();
+        self.check_finite(epoch)?;
         summary.epoch_losses.extend(mean_loss);
         let scored = validate(self.cfg, self.device, &self.ds, &self.nets)?;
         let metrics = scored.as_deref().map(metrics::report);
