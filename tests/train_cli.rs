@@ -439,6 +439,40 @@ fn weights_gone_infinite_stop_the_run_unsaved() {
     }
 }
 
+#[test]
+fn hyperparameters_out_of_range_are_refused_even_by_a_dry_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    for bad in [
+        "--lr=-1e-3",
+        "--lr=NaN",
+        "--lr=inf",
+        "--alpha=NaN",
+        "--beta=-5",
+        "--lr-gamma=0",
+        "--margin=-1",
+        "--snow-clamp=0",
+        "--val-fraction=1",
+        "--lr-step=0",
+        "--epochs=0",
+    ] {
+        let err = common::fails(&[
+            "train",
+            "--images",
+            s(&images),
+            "--labels",
+            s(&labels),
+            "--dry-run",
+            bad,
+        ]);
+        let flag = bad.split('=').next().unwrap();
+        assert!(
+            err.contains("invalid value") && err.contains(flag),
+            "{bad}: {err}"
+        );
+    }
+}
+
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.
 fn ok_in(cwd: &Path, args: &[&str]) -> String {
     let o = Command::new(env!("CARGO_BIN_EXE_wrizz"))

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use crate::train::config::{
-    BestBy, DeviceChoice, LossKind, Precision, Size, TeacherNorm, TrainConfig,
+    ranges, BestBy, DeviceChoice, LossKind, Precision, Size, TeacherNorm, TrainConfig,
 };
 
 /// The message for commands that need libtorch in a build without it.
@@ -67,7 +67,7 @@ pub struct Args {
     /// Fraction of the labeled images held out for validation when no --val-labels are given:
     /// validation gets the labels among held-out images, training those touching none (cross
     /// labels between the two sets are left out of both).
-    #[arg(long, default_value_t = defaults().val_fraction)]
+    #[arg(long, default_value_t = defaults().val_fraction, value_parser = ranges::fraction)]
     pub val_fraction: f64,
     /// Run directory for checkpoints (created if missing). One that already holds a run is
     /// refused: continue that run with --resume RUN_DIR, or replace it with --overwrite.
@@ -94,19 +94,19 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = defaults().loss)]
     pub loss: LossKind,
     /// Margin L of the hinge losses (rizz, rizz-l1).
-    #[arg(long, default_value_t = defaults().margin)]
+    #[arg(long, default_value_t = defaults().margin, value_parser = ranges::non_negative)]
     pub margin: f64,
     /// SNOW's clamp c: d is clamped to [-c, c] in its ranking term.
-    #[arg(long, default_value_t = defaults().snow_clamp)]
+    #[arg(long, default_value_t = defaults().snow_clamp, value_parser = ranges::positive)]
     pub snow_clamp: f64,
     /// Train the student alone (the paper's INIT variant) instead of with a mean teacher.
     #[arg(long)]
     pub no_mean_teacher: bool,
     /// Weight of the ranking loss.
-    #[arg(long, default_value_t = defaults().alpha)]
+    #[arg(long, default_value_t = defaults().alpha, value_parser = ranges::non_negative)]
     pub alpha: f64,
     /// Final weight of the student-teacher consistency (MSE) loss.
-    #[arg(long, default_value_t = defaults().beta)]
+    #[arg(long, default_value_t = defaults().beta, value_parser = ranges::non_negative)]
     pub beta: f64,
     /// Epochs R of the consistency ramp: beta * exp(-5 (1 - e/R)^2) at epoch e = 1..R with EMA
     /// decay 0.99, then beta and decay 0.999 (the authors' rule and default).
@@ -122,18 +122,18 @@ pub struct Args {
     /// Which validation result makes RUN_DIR/best.
     #[arg(long, value_enum, default_value_t = defaults().best_by)]
     pub best_by: BestBy,
-    #[arg(long, default_value_t = defaults().epochs)]
+    #[arg(long, default_value_t = defaults().epochs, value_parser = ranges::at_least_one)]
     pub epochs: usize,
     /// Image pairs per batch (each pair is two images).
-    #[arg(long, default_value_t = defaults().batch)]
+    #[arg(long, default_value_t = defaults().batch, value_parser = ranges::at_least_one)]
     pub batch: usize,
     /// Adam learning rate.
-    #[arg(long, default_value_t = defaults().lr)]
+    #[arg(long, default_value_t = defaults().lr, value_parser = ranges::positive)]
     pub lr: f64,
     /// Multiply the learning rate by --lr-gamma every this many epochs.
-    #[arg(long, default_value_t = defaults().lr_step)]
+    #[arg(long, default_value_t = defaults().lr_step, value_parser = ranges::at_least_one)]
     pub lr_step: usize,
-    #[arg(long, default_value_t = defaults().lr_gamma)]
+    #[arg(long, default_value_t = defaults().lr_gamma, value_parser = ranges::positive)]
     pub lr_gamma: f64,
     /// Network input size, HxW.
     #[arg(long, default_value_t = defaults().size, value_name = "HxW")]
@@ -187,14 +187,7 @@ impl Args {
             init: self.init.clone(),
             loss: self.loss,
             margin: self.margin,
-            snow_clamp: {
-                anyhow::ensure!(
-                    self.snow_clamp > 0.0,
-                    "--snow-clamp must be positive (got {})",
-                    self.snow_clamp
-                );
-                self.snow_clamp
-            },
+            snow_clamp: self.snow_clamp,
             mean_teacher: !self.no_mean_teacher,
             alpha: self.alpha,
             beta: self.beta,

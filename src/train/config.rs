@@ -42,6 +42,53 @@ impl std::fmt::Display for Size {
     }
 }
 
+/// Flag value parsers: a number in the range a flag allows, or clap's error saying which.
+pub mod ranges {
+    fn number(s: &str) -> Result<f64, String> {
+        let v: f64 = s
+            .trim()
+            .parse()
+            .map_err(|_| format!("\"{s}\" is not a number"))?;
+        if !v.is_finite() {
+            return Err(format!("must be a finite number, got {s}"));
+        }
+        Ok(v)
+    }
+
+    /// A finite number above 0 (`--lr`, `--lr-gamma`, `--snow-clamp`).
+    pub fn positive(s: &str) -> Result<f64, String> {
+        let v = number(s)?;
+        (v > 0.0)
+            .then_some(v)
+            .ok_or_else(|| format!("must be above 0, got {s}"))
+    }
+
+    /// A finite number of at least 0 (`--margin`, `--alpha`, `--beta`).
+    pub fn non_negative(s: &str) -> Result<f64, String> {
+        let v = number(s)?;
+        (v >= 0.0)
+            .then_some(v)
+            .ok_or_else(|| format!("must be at least 0, got {s}"))
+    }
+
+    /// A number in [0, 1) (`--val-fraction`).
+    pub fn fraction(s: &str) -> Result<f64, String> {
+        let v = number(s)?;
+        (0.0..1.0)
+            .contains(&v)
+            .then_some(v)
+            .ok_or_else(|| format!("must be at least 0 and below 1, got {s}"))
+    }
+
+    /// A whole number of at least 1 (`--epochs`, `--batch`, `--lr-step`).
+    pub fn at_least_one(s: &str) -> Result<usize, String> {
+        match s.trim().parse::<usize>() {
+            Ok(n) if n >= 1 => Ok(n),
+            _ => Err(format!("must be a whole number of at least 1, got {s}")),
+        }
+    }
+}
+
 /// SNOW's clamp c when none is given (the value wrizz has always used: the default margin).
 pub const DEFAULT_SNOW_CLAMP: f64 = 0.5;
 
@@ -302,19 +349,42 @@ impl TrainConfig {
 
     /// Settings no run can start with, as an error naming the flag.
     pub fn check(&self) -> Result<()> {
-        if self.epochs == 0 || self.batch == 0 {
-            bail!("--epochs and --batch must be at least 1");
-        }
-        if !(0.0..1.0).contains(&self.val_fraction) {
-            bail!(
-                "--val-fraction {} must be at least 0 and below 1",
-                self.val_fraction
-            );
-        }
+        self.check_numbers()?;
         if self.labels.is_empty() {
             bail!(
                 "no --labels given: pass label shards, directories of shards or merged label files"
             );
+        }
+        Ok(())
+    }
+
+    /// The numeric settings out of their flags' ranges (`ranges`), as an error naming the flag:
+    /// the CLI refuses them when it parses, library callers here.
+    pub fn check_numbers(&self) -> Result<()> {
+        let whole = [
+            ("--epochs", self.epochs),
+            ("--batch", self.batch),
+            ("--lr-step", self.lr_step),
+        ];
+        for (flag, n) in whole {
+            if let Err(e) = ranges::at_least_one(&n.to_string()) {
+                bail!("{flag} {e}");
+            }
+        }
+        type Range = fn(&str) -> Result<f64, String>;
+        let numbers: [(&str, f64, Range); 7] = [
+            ("--lr", self.lr, ranges::positive),
+            ("--lr-gamma", self.lr_gamma, ranges::positive),
+            ("--snow-clamp", self.snow_clamp, ranges::positive),
+            ("--margin", self.margin, ranges::non_negative),
+            ("--alpha", self.alpha, ranges::non_negative),
+            ("--beta", self.beta, ranges::non_negative),
+            ("--val-fraction", self.val_fraction, ranges::fraction),
+        ];
+        for (flag, v, range) in numbers {
+            if let Err(e) = range(&v.to_string()) {
+                bail!("{flag} {e}");
+            }
         }
         Ok(())
     }
@@ -418,6 +488,28 @@ mod tests {
         cfg.batch = 0;
         assert!(cfg.check().unwrap_err().to_string().contains("--batch"));
         cfg.batch = 1;
+        for (flag, bad) in [
+            ("--lr", -1e-3),
+            ("--lr", f64::NAN),
+            ("--lr-gamma", 0.0),
+            ("--margin", -1.0),
+            ("--alpha", f64::NAN),
+            ("--beta", -5.0),
+        ] {
+            let mut c = cfg.clone();
+            match flag {
+                "--lr" => c.lr = bad,
+                "--lr-gamma" => c.lr_gamma = bad,
+                "--margin" => c.margin = bad,
+                "--alpha" => c.alpha = bad,
+                _ => c.beta = bad,
+            }
+            let err = c.check().unwrap_err().to_string();
+            assert!(err.starts_with(flag), "{flag} {bad}: {err}");
+        }
+        assert_eq!(ranges::positive("1e-3"), Ok(1e-3));
+        assert!(ranges::positive("inf").is_err() && ranges::non_negative("-0.1").is_err());
+        assert_eq!(ranges::non_negative("0"), Ok(0.0));
         cfg.labels.clear();
         assert!(cfg.check().unwrap_err().to_string().contains("--labels"));
     }

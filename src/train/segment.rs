@@ -65,15 +65,7 @@ pub fn train(
     stop: Arc<AtomicBool>,
     say: &dyn Fn(String),
 ) -> Result<SegmentSummary> {
-    if cfg.epochs == 0 || cfg.batch == 0 {
-        bail!("--epochs and --batch must be at least 1");
-    }
-    if !(0.0..1.0).contains(&cfg.val_fraction) {
-        bail!(
-            "--val-fraction {} must be at least 0 and below 1",
-            cfg.val_fraction
-        );
-    }
+    cfg.check_numbers()?;
     let map = TierMap::open(&task.tiers)?;
     let device = cfg.device.resolve()?;
     let dir = RunDir::new(&cfg.out);
