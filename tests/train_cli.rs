@@ -473,6 +473,52 @@ fn hyperparameters_out_of_range_are_refused_even_by_a_dry_run() {
     }
 }
 
+#[test]
+fn a_dry_run_loads_init_and_resume_as_a_run_would() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let dry = |extra: &[&str]| {
+        let mut args = vec!["train", "--images", s(&images), "--labels", s(&labels)];
+        args.extend_from_slice(TINY);
+        args.push("--dry-run");
+        args.extend_from_slice(extra);
+        args.iter().map(|a| a.to_string()).collect::<Vec<_>>()
+    };
+    let run_dry =
+        |extra: &[&str]| common::wrizz(&dry(extra).iter().map(|a| a.as_str()).collect::<Vec<_>>());
+    let garbage = dir.path().join("garbage.safetensors");
+    std::fs::write(&garbage, b"not weights at all").unwrap();
+    let missing = dir.path().join("missing.safetensors");
+    let nonexist = dir.path().join("nonexist");
+    for (extra, want) in [
+        (vec!["--init", s(&missing)], "missing.safetensors"),
+        (vec!["--init", s(&garbage)], "garbage.safetensors"),
+        (vec!["--resume", s(&nonexist)], "no last checkpoint"),
+    ] {
+        let o = run_dry(&extra);
+        let err = common::stderr(&o);
+        assert!(
+            !o.status.success() && err.contains(want),
+            "{extra:?}: {err}"
+        );
+    }
+    // A run of 1 epoch: resuming it plans epochs 2..3 only, and other flags are refused.
+    let run = dir.path().join("run");
+    ok(&train_args(&images, &labels, &run, "1"));
+    let o = run_dry(&["--resume", s(&run), "--epochs", "3", "--json"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let plan: serde_json::Value = serde_json::from_str(&common::stdout(&o)).unwrap();
+    assert_eq!(plan["first_epoch"], 2, "{plan}");
+    assert_eq!(plan["lr_by_epoch"].as_array().unwrap().len(), 2, "{plan}");
+    assert!(common::stderr(&o).contains("resuming"));
+    let o = run_dry(&["--resume", s(&run), "--epochs", "3", "--loss", "diw"]);
+    let err = common::stderr(&o);
+    assert!(
+        !o.status.success() && err.contains("--loss diw (the run: rizz)"),
+        "{err}"
+    );
+}
+
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.
 fn ok_in(cwd: &Path, args: &[&str]) -> String {
     let o = Command::new(env!("CARGO_BIN_EXE_wrizz"))

@@ -4,14 +4,21 @@
 use anyhow::Result;
 use serde::Serialize;
 
+use super::adam::Adam;
 use super::config::TrainConfig;
 use super::dataset::Dataset;
-use super::mean_teacher;
+use super::mean_teacher::{self, Networks};
+use super::resume;
+use super::run_dir::RunDir;
 
 /// The plan of a run, as `--dry-run --json` prints it.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RunPlan {
     pub mean_teacher: bool,
+    /// The epoch (1-based) the run would start in: 1, or where `--resume` continues the run,
+    /// and the steps of it already done. Above `epochs` when a resumed run has nothing left.
+    pub first_epoch: usize,
+    pub first_epoch_steps_done: usize,
     pub epochs: usize,
     pub batch: usize,
     pub size: String,
@@ -28,28 +35,47 @@ pub struct RunPlan {
     pub rows_equal: usize,
     pub rows_inequal: usize,
     pub steps_per_epoch: usize,
-    /// Over epochs 1..E: the consistency weight and EMA decay (empty without a mean teacher) and
+    /// Over epochs `first_epoch`..E: the consistency weight and EMA decay (empty without a mean teacher) and
     /// the learning rate.
     pub beta_by_epoch: Vec<f64>,
     pub ema_decay_by_epoch: Vec<f64>,
     pub lr_by_epoch: Vec<f64>,
 }
 
-/// Loads and checks what `cfg` would train on (labels, images, split) and returns its plan.
+/// Loads and checks what `cfg` would train on (labels, images, split) and what it would start
+/// from (`--init`, or the run `--resume` continues, its flags included) and returns its plan,
+/// from the epoch the run would start at.
 pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
     cfg.check()?;
-    cfg.device.resolve()?;
+    let device = cfg.device.resolve()?;
+    let dir = RunDir::new(&cfg.out);
+    let resumed = resume::check(cfg, &dir)?;
     if !cfg.resume && !cfg.out.as_os_str().is_empty() {
-        super::run_dir::RunDir::new(&cfg.out).check_fresh(cfg.overwrite)?;
+        dir.check_fresh(cfg.overwrite)?;
     }
     let ds = Dataset::prepare(cfg, say)?;
+    // The weights a run would start from, loaded as it loads them.
+    let start = {
+        let rng = super::torch_rng::seeded(cfg.seed);
+        let mut nets = Networks::new(device);
+        drop(rng);
+        let mut adam = Adam::new(&nets.student_vs, cfg.lr);
+        match &resumed {
+            Some(side) => {
+                let labels = (&ds.label_files[..], &ds.val_files[..]);
+                resume::restore(side, cfg, &dir, labels, &mut nets, &mut adam, say)?
+            }
+            None => super::trainer::start_fresh(cfg, &mut nets, say)?,
+        }
+    };
     let labels = super::data::load_label_files(&cfg.labels)?;
     let (labels_intra, labels_cross) = super::data::count_kinds(&labels);
     let epoch_items = ds.epoch_items(cfg.rebalance);
     let items = &ds.train_items;
     // The classes are rebalancing's own (`data::rebalance`), so the plan cannot disagree with it.
     let counts = ds.rebalance_counts(cfg.rebalance);
-    let epochs = 1..=cfg.epochs;
+    let first_epoch = start.epoch + 1;
+    let epochs = first_epoch..=cfg.epochs;
     let ramp = |e| mean_teacher::ramp(e, cfg.ramp_epochs, cfg.beta);
     let (beta_by_epoch, ema_decay_by_epoch) = if cfg.mean_teacher {
         epochs.clone().map(ramp).unzip()
@@ -58,6 +84,8 @@ pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
     };
     Ok(RunPlan {
         mean_teacher: cfg.mean_teacher,
+        first_epoch,
+        first_epoch_steps_done: start.steps_done,
         epochs: cfg.epochs,
         batch: cfg.batch,
         size: cfg.size.to_string(),
@@ -112,15 +140,33 @@ impl RunPlan {
             self.rows, self.rows_equal_before, self.rows_inequal_before, self.rows_after,
             self.rows_equal, self.rows_inequal
         );
-        out += &format!("steps per epoch: {}\n", self.steps_per_epoch);
-        if self.mean_teacher {
-            out += &format!("beta by epoch: {}\n", list(&self.beta_by_epoch, false));
+        if self.first_epoch > self.epochs {
             out += &format!(
-                "EMA decay by epoch: {}\n",
+                "nothing to train: the run has done all {} epochs (pass a larger --epochs to train more)\n",
+                self.epochs
+            );
+        } else if self.first_epoch > 1 || self.first_epoch_steps_done > 0 {
+            out += &format!(
+                "resuming at epoch {} of {}, after step {} of it\n",
+                self.first_epoch, self.epochs, self.first_epoch_steps_done
+            );
+        }
+        out += &format!("steps per epoch: {}\n", self.steps_per_epoch);
+        let from = match self.first_epoch {
+            1 => String::new(),
+            e => format!(" from epoch {e}"),
+        };
+        if self.mean_teacher {
+            out += &format!(
+                "beta by epoch{from}: {}\n",
+                list(&self.beta_by_epoch, false)
+            );
+            out += &format!(
+                "EMA decay by epoch{from}: {}\n",
                 list(&self.ema_decay_by_epoch, false)
             );
         }
-        out += &format!("lr by epoch: {}\n", list(&self.lr_by_epoch, true));
+        out += &format!("lr by epoch{from}: {}\n", list(&self.lr_by_epoch, true));
         out
     }
 }

@@ -329,7 +329,11 @@ pub(super) fn say_removed(dir: &RunDir, removed: &[&str], say: &dyn Fn(String)) 
 }
 
 /// A new run: the encoder from `--init` if given, and the teacher a copy of the student.
-fn start_fresh(cfg: &TrainConfig, nets: &mut Networks, say: &dyn Fn(String)) -> Result<Position> {
+pub(super) fn start_fresh(
+    cfg: &TrainConfig,
+    nets: &mut Networks,
+    say: &dyn Fn(String),
+) -> Result<Position> {
     if let Some(init) = &cfg.init {
         let r = checkpoint::init_encoder(&mut nets.student_vs, init)?;
         say(format!(
