@@ -517,6 +517,13 @@ fn a_dry_run_loads_init_and_resume_as_a_run_would() {
         !o.status.success() && err.contains("--loss diw (the run: rizz)"),
         "{err}"
     );
+    // --init does not go with --resume (it was ignored).
+    let init = run.join("best.safetensors");
+    let mut args = train_args(&images, &labels, &run, "2");
+    args[5] = "--resume";
+    args.extend(["--init", s(&init)]);
+    let err = common::fails(&args);
+    assert!(err.contains("--init") && err.contains("--resume"), "{err}");
 }
 
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.

@@ -87,8 +87,9 @@ pub struct Args {
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "out")]
     pub resume: Option<PathBuf>,
     /// Initialise from torchvision ResNet-18 weights (the encoder), a wrizz checkpoint or the
-    /// authors' TravNet (all but the final layer), as .safetensors or a torch.save .pth.
-    #[arg(long, value_name = "FILE")]
+    /// authors' TravNet (all but the final layer), as .safetensors or a torch.save .pth. For a
+    /// new run only: --resume continues from the run's own weights.
+    #[arg(long, value_name = "FILE", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
     /// Pairwise loss.
     #[arg(long, value_enum, default_value_t = defaults().loss)]

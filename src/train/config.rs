@@ -350,6 +350,12 @@ impl TrainConfig {
     /// Settings no run can start with, as an error naming the flag.
     pub fn check(&self) -> Result<()> {
         self.check_numbers()?;
+        if let (true, Some(init)) = (self.resume, &self.init) {
+            bail!(
+                "--init {} is for a new run: --resume continues from the run's own weights; drop --init (or start a new run with --out)",
+                init.display()
+            );
+        }
         if self.labels.is_empty() {
             bail!(
                 "no --labels given: pass label shards, directories of shards or merged label files"
@@ -488,6 +494,9 @@ mod tests {
         cfg.batch = 0;
         assert!(cfg.check().unwrap_err().to_string().contains("--batch"));
         cfg.batch = 1;
+        let mut resumed = cfg.clone();
+        (resumed.resume, resumed.init) = (true, Some("resnet18.pth".into()));
+        assert!(resumed.check().unwrap_err().to_string().contains("--init"));
         for (flag, bad) in [
             ("--lr", -1e-3),
             ("--lr", f64::NAN),

@@ -66,6 +66,11 @@ pub fn train(
     say: &dyn Fn(String),
 ) -> Result<SegmentSummary> {
     cfg.check_numbers()?;
+    if cfg.resume && cfg.init.is_some() {
+        bail!(
+            "--init is for a new run: --resume continues from the run's own weights; drop --init"
+        );
+    }
     let map = TierMap::open(&task.tiers)?;
     let device = cfg.device.resolve()?;
     let dir = RunDir::new(&cfg.out);
