@@ -524,6 +524,14 @@ fn a_dry_run_loads_init_and_resume_as_a_run_would() {
     args.extend(["--init", s(&init)]);
     let err = common::fails(&args);
     assert!(err.contains("--init") && err.contains("--resume"), "{err}");
+    // A finished run says there is nothing to do, and how to train more.
+    args.truncate(args.len() - 2);
+    args[8] = "1";
+    let text = ok(&args);
+    assert!(
+        text.contains("nothing to do") && text.contains("--epochs") && !text.contains("done:"),
+        "{text}"
+    );
 }
 
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.

@@ -259,7 +259,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return run_segment(&args, &cfg, stop);
     }
     let summary = crate::train::trainer::train(&cfg, stop, &|m| println!("{m}"))?;
-    if !summary.interrupted {
+    if !summary.interrupted && !summary.nothing_to_do {
         println!(
             "done: {} epochs; best checkpoint {}",
             summary.epochs_done,

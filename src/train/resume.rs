@@ -63,6 +63,16 @@ pub fn restore(
             start
         }
     };
+    if start.epoch >= cfg.epochs {
+        say(format!(
+            "nothing to do: {dir} has done {} epochs and --epochs is {}; to train more, pass a larger --epochs (e.g. --resume {dir} --epochs {})",
+            start.epoch,
+            cfg.epochs,
+            start.epoch + 10,
+            dir = dir.root().display()
+        ));
+        return Ok(start);
+    }
     say(format!(
         "resuming {} at epoch {}, step {} (Adam step {})",
         dir.root().display(),

@@ -42,6 +42,8 @@ pub struct TrainSummary {
     /// Training images per second of each epoch (the step loop, without validation).
     pub images_per_second: Vec<f64>,
     pub best_path: PathBuf,
+    /// A resumed run that had already done the epochs asked for: nothing was trained.
+    pub nothing_to_do: bool,
 }
 
 /// The error for a non-finite loss in the run writing to `out`.
@@ -102,6 +104,7 @@ pub fn train_observed(
         epoch_losses: vec![],
         images_per_second: vec![],
         best_path: run.writer.dir.best(),
+        nothing_to_do: run.start.epoch >= cfg.epochs,
     };
     let mut session_steps = 0usize;
     for epoch in run.start.epoch..cfg.epochs {
@@ -168,7 +171,8 @@ impl<'a> Run<'a> {
         };
         let epoch_items = ds.epoch_items(cfg.rebalance);
         let steps_per_epoch = epoch_items.len().div_ceil(cfg.batch);
-        say(format!(
+        if start.epoch < cfg.epochs {
+            say(format!(
             "training {} on {} image pairs ({} per epoch after rebalancing), {} steps per epoch, {} epochs, {}",
             if cfg.mean_teacher { "with mean teacher" } else { "without mean teacher (INIT)" },
             ds.train_items.len(),
@@ -177,6 +181,7 @@ impl<'a> Run<'a> {
             cfg.epochs,
             cfg.size
         ));
+        }
         let writer = RunWriter::new(dir, cfg, ds.label_files.clone(), ds.val_files.clone());
         Ok(Run {
             cfg,
