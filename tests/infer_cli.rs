@@ -277,3 +277,61 @@ fn predict_keeps_subfolders_and_refuses_clashing_names() {
             .contains(&format!("{}", flat.join("x.PNG").display()))
     );
 }
+
+/// `wrizz predict --model MODEL` on one small image in `dir`: its stderr, the run failing.
+fn predict_fails(dir: &Path, model: &Path) -> String {
+    let img = dir.join("one.png");
+    if !img.exists() {
+        common::write_png(&img, 48, 32, 3);
+    }
+    let out = dir.join("pred-out");
+    common::fails(&["predict", "--model", s(model), s(&img), "-o", s(&out)])
+}
+
+#[test]
+fn unreadable_model_files_say_what_they_are() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    // What `python3 -c "import pickle; open('old.pth','wb').write(pickle.dumps({'a':1}))"` writes.
+    let old = dir.path().join("old.pth");
+    std::fs::write(
+        &old,
+        b"\x80\x04\x95\x0a\x00\x00\x00\x00\x00\x00\x00}\x94\x8c\x01a\x94K\x01s.",
+    )
+    .unwrap();
+    let err = predict_fails(dir.path(), &old);
+    assert!(
+        err.contains("before PyTorch 1.6") && err.contains("re-save"),
+        "{err}"
+    );
+    assert!(!err.contains("HeaderTooLarge"), "{err}");
+    let mut args = vec![
+        "train",
+        "--images",
+        s(dir.path()),
+        "--labels",
+        "x.json",
+        "--dry-run",
+    ];
+    args.extend(["--init", s(&old)]);
+    let err = common::fails(&args);
+    assert!(err.contains("before PyTorch 1.6"), "{err}");
+    // A run refused for its --init makes no run directory.
+    let run = dir.path().join("run");
+    args.pop();
+    args.extend([s(&old), "--out", s(&run)]);
+    args.retain(|a| *a != "--dry-run");
+    let err = common::fails(&args);
+    assert!(err.contains("before PyTorch 1.6"), "{err}");
+    assert!(!run.exists(), "{err}");
+    let sidecar = dir.path().join("untrained.json");
+    let err = predict_fails(dir.path(), &sidecar);
+    assert!(err.contains("sidecar") && err.contains(s(&model)), "{err}");
+    let text = dir.path().join("notes.txt");
+    std::fs::write(&text, b"hello").unwrap();
+    let err = predict_fails(dir.path(), &text);
+    assert!(
+        err.contains("neither .safetensors nor a torch.save .pth"),
+        "{err}"
+    );
+}

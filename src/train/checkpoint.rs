@@ -464,17 +464,76 @@ fn foreign_sidecar(layout: Layout) -> Sidecar {
     }
 }
 
+/// What a weights file is, told by its first bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FileFormat {
+    /// A zip archive: `torch.save` since PyTorch 1.6.
+    Zip,
+    /// A bare pickle (protocol 2 and later start with 0x80): `torch.save` before PyTorch 1.6.
+    Pickle,
+    /// JSON: a checkpoint's sidecar, or some other JSON file.
+    Json,
+    /// An 8-byte little-endian header length, then the header's JSON.
+    Safetensors,
+    Empty,
+    Other,
+}
+
+/// The format of a file starting with `head` (its first 16 bytes or fewer).
+pub fn sniff(head: &[u8]) -> FileFormat {
+    match head {
+        [] => FileFormat::Empty,
+        [b'P', b'K', 3, 4, ..] => FileFormat::Zip,
+        // A header under 4 GiB: its length's low byte may well be 0x80, so before the pickle.
+        [_, _, _, _, 0, 0, 0, 0, b'{', ..] => FileFormat::Safetensors,
+        [0x80, ..] => FileFormat::Pickle,
+        _ if head
+            .iter()
+            .find(|b| !b.is_ascii_whitespace())
+            .is_some_and(|&b| b == b'{' || b == b'[') =>
+        {
+            FileFormat::Json
+        }
+        _ => FileFormat::Other,
+    }
+}
+
 /// A file's named tensors: `.safetensors`, or a `torch.save` state_dict (zip; see `pth`).
+/// Anything else (an old pickle `.pth`, a checkpoint's JSON sidecar, ...) is an error saying
+/// what the file is and what to pass instead.
 pub fn read_tensors(file: &Path) -> Result<Vec<(String, Tensor)>> {
-    if pth::is_zip(file) {
-        pth::read_state_dict(file)
-    } else {
-        Tensor::read_safetensors(file).with_context(|| {
-            format!(
-                "reading {} (expected .safetensors, or a torch.save .pth)",
-                file.display()
-            )
-        })
+    use std::io::Read;
+    let mut head = Vec::with_capacity(16);
+    std::fs::File::open(file)
+        .and_then(|f| f.take(16).read_to_end(&mut head))
+        .with_context(|| format!("cannot read {}", file.display()))?;
+    let f = file.display();
+    match sniff(&head) {
+        FileFormat::Zip => pth::read_state_dict(file),
+        FileFormat::Safetensors => Tensor::read_safetensors(file).with_context(|| {
+            format!("reading {f} (it starts like a .safetensors file but does not read as one; is it truncated?)")
+        }),
+        FileFormat::Pickle => bail!(
+            "{f} is a torch.save file from before PyTorch 1.6 (a bare pickle, not the zip format), which wrizz does not read: re-save it with PyTorch 1.6 or later, e.g. python -c \"import torch; torch.save(torch.load('{f}'), 'resaved.pth')\", or as .safetensors"
+        ),
+        FileFormat::Json => {
+            let is_sidecar = std::fs::read(file)
+                .ok()
+                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+                .is_some_and(|v| v["kind"] == SIDECAR_KIND);
+            if is_sidecar {
+                bail!(
+                    "{f} is a checkpoint's JSON sidecar, not its weights: pass {} (or the run directory)",
+                    file.with_extension("safetensors").display()
+                )
+            }
+            bail!("{f} is a JSON file, not weights: give a .safetensors or .pth file, or a run directory")
+        }
+        FileFormat::Empty => bail!("{f} is empty: give a .safetensors or .pth file, or a run directory"),
+        FileFormat::Other => bail!(
+            "{f} is neither .safetensors nor a torch.save .pth (it starts with bytes {}): give one of those, or a run directory",
+            hex::encode(&head[..head.len().min(8)])
+        ),
     }
 }
 
@@ -593,6 +652,20 @@ pub(crate) mod tests {
         let resume = dir.path().join("r.safetensors");
         assert!(save_resume(&resume, &vs, None, &adam, &pos).is_err());
         assert!(!resume.exists());
+    }
+
+    #[test]
+    fn formats_are_told_apart_by_their_first_bytes() {
+        assert_eq!(sniff(b""), FileFormat::Empty);
+        assert_eq!(sniff(b"PK\x03\x04rest"), FileFormat::Zip);
+        assert_eq!(sniff(b"\x80\x02}q\x00"), FileFormat::Pickle);
+        assert_eq!(sniff(b"\x40\0\0\0\0\0\0\0{\"a\""), FileFormat::Safetensors);
+        assert_eq!(
+            sniff(b"\x80\x01\0\0\0\0\0\0{\"a\""),
+            FileFormat::Safetensors
+        );
+        assert_eq!(sniff(b"  {\n  \"schema\""), FileFormat::Json);
+        assert_eq!(sniff(b"not weights"), FileFormat::Other);
     }
 
     fn sidecar_with_time(s: &Sidecar) -> Sidecar {

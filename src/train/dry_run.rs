@@ -53,21 +53,25 @@ pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
     if !cfg.resume && !cfg.out.as_os_str().is_empty() {
         dir.check_fresh(cfg.overwrite)?;
     }
-    let ds = Dataset::prepare(cfg, say)?;
-    // The weights a run would start from, loaded as it loads them.
-    let start = {
-        let rng = super::torch_rng::seeded(cfg.seed);
-        let mut nets = Networks::new(device);
-        drop(rng);
-        let mut adam = Adam::new(&nets.student_vs, cfg.lr);
-        match &resumed {
-            Some(side) => {
-                let labels = (&ds.label_files[..], &ds.val_files[..]);
-                resume::restore(side, cfg, &dir, labels, &mut nets, &mut adam, say)?
-            }
-            None => super::trainer::start_fresh(cfg, &mut nets, say)?,
-        }
+    // The weights a run would start from, loaded as it loads them (`--init` before the data).
+    let rng = super::torch_rng::seeded(cfg.seed);
+    let mut nets = Networks::new(device);
+    drop(rng);
+    let mut adam = Adam::new(&nets.student_vs, cfg.lr);
+    let fresh = match &resumed {
+        None => Some(super::trainer::start_fresh(cfg, &mut nets, say)?),
+        Some(_) => None,
     };
+    let ds = Dataset::prepare(cfg, say)?;
+    let start = match (&resumed, fresh) {
+        (Some(side), _) => {
+            let labels = (&ds.label_files[..], &ds.val_files[..]);
+            resume::restore(side, cfg, &dir, labels, &mut nets, &mut adam, say)?
+        }
+        (None, Some(start)) => start,
+        (None, None) => unreachable!("a fresh run has its start"),
+    };
+    drop((nets, adam));
     let labels = super::data::load_label_files(&cfg.labels)?;
     let (labels_intra, labels_cross) = super::data::count_kinds(&labels);
     let epoch_items = ds.epoch_items(cfg.rebalance);

@@ -153,21 +153,28 @@ impl<'a> Run<'a> {
             // Before the slow part; checked again under the claim, where the old run goes.
             dir.check_fresh(cfg.overwrite)?;
         }
+        let rng = super::torch_rng::seeded(cfg.seed);
+        let mut nets = Networks::new(device);
+        drop(rng);
+        let mut adam = Adam::new(&nets.student_vs, cfg.lr);
+        // `--init` is read before the data and before the run directory is made: a bad file
+        // fails fast and leaves nothing behind.
+        let fresh = match &resumed {
+            None => Some(start_fresh(cfg, &mut nets, say)?),
+            Some(_) => None,
+        };
         let ds = Dataset::prepare(cfg, say)?;
         let claim = dir.create()?;
         if !cfg.resume {
             say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
         }
-        let rng = super::torch_rng::seeded(cfg.seed);
-        let mut nets = Networks::new(device);
-        drop(rng);
-        let mut adam = Adam::new(&nets.student_vs, cfg.lr);
-        let start = match &resumed {
-            Some(side) => {
+        let start = match (&resumed, fresh) {
+            (Some(side), _) => {
                 let labels = (&ds.label_files[..], &ds.val_files[..]);
                 resume::restore(side, cfg, &dir, labels, &mut nets, &mut adam, say)?
             }
-            None => start_fresh(cfg, &mut nets, say)?,
+            (None, Some(start)) => start,
+            (None, None) => unreachable!("a fresh run has its start"),
         };
         let epoch_items = ds.epoch_items(cfg.rebalance);
         let steps_per_epoch = epoch_items.len().div_ceil(cfg.batch);
