@@ -335,3 +335,22 @@ fn unreadable_model_files_say_what_they_are() {
         "{err}"
     );
 }
+
+#[test]
+fn foreign_model_files_are_described_as_what_they_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    let t = || tch::Tensor::zeros([2], (tch::Kind::Float, tch::Device::Cpu));
+    let foo = dir.path().join("foo.safetensors");
+    tch::Tensor::write_safetensors(&[("foo", t())], &foo).unwrap();
+    let err = predict_fails(dir.path(), &foo);
+    assert!(
+        err.contains("none of its 1 tensors") && err.contains("foo"),
+        "{err}"
+    );
+    assert!(!err.contains("torchvision ResNet-18 names only"), "{err}");
+    let resume = dir.path().join("last.resume.safetensors");
+    let tensors = [("student/conv1.weight", t()), ("position", t())];
+    tch::Tensor::write_safetensors(&tensors, &resume).unwrap();
+    let err = predict_fails(dir.path(), &resume);
+    assert!(err.contains("a wrizz resume file"), "{err}");
+}

@@ -192,6 +192,10 @@ pub fn copy_by_name(
         (_, Purpose::Init) => !ours.starts_with(model::HEAD_PREFIX),
         (_, Purpose::Model) => true,
     };
+    let names: Vec<&str> = tensors.iter().map(|(n, _)| n.as_str()).collect();
+    if layout == Layout::Torchvision && !names.iter().any(|n| is_encoder(strip_parallel(n))) {
+        bail!("{}: {}", file.display(), describe_unknown(&names));
+    }
     if layout == Layout::Torchvision && purpose == Purpose::Model {
         bail!(
             "{}: holds {layout} names only (an encoder, no decoder or head), so it cannot predict; use it as `wrizz train --init`",
@@ -268,6 +272,21 @@ pub fn copy_by_name(
         ignored,
         layout,
     })
+}
+
+/// What a file holds whose names fit no layout: a wrizz resume file, or names unknown here.
+fn describe_unknown(names: &[&str]) -> String {
+    let resume = names.contains(&"position") && names.iter().any(|n| n.starts_with("student/"));
+    if resume {
+        return "a wrizz resume file (student, teacher and Adam state for --resume), not a model: pass the run directory, or its best.safetensors or last.safetensors".into();
+    }
+    let mut sorted: Vec<String> = names.iter().map(|n| n.to_string()).collect();
+    sorted.sort();
+    format!(
+        "none of its {} tensors has a name of a model wrizz knows (torchvision ResNet-18, a wrizz checkpoint, the authors' TravNet): {}",
+        sorted.len(),
+        name_list(&sorted)
+    )
 }
 
 /// Up to 12 names, then how many more.
