@@ -354,3 +354,26 @@ fn foreign_model_files_are_described_as_what_they_hold() {
     let err = predict_fails(dir.path(), &resume);
     assert!(err.contains("a wrizz resume file"), "{err}");
 }
+
+#[test]
+fn a_model_with_an_extra_tensor_is_refused_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    let mut tensors = tch::Tensor::read_safetensors(&model).unwrap();
+    tensors.push((
+        "extra.weight".into(),
+        tch::Tensor::zeros([3], (tch::Kind::Float, tch::Device::Cpu)),
+    ));
+    let extra = dir.path().join("extra.safetensors");
+    tch::Tensor::write_safetensors(&tensors, &extra).unwrap();
+    std::fs::copy(
+        dir.path().join("untrained.json"),
+        dir.path().join("extra.json"),
+    )
+    .unwrap();
+    let err = predict_fails(dir.path(), &extra);
+    assert!(
+        err.contains("1 tensors the model does not have") && err.contains("extra.weight"),
+        "{err}"
+    );
+}

@@ -265,6 +265,15 @@ pub fn copy_by_name(
             name_list(&unmatched)
         );
     }
+    if purpose == Purpose::Model && !unmatched.is_empty() {
+        unmatched.sort();
+        bail!(
+            "{}: read as {layout} names, it holds {} tensors the model does not have: {}. A model for eval or predict must match the model exactly (another architecture or a later wrizz?)",
+            file.display(),
+            unmatched.len(),
+            name_list(&unmatched)
+        );
+    }
     ignored.extend(unmatched);
     ignored.sort();
     Ok(InitReport {
