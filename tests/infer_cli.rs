@@ -255,6 +255,8 @@ fn predict_keeps_subfolders_and_refuses_clashing_names() {
         assert!(out.join(f).is_file(), "no {f}: {text}");
     }
     assert!(!out.join("x.heatmap.png").exists());
+    // Each image's line names every file written for it, the 8-bit map too.
+    assert!(text.contains("top.trav.png"), "{text}");
 
     // x.png and x.PNG, or x.png of two folders given apart, would write the same files.
     let flat = dir.path().join("flat");

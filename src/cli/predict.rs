@@ -102,6 +102,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 written.extend([
                     p.heatmap.display().to_string(),
                     p.overlay.display().to_string(),
+                    p.map.display().to_string(),
                 ]);
             }
             if let Some(n) = &w.npy {
