@@ -227,3 +227,155 @@ fn npy_is_the_float_map(run: &Path, img: &Path, trav: &image::GrayImage, out: &P
     ]);
     assert!(both.join("scene_0001.npy").exists() && both.join("scene_0001.trav.png").exists());
 }
+
+/// An untrained checkpoint at 32x48 in `dir` (with its sidecar): enough to run predict and eval.
+fn untrained(dir: &Path) -> std::path::PathBuf {
+    let model = dir.join("untrained.safetensors");
+    let size = wrizz::train::config::Size {
+        height: 32,
+        width: 48,
+    };
+    wrizz::train::demo::save_untrained(&model, size, 1).unwrap();
+    model
+}
+
+#[test]
+fn predict_keeps_subfolders_and_refuses_clashing_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    let coll = dir.path().join("coll");
+    for sub in ["a", "b"] {
+        std::fs::create_dir_all(coll.join(sub)).unwrap();
+        common::write_png(&coll.join(sub).join("x.png"), 48, 32, sub.len() as u8);
+    }
+    common::write_png(&coll.join("top.png"), 48, 32, 9);
+    let out = dir.path().join("out");
+    let text = ok(&["predict", "--model", s(&model), s(&coll), "-o", s(&out)]);
+    for f in ["a/x.heatmap.png", "b/x.trav.png", "top.overlay.png"] {
+        assert!(out.join(f).is_file(), "no {f}: {text}");
+    }
+    assert!(!out.join("x.heatmap.png").exists());
+    // Each image's line names every file written for it, the 8-bit map too.
+    assert!(text.contains("top.trav.png"), "{text}");
+
+    // x.png and x.PNG, or x.png of two folders given apart, would write the same files.
+    let flat = dir.path().join("flat");
+    std::fs::create_dir_all(&flat).unwrap();
+    common::write_png(&flat.join("x.png"), 48, 32, 1);
+    common::write_png(&flat.join("x.PNG"), 48, 32, 2);
+    let none = dir.path().join("none");
+    for inputs in [vec![s(&flat)], vec![s(&coll.join("a")), s(&coll.join("b"))]] {
+        let mut args = vec!["predict", "--model", s(&model), "-o", s(&none)];
+        args.extend(inputs);
+        let err = common::fails(&args);
+        assert!(
+            err.contains("would both write x.*") && err.contains("nothing was written"),
+            "{err}"
+        );
+        assert!(!none.exists(), "{err}");
+    }
+    assert!(
+        common::fails(&["predict", "--model", s(&model), "-o", s(&none), s(&flat)])
+            .contains(&format!("{}", flat.join("x.PNG").display()))
+    );
+}
+
+/// `wrizz predict --model MODEL` on one small image in `dir`: its stderr, the run failing.
+fn predict_fails(dir: &Path, model: &Path) -> String {
+    let img = dir.join("one.png");
+    if !img.exists() {
+        common::write_png(&img, 48, 32, 3);
+    }
+    let out = dir.join("pred-out");
+    common::fails(&["predict", "--model", s(model), s(&img), "-o", s(&out)])
+}
+
+#[test]
+fn unreadable_model_files_say_what_they_are() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    // What `python3 -c "import pickle; open('old.pth','wb').write(pickle.dumps({'a':1}))"` writes.
+    let old = dir.path().join("old.pth");
+    std::fs::write(
+        &old,
+        b"\x80\x04\x95\x0a\x00\x00\x00\x00\x00\x00\x00}\x94\x8c\x01a\x94K\x01s.",
+    )
+    .unwrap();
+    let err = predict_fails(dir.path(), &old);
+    assert!(
+        err.contains("before PyTorch 1.6") && err.contains("re-save"),
+        "{err}"
+    );
+    assert!(!err.contains("HeaderTooLarge"), "{err}");
+    let mut args = vec![
+        "train",
+        "--images",
+        s(dir.path()),
+        "--labels",
+        "x.json",
+        "--dry-run",
+    ];
+    args.extend(["--init", s(&old)]);
+    let err = common::fails(&args);
+    assert!(err.contains("before PyTorch 1.6"), "{err}");
+    // A run refused for its --init makes no run directory.
+    let run = dir.path().join("run");
+    args.pop();
+    args.extend([s(&old), "--out", s(&run)]);
+    args.retain(|a| *a != "--dry-run");
+    let err = common::fails(&args);
+    assert!(err.contains("before PyTorch 1.6"), "{err}");
+    assert!(!run.exists(), "{err}");
+    let sidecar = dir.path().join("untrained.json");
+    let err = predict_fails(dir.path(), &sidecar);
+    assert!(err.contains("sidecar") && err.contains(s(&model)), "{err}");
+    let text = dir.path().join("notes.txt");
+    std::fs::write(&text, b"hello").unwrap();
+    let err = predict_fails(dir.path(), &text);
+    assert!(
+        err.contains("neither .safetensors nor a torch.save .pth"),
+        "{err}"
+    );
+}
+
+#[test]
+fn foreign_model_files_are_described_as_what_they_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    let t = || tch::Tensor::zeros([2], (tch::Kind::Float, tch::Device::Cpu));
+    let foo = dir.path().join("foo.safetensors");
+    tch::Tensor::write_safetensors(&[("foo", t())], &foo).unwrap();
+    let err = predict_fails(dir.path(), &foo);
+    assert!(
+        err.contains("none of its 1 tensors") && err.contains("foo"),
+        "{err}"
+    );
+    assert!(!err.contains("torchvision ResNet-18 names only"), "{err}");
+    let resume = dir.path().join("last.resume.safetensors");
+    let tensors = [("student/conv1.weight", t()), ("position", t())];
+    tch::Tensor::write_safetensors(&tensors, &resume).unwrap();
+    let err = predict_fails(dir.path(), &resume);
+    assert!(err.contains("a wrizz resume file"), "{err}");
+}
+
+#[test]
+fn a_model_with_an_extra_tensor_is_refused_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    let mut tensors = tch::Tensor::read_safetensors(&model).unwrap();
+    tensors.push((
+        "extra.weight".into(),
+        tch::Tensor::zeros([3], (tch::Kind::Float, tch::Device::Cpu)),
+    ));
+    let extra = dir.path().join("extra.safetensors");
+    tch::Tensor::write_safetensors(&tensors, &extra).unwrap();
+    std::fs::copy(
+        dir.path().join("untrained.json"),
+        dir.path().join("extra.json"),
+    )
+    .unwrap();
+    let err = predict_fails(dir.path(), &extra);
+    assert!(
+        err.contains("1 tensors the model does not have") && err.contains("extra.weight"),
+        "{err}"
+    );
+}

@@ -349,8 +349,10 @@ fn a_second_trainer_into_the_same_directory_is_refused() {
     assert!(text.contains("epoch 1/1"), "{text}");
 
     // A trainer killed with SIGKILL leaves its lock file, but not its claim.
+    let mut args = train_args(&images, &labels, &run, "1000");
+    args.push("--overwrite");
     let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args(train_args(&images, &labels, &run, "1000"))
+        .args(args)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -364,6 +366,172 @@ fn a_second_trainer_into_the_same_directory_is_refused() {
     child.wait().unwrap();
     assert!(run.join(wrizz::fsio::LOCK_FILE).is_file());
     wrizz::fsio::lock_dir(&run, "the test").expect("a killed trainer's claim is gone");
+}
+
+#[test]
+fn a_directory_holding_a_run_is_refused_unless_overwritten() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    ok(&train_args(&images, &labels, &run, "1"));
+    let before = std::fs::read(run.join("last.json")).unwrap();
+    // A second run into it is refused before anything is written, naming both ways on.
+    let mut args = train_args(&images, &labels, &run, "1");
+    args.push("--no-mean-teacher");
+    let err = common::fails(&args);
+    assert!(
+        err.contains("already holds a run")
+            && err.contains(&format!("--resume {}", run.display()))
+            && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(run.join("last.json")).unwrap(), before);
+    // So is its dry run.
+    let mut dry = args.clone();
+    dry.push("--dry-run");
+    assert!(common::fails(&dry).contains("already holds a run"));
+    // --overwrite deletes the old run first: no student of the mean-teacher run stays.
+    args.push("--overwrite");
+    let text = ok(&args);
+    assert!(text.contains("--overwrite: removed"), "{text}");
+    assert!(!run.join("last.student.safetensors").exists());
+    assert_eq!(sidecar(&run.join("last.json"))["variant"], "init");
+    assert_eq!(sidecar(&run.join("best.json"))["variant"], "init");
+    // --overwrite does not go with --resume.
+    let err = common::fails(&[
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--resume",
+        s(&run),
+        "--overwrite",
+    ]);
+    assert!(
+        err.contains("--overwrite") && err.contains("--resume"),
+        "{err}"
+    );
+}
+
+#[test]
+fn weights_gone_infinite_stop_the_run_unsaved() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    // At this rate the loss stays finite (the sigmoid saturates) while BatchNorm's running
+    // variance overflows.
+    let mut args = train_args(&images, &labels, &run, "3");
+    args.extend(["--lr", "1e6"]);
+    let err = common::fails(&args);
+    assert!(
+        err.contains("weights became NaN or infinite in epoch")
+            && err.contains("--lr")
+            && !err.contains("done:"),
+        "{err}"
+    );
+    for f in [
+        "best.safetensors",
+        "last.safetensors",
+        "last.resume.safetensors",
+    ] {
+        assert!(!run.join(f).exists(), "{f} was written: {err}");
+    }
+}
+
+#[test]
+fn hyperparameters_out_of_range_are_refused_even_by_a_dry_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    for bad in [
+        "--lr=-1e-3",
+        "--lr=NaN",
+        "--lr=inf",
+        "--alpha=NaN",
+        "--beta=-5",
+        "--lr-gamma=0",
+        "--margin=-1",
+        "--snow-clamp=0",
+        "--val-fraction=1",
+        "--lr-step=0",
+        "--epochs=0",
+    ] {
+        let err = common::fails(&[
+            "train",
+            "--images",
+            s(&images),
+            "--labels",
+            s(&labels),
+            "--dry-run",
+            bad,
+        ]);
+        let flag = bad.split('=').next().unwrap();
+        assert!(
+            err.contains("invalid value") && err.contains(flag),
+            "{bad}: {err}"
+        );
+    }
+}
+
+#[test]
+fn a_dry_run_loads_init_and_resume_as_a_run_would() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let dry = |extra: &[&str]| {
+        let mut args = vec!["train", "--images", s(&images), "--labels", s(&labels)];
+        args.extend_from_slice(TINY);
+        args.push("--dry-run");
+        args.extend_from_slice(extra);
+        args.iter().map(|a| a.to_string()).collect::<Vec<_>>()
+    };
+    let run_dry =
+        |extra: &[&str]| common::wrizz(&dry(extra).iter().map(|a| a.as_str()).collect::<Vec<_>>());
+    let garbage = dir.path().join("garbage.safetensors");
+    std::fs::write(&garbage, b"not weights at all").unwrap();
+    let missing = dir.path().join("missing.safetensors");
+    let nonexist = dir.path().join("nonexist");
+    for (extra, want) in [
+        (vec!["--init", s(&missing)], "missing.safetensors"),
+        (vec!["--init", s(&garbage)], "garbage.safetensors"),
+        (vec!["--resume", s(&nonexist)], "no last checkpoint"),
+    ] {
+        let o = run_dry(&extra);
+        let err = common::stderr(&o);
+        assert!(
+            !o.status.success() && err.contains(want),
+            "{extra:?}: {err}"
+        );
+    }
+    // A run of 1 epoch: resuming it plans epochs 2..3 only, and other flags are refused.
+    let run = dir.path().join("run");
+    ok(&train_args(&images, &labels, &run, "1"));
+    let o = run_dry(&["--resume", s(&run), "--epochs", "3", "--json"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let plan: serde_json::Value = serde_json::from_str(&common::stdout(&o)).unwrap();
+    assert_eq!(plan["first_epoch"], 2, "{plan}");
+    assert_eq!(plan["lr_by_epoch"].as_array().unwrap().len(), 2, "{plan}");
+    assert!(common::stderr(&o).contains("resuming"));
+    let o = run_dry(&["--resume", s(&run), "--epochs", "3", "--loss", "diw"]);
+    let err = common::stderr(&o);
+    assert!(
+        !o.status.success() && err.contains("--loss diw (the run: rizz)"),
+        "{err}"
+    );
+    // --init does not go with --resume (it was ignored).
+    let init = run.join("best.safetensors");
+    let mut args = train_args(&images, &labels, &run, "2");
+    args[5] = "--resume";
+    args.extend(["--init", s(&init)]);
+    let err = common::fails(&args);
+    assert!(err.contains("--init") && err.contains("--resume"), "{err}");
+    // A finished run says there is nothing to do, and how to train more.
+    args.truncate(args.len() - 2);
+    args[8] = "1";
+    let text = ok(&args);
+    assert!(
+        text.contains("nothing to do") && text.contains("--epochs") && !text.contains("done:"),
+        "{text}"
+    );
 }
 
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.

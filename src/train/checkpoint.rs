@@ -169,6 +169,10 @@ pub fn save_resume(
     adam: &Adam,
     pos: &Position,
 ) -> Result<()> {
+    ensure_finite(student, path)?;
+    if let Some(t) = teacher {
+        ensure_finite(t, path)?;
+    }
     let mut tensors: Vec<(String, Tensor)> = Vec::new();
     let mut add_vars = |prefix: &str, vs: &nn::VarStore| {
         let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
@@ -295,8 +299,54 @@ pub fn resolve_model(arg: &Path) -> Result<PathBuf> {
     Ok(p)
 }
 
-/// Writes the variables of `vs` to `path` (a `.safetensors` name) atomically.
+/// The names of `vs`'s floating-point tensors (parameters and BatchNorm statistics alike) that
+/// hold a NaN or an infinity, sorted.
+pub fn non_finite(vs: &nn::VarStore) -> Vec<String> {
+    let mut bad: Vec<String> = tch::no_grad(|| {
+        vs.variables()
+            .into_iter()
+            .filter(|(_, t)| {
+                t.is_floating_point()
+                    && t.isfinite()
+                        .all()
+                        .to_kind(tch::Kind::Int64)
+                        .int64_value(&[])
+                        == 0
+            })
+            .map(|(n, _)| n)
+            .collect()
+    });
+    bad.sort();
+    bad
+}
+
+/// An error when `vs` holds a NaN or an infinity: such weights are never written (they would
+/// replace a good checkpoint with one that predicts nothing).
+pub fn ensure_finite(vs: &nn::VarStore, path: &Path) -> Result<()> {
+    let bad = non_finite(vs);
+    if !bad.is_empty() {
+        bail!(
+            "not writing {}: the model's weights are not finite (NaN or infinite in {}): the run diverged; lower --lr",
+            path.display(),
+            few_names(&bad)
+        );
+    }
+    Ok(())
+}
+
+/// Up to 5 names, then how many more.
+pub fn few_names(names: &[String]) -> String {
+    let mut s = names[..names.len().min(5)].join(", ");
+    if names.len() > 5 {
+        s.push_str(&format!(" and {} more", names.len() - 5));
+    }
+    s
+}
+
+/// Writes the variables of `vs` to `path` (a `.safetensors` name) atomically; never weights
+/// that are not finite (`ensure_finite`).
 pub fn save_weights(vs: &nn::VarStore, path: &Path) -> Result<()> {
+    ensure_finite(vs, path)?;
     crate::fsio::write_atomic_with(path, |tmp| {
         vs.save(tmp)
             .with_context(|| format!("writing checkpoint {}", tmp.display()))
@@ -414,17 +464,76 @@ fn foreign_sidecar(layout: Layout) -> Sidecar {
     }
 }
 
+/// What a weights file is, told by its first bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FileFormat {
+    /// A zip archive: `torch.save` since PyTorch 1.6.
+    Zip,
+    /// A bare pickle (protocol 2 and later start with 0x80): `torch.save` before PyTorch 1.6.
+    Pickle,
+    /// JSON: a checkpoint's sidecar, or some other JSON file.
+    Json,
+    /// An 8-byte little-endian header length, then the header's JSON.
+    Safetensors,
+    Empty,
+    Other,
+}
+
+/// The format of a file starting with `head` (its first 16 bytes or fewer).
+pub fn sniff(head: &[u8]) -> FileFormat {
+    match head {
+        [] => FileFormat::Empty,
+        [b'P', b'K', 3, 4, ..] => FileFormat::Zip,
+        // A header under 4 GiB: its length's low byte may well be 0x80, so before the pickle.
+        [_, _, _, _, 0, 0, 0, 0, b'{', ..] => FileFormat::Safetensors,
+        [0x80, ..] => FileFormat::Pickle,
+        _ if head
+            .iter()
+            .find(|b| !b.is_ascii_whitespace())
+            .is_some_and(|&b| b == b'{' || b == b'[') =>
+        {
+            FileFormat::Json
+        }
+        _ => FileFormat::Other,
+    }
+}
+
 /// A file's named tensors: `.safetensors`, or a `torch.save` state_dict (zip; see `pth`).
+/// Anything else (an old pickle `.pth`, a checkpoint's JSON sidecar, ...) is an error saying
+/// what the file is and what to pass instead.
 pub fn read_tensors(file: &Path) -> Result<Vec<(String, Tensor)>> {
-    if pth::is_zip(file) {
-        pth::read_state_dict(file)
-    } else {
-        Tensor::read_safetensors(file).with_context(|| {
-            format!(
-                "reading {} (expected .safetensors, or a torch.save .pth)",
-                file.display()
-            )
-        })
+    use std::io::Read;
+    let mut head = Vec::with_capacity(16);
+    std::fs::File::open(file)
+        .and_then(|f| f.take(16).read_to_end(&mut head))
+        .with_context(|| format!("cannot read {}", file.display()))?;
+    let f = file.display();
+    match sniff(&head) {
+        FileFormat::Zip => pth::read_state_dict(file),
+        FileFormat::Safetensors => Tensor::read_safetensors(file).with_context(|| {
+            format!("reading {f} (it starts like a .safetensors file but does not read as one; is it truncated?)")
+        }),
+        FileFormat::Pickle => bail!(
+            "{f} is a torch.save file from before PyTorch 1.6 (a bare pickle, not the zip format), which wrizz does not read: re-save it with PyTorch 1.6 or later, e.g. python -c \"import torch; torch.save(torch.load('{f}'), 'resaved.pth')\", or as .safetensors"
+        ),
+        FileFormat::Json => {
+            let is_sidecar = std::fs::read(file)
+                .ok()
+                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+                .is_some_and(|v| v["kind"] == SIDECAR_KIND);
+            if is_sidecar {
+                bail!(
+                    "{f} is a checkpoint's JSON sidecar, not its weights: pass {} (or the run directory)",
+                    file.with_extension("safetensors").display()
+                )
+            }
+            bail!("{f} is a JSON file, not weights: give a .safetensors or .pth file, or a run directory")
+        }
+        FileFormat::Empty => bail!("{f} is empty: give a .safetensors or .pth file, or a run directory"),
+        FileFormat::Other => bail!(
+            "{f} is neither .safetensors nor a torch.save .pth (it starts with bytes {}): give one of those, or a run directory",
+            hex::encode(&head[..head.len().min(8)])
+        ),
     }
 }
 
@@ -505,6 +614,58 @@ pub(crate) mod tests {
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         assert_eq!(names.len(), 2, "{names:?}");
+    }
+
+    #[test]
+    fn weights_that_are_not_finite_are_never_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _net = TravNet::new(&vs.root());
+        let path = dir.path().join("m.safetensors");
+        save(&vs, &path, &sidecar()).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        assert!(non_finite(&vs).is_empty());
+        tch::no_grad(|| {
+            let v = vs.variables();
+            let _ = v["decoder.1.0.bn.running_var"]
+                .shallow_clone()
+                .fill_(f64::INFINITY);
+            let _ = v["conv1.weight"].shallow_clone().fill_(f64::NAN);
+        });
+        assert_eq!(
+            non_finite(&vs),
+            vec!["conv1.weight", "decoder.1.0.bn.running_var"]
+        );
+        let err = format!("{:#}", save(&vs, &path, &sidecar()).unwrap_err());
+        assert!(
+            err.contains("not finite") && err.contains("decoder.1.0.bn.running_var"),
+            "{err}"
+        );
+        assert_eq!(std::fs::read(&path).unwrap(), good, "the good file stays");
+        let adam = Adam::new(&vs, 1e-3);
+        let pos = Position {
+            epoch: 1,
+            steps_done: 0,
+            loss_sum: 0.0,
+            best_hdr: 0.5,
+        };
+        let resume = dir.path().join("r.safetensors");
+        assert!(save_resume(&resume, &vs, None, &adam, &pos).is_err());
+        assert!(!resume.exists());
+    }
+
+    #[test]
+    fn formats_are_told_apart_by_their_first_bytes() {
+        assert_eq!(sniff(b""), FileFormat::Empty);
+        assert_eq!(sniff(b"PK\x03\x04rest"), FileFormat::Zip);
+        assert_eq!(sniff(b"\x80\x02}q\x00"), FileFormat::Pickle);
+        assert_eq!(sniff(b"\x40\0\0\0\0\0\0\0{\"a\""), FileFormat::Safetensors);
+        assert_eq!(
+            sniff(b"\x80\x01\0\0\0\0\0\0{\"a\""),
+            FileFormat::Safetensors
+        );
+        assert_eq!(sniff(b"  {\n  \"schema\""), FileFormat::Json);
+        assert_eq!(sniff(b"not weights"), FileFormat::Other);
     }
 
     fn sidecar_with_time(s: &Sidecar) -> Sidecar {

@@ -65,13 +65,10 @@ pub fn train(
     stop: Arc<AtomicBool>,
     say: &dyn Fn(String),
 ) -> Result<SegmentSummary> {
-    if cfg.epochs == 0 || cfg.batch == 0 {
-        bail!("--epochs and --batch must be at least 1");
-    }
-    if !(0.0..1.0).contains(&cfg.val_fraction) {
+    cfg.check_numbers()?;
+    if cfg.resume && cfg.init.is_some() {
         bail!(
-            "--val-fraction {} must be at least 0 and below 1",
-            cfg.val_fraction
+            "--init is for a new run: --resume continues from the run's own weights; drop --init"
         );
     }
     let map = TierMap::open(&task.tiers)?;
@@ -80,6 +77,7 @@ pub fn train(
     let resumed = if cfg.resume {
         Some(check_resume(cfg, &map, &dir)?)
     } else {
+        dir.check_fresh(cfg.overwrite)?;
         None
     };
     let data = SegmentData::load(&cfg.images, &task.masks, &map, cfg.size, cfg.val_fraction)?;
@@ -92,6 +90,9 @@ pub fn train(
         data.val.len()
     ));
     let _claim = dir.create()?;
+    if !cfg.resume {
+        super::trainer::say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
+    }
     let rng = super::torch_rng::seeded(cfg.seed);
     let mut vs = nn::VarStore::new(device);
     let net = TravNet::with_classes(&vs.root(), map.classes.len() as i64);

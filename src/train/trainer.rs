@@ -42,15 +42,40 @@ pub struct TrainSummary {
     /// Training images per second of each epoch (the step loop, without validation).
     pub images_per_second: Vec<f64>,
     pub best_path: PathBuf,
+    /// A resumed run that had already done the epochs asked for: nothing was trained.
+    pub nothing_to_do: bool,
 }
 
-/// The error for a non-finite loss.
+/// The error for a non-finite loss in the run writing to `out`.
 pub fn non_finite_loss(value: f64, epoch: usize, step: usize, out: &Path) -> anyhow::Error {
     anyhow::anyhow!(
-        "training loss became {} at epoch {epoch}, step {step}: the run diverged. Lower --lr (now too high for these labels) or check the labels; the last good checkpoint (if any) is in {}",
+        "training loss became {} at epoch {epoch}, step {step}: the run diverged. Lower --lr (now too high for these labels) or check the labels; {}",
         if value.is_nan() { "NaN" } else { "infinite" },
-        out.display()
+        last_good(out)
     )
+}
+
+/// The error for weights (`names`) that became NaN or infinite in `epoch` (1-based).
+pub fn non_finite_weights(names: &[String], epoch: usize, out: &Path) -> anyhow::Error {
+    anyhow::anyhow!(
+        "the model's weights became NaN or infinite in epoch {epoch} ({}): the run diverged, and this epoch was not saved. Lower --lr (now too high for these labels) or check the labels; {}",
+        checkpoint::few_names(names),
+        last_good(out)
+    )
+}
+
+/// Where a failed run's last good checkpoint is, if it wrote one.
+pub(super) fn last_good(out: &Path) -> String {
+    let last = RunDir::new(out).last();
+    if checkpoint::sidecar_path(&last).exists() {
+        format!(
+            "the last good checkpoint is {} (continue from it with --resume {})",
+            last.display(),
+            out.display()
+        )
+    } else {
+        format!("no checkpoint was written to {}", out.display())
+    }
 }
 
 /// Trains per `cfg`. `stop` is raised by Ctrl-C: the run writes `last` and returns.
@@ -79,6 +104,7 @@ pub fn train_observed(
         epoch_losses: vec![],
         images_per_second: vec![],
         best_path: run.writer.dir.best(),
+        nothing_to_do: run.start.epoch >= cfg.epochs,
     };
     let mut session_steps = 0usize;
     for epoch in run.start.epoch..cfg.epochs {
@@ -123,22 +149,37 @@ impl<'a> Run<'a> {
         let device = cfg.device.resolve()?;
         let dir = RunDir::new(&cfg.out);
         let resumed = resume::check(cfg, &dir)?;
-        let ds = Dataset::prepare(cfg, say)?;
-        let claim = dir.create()?;
+        if !cfg.resume {
+            // Before the slow part; checked again under the claim, where the old run goes.
+            dir.check_fresh(cfg.overwrite)?;
+        }
         let rng = super::torch_rng::seeded(cfg.seed);
         let mut nets = Networks::new(device);
         drop(rng);
         let mut adam = Adam::new(&nets.student_vs, cfg.lr);
-        let start = match &resumed {
-            Some(side) => {
+        // `--init` is read before the data and before the run directory is made: a bad file
+        // fails fast and leaves nothing behind.
+        let fresh = match &resumed {
+            None => Some(start_fresh(cfg, &mut nets, say)?),
+            Some(_) => None,
+        };
+        let ds = Dataset::prepare(cfg, say)?;
+        let claim = dir.create()?;
+        if !cfg.resume {
+            say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
+        }
+        let start = match (&resumed, fresh) {
+            (Some(side), _) => {
                 let labels = (&ds.label_files[..], &ds.val_files[..]);
                 resume::restore(side, cfg, &dir, labels, &mut nets, &mut adam, say)?
             }
-            None => start_fresh(cfg, &mut nets, say)?,
+            (None, Some(start)) => start,
+            (None, None) => unreachable!("a fresh run has its start"),
         };
         let epoch_items = ds.epoch_items(cfg.rebalance);
         let steps_per_epoch = epoch_items.len().div_ceil(cfg.batch);
-        say(format!(
+        if start.epoch < cfg.epochs {
+            say(format!(
             "training {} on {} image pairs ({} per epoch after rebalancing), {} steps per epoch, {} epochs, {}",
             if cfg.mean_teacher { "with mean teacher" } else { "without mean teacher (INIT)" },
             ds.train_items.len(),
@@ -147,6 +188,7 @@ impl<'a> Run<'a> {
             cfg.epochs,
             cfg.size
         ));
+        }
         let writer = RunWriter::new(dir, cfg, ds.label_files.clone(), ds.val_files.clone());
         Ok(Run {
             cfg,
@@ -195,8 +237,24 @@ impl<'a> Run<'a> {
         run.steps(&mut self.adam, skip, carried_loss, on_step)
     }
 
+    /// An error, before anything is validated or saved, when a weight or BatchNorm statistic of
+    /// the student or teacher became NaN or infinite in `epoch` (the loss can stay finite
+    /// meanwhile: a saturated sigmoid hides them).
+    fn check_finite(&self, epoch: usize) -> Result<()> {
+        let mut bad = checkpoint::non_finite(&self.nets.student_vs);
+        if self.cfg.mean_teacher {
+            let teacher = checkpoint::non_finite(&self.nets.teacher_vs);
+            bad.extend(teacher.into_iter().map(|n| format!("teacher {n}")));
+        }
+        if bad.is_empty() {
+            return Ok(());
+        }
+        Err(non_finite_weights(&bad, epoch + 1, &self.cfg.out))
+    }
+
     /// `last` for a run stopped inside `epoch`, and the line saying how to continue it.
     fn save_interrupted(&self, epoch: usize, done: &EpochDone, say: &dyn Fn(String)) -> Result<()> {
+        self.check_finite(epoch)?;
         let pos = Position {
             epoch,
             steps_done: done.steps,
@@ -225,6 +283,7 @@ impl<'a> Run<'a> {
         say: &dyn Fn(String),
     ) -> Result<()> {
         let mean_loss = done.mean_loss();
+        self.check_finite(epoch)?;
         summary.epoch_losses.extend(mean_loss);
         let scored = validate(self.cfg, self.device, &self.ds, &self.nets)?;
         let metrics = scored.as_deref().map(metrics::report);
@@ -270,8 +329,23 @@ impl<'a> Run<'a> {
     }
 }
 
+/// The line saying what `--overwrite` deleted, if anything.
+pub(super) fn say_removed(dir: &RunDir, removed: &[&str], say: &dyn Fn(String)) {
+    if !removed.is_empty() {
+        say(format!(
+            "--overwrite: removed the earlier run's {} from {}",
+            removed.join(", "),
+            dir.root().display()
+        ));
+    }
+}
+
 /// A new run: the encoder from `--init` if given, and the teacher a copy of the student.
-fn start_fresh(cfg: &TrainConfig, nets: &mut Networks, say: &dyn Fn(String)) -> Result<Position> {
+pub(super) fn start_fresh(
+    cfg: &TrainConfig,
+    nets: &mut Networks,
+    say: &dyn Fn(String),
+) -> Result<Position> {
     if let Some(init) = &cfg.init {
         let r = checkpoint::init_encoder(&mut nets.student_vs, init)?;
         say(format!(
