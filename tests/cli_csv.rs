@@ -167,9 +167,13 @@ fn authors_csv_layout_imports_with_border_points_clamped() {
     )
     .unwrap();
     let out = t.path().join("labels.json");
-    let msg = ok(&["import", s(&csv), "-o", s(&out)]);
+    let o = wrizz(&["import", s(&csv), "-o", s(&out)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The note goes to stderr, as merge's and export's do; stdout is the summary.
+    let msg = stderr(&o);
+    assert!(!stdout(&o).contains("clamped"), "{}", stdout(&o));
     assert!(
-        msg.contains("clamped 2 point(s)")
+        msg.contains("note: clamped 2 point(s)")
             && msg.contains("train.csv:2")
             && msg.contains("--strict"),
         "{msg}"

@@ -67,6 +67,13 @@ fn synth_rejects_a_bad_size() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("WxH"));
+    // No scenes is a usage error, not "wrote 0 scenes".
+    let out = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(["synth", "-o", dir.path().to_str().unwrap(), "--count", "0"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--count"));
 }
 
 #[test]

@@ -63,8 +63,9 @@ pub fn run(args: Args) -> Result<()> {
     write_labels_file_with(&args.output, &merged.labels, &merged.set_aside)?;
     print!("{}", render_summary(&merged.summary));
     if let Some(first) = first_clamped {
-        println!(
-            "clamped {clamped} point(s) on or past the border into their images, as the reference's loader does (first at {first}; --strict rejects them)"
+        // A note, like merge's and export's: on stderr, so stdout stays the summary.
+        eprintln!(
+            "note: clamped {clamped} point(s) on or past the border into their images, as the reference's loader does (first at {first}; --strict rejects them)"
         );
     }
     println!(

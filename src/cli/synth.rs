@@ -11,8 +11,8 @@ pub struct Args {
     /// Output directory.
     #[arg(short = 'o', long = "out", value_name = "DIR")]
     pub out: PathBuf,
-    /// Number of scenes.
-    #[arg(long, default_value_t = 32)]
+    /// Number of scenes (at least 1).
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u64).range(1..))]
     pub count: u64,
     /// Scene size, WxH (width first).
     #[arg(long, default_value = "424x240", value_name = "WxH")]

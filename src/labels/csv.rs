@@ -396,11 +396,14 @@ fn parse_one(inner: &str) -> std::result::Result<CsvTuple, String> {
             )),
         }
     };
-    let t = int(parts[6])?;
-    let t = i8::try_from(t)
+    // Pixels may be fractional (floored, as the reference reads them); t must be whole.
+    let t_text = parts[6];
+    let t = t_text
+        .parse::<f64>()
         .ok()
-        .and_then(Ordinal::from_t)
-        .ok_or_else(|| format!("t must be -1, 0 or 1, got {t} in label ({inner})"))?;
+        .filter(|t| t.fract() == 0.0)
+        .and_then(|t| Ordinal::from_t(t as i8))
+        .ok_or_else(|| format!("t must be -1, 0 or 1, got {t_text} in label ({inner})"))?;
     Ok(CsvTuple {
         i: image(parts[0])?,
         x1: int(parts[1])?,

@@ -288,6 +288,12 @@ pub enum Invalid {
     WrongId { got: String, expected: String },
     #[error("empty {0}")]
     Empty(&'static str),
+    #[error("image path {0:?} is not in normal form: relative to the images folder, with / between names and no empty, . or .. parts (the same image must always be spelled the same, or its pairs would not match)")]
+    NotNormalPath(String),
+    #[error("an intra-image pair's two points are the same point ({x}, {y}) on {image}")]
+    SamePoint { x: u32, y: u32, image: String },
+    #[error("an intra-image pair's two ends disagree about {image}: {a} and {b}")]
+    IntraEndsDisagree { image: String, a: String, b: String },
     #[error("time {0:?} is not an RFC 3339 time (such as \"2026-12-13T06:00:00.123Z\"); leave it \"\" when unknown")]
     BadTime(String),
 }
@@ -301,9 +307,18 @@ pub fn check_time(time: &str) -> Result<(), Invalid> {
     }
 }
 
+/// Whether `path` is spelled as wrizz writes image paths: relative, `/`-separated, with no
+/// empty, `.` or `..` part.
+pub fn is_normal_image_path(path: &str) -> bool {
+    !path.contains('\\') && path.split('/').all(|part| !matches!(part, "" | "." | ".."))
+}
+
 fn check_endpoint(which: char, e: &Endpoint) -> Result<(), Invalid> {
     if e.image.is_empty() {
         return Err(Invalid::Empty("image path"));
+    }
+    if !is_normal_image_path(&e.image) {
+        return Err(Invalid::NotNormalPath(e.image.clone()));
     }
     if e.x >= e.w || e.y >= e.h {
         return Err(Invalid::PointOutside {
@@ -336,6 +351,20 @@ pub fn validate_pair(
         }
         PairKind::Cross if a.image == b.image => {
             return Err(Invalid::CrossOneImage(a.image.clone()))
+        }
+        PairKind::Intra if a.point() == b.point() => {
+            return Err(Invalid::SamePoint {
+                x: a.x,
+                y: a.y,
+                image: a.image.clone(),
+            })
+        }
+        PairKind::Intra if (a.w, a.h, &a.fp) != (b.w, b.h, &b.fp) => {
+            return Err(Invalid::IntraEndsDisagree {
+                image: a.image.clone(),
+                a: format!("{}x{} {}", a.w, a.h, a.fp),
+                b: format!("{}x{} {}", b.w, b.h, b.fp),
+            })
         }
         _ => {}
     }
@@ -433,6 +462,33 @@ mod tests {
             h: 8,
             fp: "sha256:00".into(),
         }
+    }
+
+    #[test]
+    fn pairs_that_name_an_image_two_ways_or_a_point_twice_are_refused() {
+        let intra = |a: Endpoint, b: Endpoint| PlannedPair::new(PairKind::Intra, a, b).validate();
+        assert_eq!(intra(ep("x.png", 1, 1), ep("x.png", 2, 3)), Ok(()));
+        assert_eq!(intra(ep("sub/x.png", 1, 1), ep("sub/x.png", 2, 3)), Ok(()));
+        for bad in [
+            "./x.png",
+            "sub//x.png",
+            "sub\\x.png",
+            "../x.png",
+            "/abs/x.png",
+            "a/./x.png",
+        ] {
+            let got = intra(ep(bad, 1, 1), ep(bad, 2, 3));
+            assert_eq!(got, Err(Invalid::NotNormalPath(bad.into())), "{bad}");
+        }
+        assert!(matches!(
+            intra(ep("x.png", 3, 3), ep("x.png", 3, 3)),
+            Err(Invalid::SamePoint { x: 3, y: 3, .. })
+        ));
+        let mut wider = ep("x.png", 2, 3);
+        wider.w = 20;
+        let err = intra(ep("x.png", 1, 1), wider).unwrap_err();
+        assert!(matches!(err, Invalid::IntraEndsDisagree { .. }));
+        assert!(err.to_string().contains("10x8") && err.to_string().contains("20x8"));
     }
 
     #[test]

@@ -171,7 +171,8 @@ pub fn team_pace(labels: &[&PairLabel]) -> TeamPace {
     let team = Pace {
         answers: all_seconds.len(),
         seconds_per_label: timing(&mut all_seconds),
-        active_hours: annotators.values().map(|p| p.active_hours).sum(),
+        // An empty f64 sum is -0.0, which JSON would print as such; adding 0.0 makes it 0.
+        active_hours: annotators.values().map(|p| p.active_hours).sum::<f64>() + 0.0,
         labels_per_hour: (!rates.is_empty()).then(|| rates.iter().sum()),
     };
     TeamPace {

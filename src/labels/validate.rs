@@ -6,10 +6,10 @@
 
 use anyhow::{bail, Result};
 use rayon::prelude::*;
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use super::format::{Endpoint, PairLabel};
+use super::format::{Endpoint, PairId, PairLabel};
 use super::plan::{Plan, PLAN_KIND};
 use super::{csv as wcsv, files, shard};
 use crate::images::{self, ImageInfo};
@@ -65,6 +65,10 @@ struct Checked {
     what: String,
     /// For a plan that remembers its images: that folder, resolved against the plan's folder.
     images_dir: Option<PathBuf>,
+    /// A plan's pairs.
+    planned: Vec<PairId>,
+    /// A label file's pairs, each with its A image.
+    labeled: Vec<(PairId, String)>,
 }
 
 /// Checks `inputs` (shards, directories of shards, labels files, plans, CSVs). The images folder
@@ -122,6 +126,25 @@ pub fn validate(inputs: &[PathBuf], images: Option<&Path>) -> Result<Report> {
             from_plan,
             count,
         });
+    }
+    // Labels of pairs no given plan has: right points on the wrong plan, or points moved.
+    let planned: HashSet<&PairId> = checked.iter().flat_map(|(_, c)| &c.planned).collect();
+    if checked.iter().any(|(_, c)| !c.planned.is_empty()) {
+        for (path, c) in &checked {
+            let outside: Vec<_> = c
+                .labeled
+                .iter()
+                .filter(|(id, _)| !planned.contains(id))
+                .collect();
+            if let Some((id, image)) = outside.first() {
+                report.warnings.push(format!(
+                    "{}: {} of {} labels are of pairs no given plan has (first: pair {id} on {image}); labels of another plan, or of points that moved",
+                    path.display(),
+                    outside.len(),
+                    c.labeled.len()
+                ));
+            }
+        }
     }
     for (path, c) in checked {
         report.problems.extend(c.problems);
@@ -198,9 +221,23 @@ fn check_file(path: &Path) -> Checked {
             Err(e) => out.problems.push(format!("{e:#}")),
         },
         Some("csv") => {
+            // Read as `wrizz import` reads it by default: border points clamped, and told.
+            let opts = wcsv::ImportOptions {
+                clamp: true,
+                ..Default::default()
+            };
             let parsed = crate::fsio::read_named(path)
-                .and_then(|b| wcsv::import_csv(path, &b, &wcsv::ImportOptions::default(), None));
-            add_labels(&mut out, parsed);
+                .and_then(|b| wcsv::import_csv_counted(path, &b, &opts, None));
+            if let Ok(read) = &parsed {
+                if let Some(first) = &read.first_clamped {
+                    out.warnings.push(format!(
+                        "{}: {} point(s) on or past the border, which `wrizz import` clamps into their images as the reference's loader does (first at {first}; `wrizz import --strict` rejects them)",
+                        path.display(),
+                        read.clamped
+                    ));
+                }
+            }
+            add_labels(&mut out, parsed.map(|read| read.labels));
         }
         _ if is_plan(path) => match Plan::load(path) {
             Ok(plan) => {
@@ -220,6 +257,7 @@ fn check_file(path: &Path) -> Checked {
                     for e in [&p.a, &p.b] {
                         *out.claims.entry(e.into()).or_default() += 1;
                     }
+                    out.planned.push(p.id.clone());
                 }
             }
             Err(e) => out.problems.push(format!("{e:#}")),
@@ -250,6 +288,7 @@ fn add_labels(out: &mut Checked, labels: Result<Vec<PairLabel>>) {
                 for e in [&l.a, &l.b] {
                     *out.claims.entry(e.into()).or_default() += 1;
                 }
+                out.labeled.push((l.pair.clone(), l.a.image.clone()));
             }
         }
         Err(e) => out.problems.push(format!("{e:#}")),
@@ -280,6 +319,69 @@ mod tests {
                 image::RgbImage::from_fn(16, 12, |x, y| image::Rgb([i * 40, x as u8, y as u8]));
             img.save(dir.join(format!("im{i}.png"))).unwrap();
         }
+    }
+
+    #[test]
+    fn labels_off_the_plan_and_border_points_of_a_csv_are_told() {
+        use crate::labels::format::{Answer, Ordinal};
+        let t = tempfile::tempdir().unwrap();
+        let images = t.path().join("images");
+        write_images(&images, 4);
+        let plan_path = t.path().join("plan.json");
+        let plan = Plan::for_directory(&images, PlanSettings::default()).unwrap();
+        plan.save(&plan_path).unwrap();
+        let p = &plan.pairs[0];
+        let label = |a: &Endpoint, b: &Endpoint| PairLabel {
+            pair: PairId::of(&a.image, a.point(), &b.image, b.point()),
+            kind: p.kind,
+            a: a.clone(),
+            b: b.clone(),
+            answer: Answer::Ordinal(Ordinal::BMore),
+            annotator: "x".into(),
+            time: String::new(),
+            shown_ms: 0,
+            repeat: false,
+        };
+        // The second label's B point moved one pixel: a pair the plan does not have.
+        let mut moved = p.b.clone();
+        moved.y = (moved.y + 1) % moved.h;
+        let labels_path = t.path().join("labels.json");
+        crate::labels::files::write_labels_file(
+            &labels_path,
+            &[label(&p.a, &p.b), label(&p.a, &moved)],
+        )
+        .unwrap();
+        let report = validate(&[plan_path.clone(), labels_path.clone()], Some(&images)).unwrap();
+        assert!(report.problems.is_empty(), "{:?}", report.problems);
+        assert!(
+            report
+                .warnings
+                .iter()
+                .any(|w| w.contains("labels.json: 1 of 2 labels are of pairs no given plan has")),
+            "{:?}",
+            report.warnings
+        );
+        // Without a plan there is nothing to compare with.
+        let report = validate(std::slice::from_ref(&labels_path), Some(&images)).unwrap();
+        assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+
+        // A CSV point on the border: what import clamps is a warning, not a problem.
+        let csv = t.path().join("x.csv");
+        std::fs::write(
+            &csv,
+            "imageA_name,imageB_name,width,height,labels\nim0.png,im1.png,16,12,\"(0,16,3,1,2,2,1)\"\n",
+        )
+        .unwrap();
+        let report = validate(std::slice::from_ref(&csv), Some(&images)).unwrap();
+        assert!(report.problems.is_empty(), "{:?}", report.problems);
+        assert!(
+            report
+                .warnings
+                .iter()
+                .any(|w| w.contains("1 point(s) on or past the border") && w.contains("x.csv:2")),
+            "{:?}",
+            report.warnings
+        );
     }
 
     #[test]

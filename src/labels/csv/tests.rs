@@ -141,6 +141,13 @@ a.png,b.png,10,10,\"[(0,1,1,0,2,2,1), ('1','3','3','1','4','4','0')]\"
 fn import_errors_name_file_line_and_reason() {
     let cases = [
         ("a.png,b.png,10,10,\"(0,1,2,0,3,4,2)\"\n", "t must be"),
+        // A fractional t is named as written, not floored.
+        ("a.png,b.png,10,10,\"(0,1,2,0,3,4,-1.5)\"\n", "got -1.5 in"),
+        // Both points of an intra pair at one pixel: no pair.
+        (
+            "a.png,b.png,10,10,\"(0,3,3,0,3,3,1)\"\n",
+            "same point (3, 3)",
+        ),
         ("a.png,b.png,10,10,\"(0,1,2,0,3,4)\"\n", "expected 7"),
         ("a.png,b.png,10,10,\"(0,11,2,0,3,4,1)\"\n", "outside"),
         ("a.png,b.png,10,10,\"(2,1,2,0,3,4,1)\"\n", "image index 2"),
