@@ -297,6 +297,16 @@ pub fn scene_name(index: u64) -> String {
     format!("scene_{index:04}.png")
 }
 
+/// The index in a name `scene_name` gives; None for any other name.
+fn scene_index(name: &str) -> Option<u64> {
+    let digits = name.strip_prefix("scene_")?.strip_suffix(".png")?;
+    digits
+        .bytes()
+        .all(|b| b.is_ascii_digit())
+        .then(|| digits.parse().ok())
+        .flatten()
+}
+
 /// Writes `count` scenes under `dir` (see the module docs for the layout) and returns the image
 /// directory. Each PNG is written to a temporary file and renamed into place.
 pub fn write_dataset(
@@ -321,6 +331,19 @@ pub fn write_dataset(
         save_png_atomic(&masks.join(&name), |p| scene.classes.save(p))?;
         Ok(())
     })?;
+    // A set written here before with more scenes (the demo run again with fewer) would leave
+    // its later scenes among these: the folder holds exactly this set afterwards.
+    for d in [&images, &gts, &masks] {
+        for entry in std::fs::read_dir(d).with_context(|| format!("listing {}", d.display()))? {
+            let entry = entry?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if scene_index(&name).is_some_and(|i| i >= count) {
+                std::fs::remove_file(entry.path()).with_context(|| {
+                    format!("removing the old scene {}", entry.path().display())
+                })?;
+            }
+        }
+    }
     let mut map = serde_json::to_vec_pretty(&tier_map()).context("serializing the tier map")?;
     map.push(b'\n');
     crate::fsio::write_atomic(&dir.join(TIER_MAP_FILE), &map)?;
@@ -330,7 +353,8 @@ pub fn write_dataset(
 /// Whether `wrizz synth` may write a scene set into `dir`: a folder that does not exist yet or
 /// is empty. A folder that holds anything is refused, naming a few of its entries: writing a
 /// set of another count, size or seed there would leave old scenes among the new ones and
-/// replace the tier map. (`write_dataset` itself overwrites; the demo and tests rely on that.)
+/// replace the tier map. (`write_dataset` itself overwrites, and removes scenes past its count; the demo and tests
+/// rely on that.)
 pub fn check_out_dir(dir: &Path) -> Result<()> {
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
@@ -506,6 +530,26 @@ mod tests {
         let file = dir.path().join("tiers.json");
         let e = check_out_dir(&file).unwrap_err().to_string();
         assert!(e.contains("is a file, not a folder"), "{e}");
+    }
+
+    #[test]
+    fn a_smaller_set_written_over_a_larger_one_leaves_no_old_scene() {
+        let dir = tempfile::tempdir().unwrap();
+        write_dataset(dir.path(), 4, 16, 8, 0).unwrap();
+        std::fs::write(dir.path().join("images/notes.txt"), "mine").unwrap();
+        let images = write_dataset(dir.path(), 2, 16, 8, 1).unwrap();
+        let found = crate::images::find_images(&images).unwrap();
+        assert_eq!(found, vec!["scene_0000.png", "scene_0001.png"]);
+        for sub in ["traversability", "masks"] {
+            assert!(
+                !dir.path().join(sub).join("scene_0002.png").exists(),
+                "{sub}"
+            );
+        }
+        // Only scenes go: anything else in the folder stays.
+        assert!(dir.path().join("images/notes.txt").exists());
+        assert_eq!(scene_index("scene_0012.png"), Some(12));
+        assert_eq!(scene_index("scene_12a.png"), None);
     }
 
     #[test]
