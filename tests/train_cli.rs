@@ -698,6 +698,89 @@ fn dry_run_prints_the_plan_without_training() {
     );
 }
 
+/// `labels` rewritten to `to` with its labels changed by `edit`.
+fn rewrite_labels(labels: &Path, to: &Path, edit: impl Fn(&mut Vec<serde_json::Value>)) {
+    let mut file = sidecar(labels);
+    edit(file["labels"].as_array_mut().unwrap());
+    std::fs::write(to, serde_json::to_vec(&file).unwrap()).unwrap();
+}
+
+#[test]
+fn empty_or_overlapping_validation_and_all_equal_labels_warn_once_on_stderr() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let empty = dir.path().join("empty.json");
+    rewrite_labels(&labels, &empty, |l| l.clear());
+    let equal = dir.path().join("equal.json");
+    rewrite_labels(&labels, &equal, |l| {
+        l.iter_mut().for_each(|x| x["answer"] = 0.into())
+    });
+    let part = dir.path().join("part.json");
+    rewrite_labels(&labels, &part, |l| l.truncate(5));
+
+    // A real run: the warning is on stderr, once, and says what it means.
+    let run = dir.path().join("run");
+    let mut args = train_args(&images, &labels, &run, "1");
+    args.extend(["--val-labels", s(&empty)]);
+    let o = wrizz(&args);
+    let (out, err) = (common::stdout(&o), common::stderr(&o));
+    assert!(o.status.success(), "{out}\n{err}");
+    let warning = "hold no usable pairs";
+    assert_eq!(err.matches(warning).count(), 1, "{err}");
+    assert!(err.contains("`best` is the latest epoch"), "{err}");
+    assert!(!out.contains(warning), "{out}");
+
+    // The others, through dry runs (which load the data as a run does).
+    let cases: [(&Path, &Path, &str); 3] = [
+        (&labels, &labels, "is also a training label file"),
+        (
+            &labels,
+            &part,
+            "5 of the 5 validation pairs (--val-labels) are also training pairs",
+        ),
+        (
+            &equal,
+            &empty,
+            "training labels are \"equal\": a constant map fits them",
+        ),
+    ];
+    for (train, val, said) in cases {
+        let mut args = vec![
+            "train",
+            "--images",
+            s(&images),
+            "--labels",
+            s(train),
+            "--val-labels",
+            s(val),
+            "--dry-run",
+        ];
+        args.extend_from_slice(TINY);
+        let o = wrizz(&args);
+        let err = common::stderr(&o);
+        assert!(o.status.success(), "{err}");
+        assert_eq!(err.matches(said).count(), 1, "{said}: {err}");
+    }
+    // Disjoint validation labels of both kinds: no warning.
+    let rest = dir.path().join("rest.json");
+    rewrite_labels(&labels, &rest, |l| {
+        l.drain(..5);
+    });
+    let mut args = vec![
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&rest),
+        "--val-labels",
+        s(&part),
+        "--dry-run",
+    ];
+    args.extend_from_slice(TINY);
+    let err = common::stderr(&wrizz(&args));
+    assert!(!err.contains("warning: "), "{err}");
+}
+
 /// `bench-train --compare-precision` with `--jobs 2` (the runs in two `wrizz train` children at
 /// once) scores exactly what the runs trained one after another in-process score, at one thread
 /// each, and a rerun of either finds its runs trained.

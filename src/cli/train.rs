@@ -258,7 +258,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.task == Task::Segment {
         return run_segment(&args, &cfg, stop);
     }
-    let summary = crate::train::trainer::train(&cfg, stop, &|m| println!("{m}"))?;
+    let summary = crate::train::trainer::train(&cfg, stop, &say)?;
     if !summary.interrupted && !summary.nothing_to_do {
         println!(
             "done: {} epochs; best checkpoint {}",
@@ -267,6 +267,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// A line of a run: warnings go to stderr, where they are not lost among the progress lines (and
+/// a script piping stdout still sees them), the rest to stdout.
+#[cfg(feature = "train")]
+fn say(line: String) {
+    if line.starts_with("warning:") {
+        eprintln!("{line}");
+    } else {
+        println!("{line}");
+    }
 }
 
 /// Where fp32 trains by default on a CPU with AMX-BF16, bf16 would be about 2.4x faster: say so.
@@ -296,7 +307,7 @@ fn run_segment(
         masks: masks.clone(),
         tiers: tiers.clone(),
     };
-    let summary = crate::train::segment::train(cfg, &task, stop, &|m| println!("{m}"))?;
+    let summary = crate::train::segment::train(cfg, &task, stop, &say)?;
     if !summary.interrupted {
         println!(
             "done: {} epochs; best checkpoint {}",

@@ -96,6 +96,16 @@ impl Dataset {
             train_pairs = split.train;
             val_pairs = split.val;
         }
+        let label_files = checkpoint::hash_label_files(&cfg.labels)?;
+        let val_files = checkpoint::hash_label_files(&cfg.val_labels)?;
+        let given = ValLabels {
+            paths: &cfg.val_labels,
+            files: &val_files,
+            train_files: &label_files,
+        };
+        for line in data_warnings(&train_pairs, &val_pairs, &given) {
+            say(line);
+        }
         let mb = |b: u64| b as f64 / (1 << 20) as f64;
         let source = if streamed {
             let held = decode_validation(&mut cache, &paths, &val_pairs)?;
@@ -132,8 +142,8 @@ impl Dataset {
             train_items,
             rebalanced,
             val_pairs,
-            label_files: checkpoint::hash_label_files(&cfg.labels)?,
-            val_files: checkpoint::hash_label_files(&cfg.val_labels)?,
+            label_files,
+            val_files,
         })
     }
 
@@ -228,9 +238,157 @@ pub fn split_summary(split: &ImageSplit, fraction: f64) -> Vec<String> {
     lines
 }
 
+/// The `--val-labels` of a run, for `data_warnings`: the paths given (none without the flag),
+/// the files read from them and the training label files, each with its hash.
+pub struct ValLabels<'a> {
+    pub paths: &'a [std::path::PathBuf],
+    pub files: &'a [LabelFile],
+    pub train_files: &'a [LabelFile],
+}
+
+/// The warnings, each a line saying what it means and what to do, about data a run would train
+/// and validate on without complaint although the result misleads: `--val-labels` holding no
+/// pair (nothing is validated, so `best` is the latest epoch), `--val-labels` that are (a copy
+/// of) a training file or share pairs with the training labels (validation then scores fit, not
+/// generalisation), and training labels that are all "equal" (a constant map fits them).
+pub fn data_warnings(train: &[Pair], val: &[Pair], given: &ValLabels) -> Vec<String> {
+    let mut lines = Vec::new();
+    let shown = |paths: &[std::path::PathBuf]| {
+        paths
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    if !given.paths.is_empty() && val.is_empty() {
+        lines.push(format!(
+            "warning: --val-labels {} hold no usable pairs (empty, or every answer is a skip), so nothing is validated and `best` is the latest epoch. Pass validation labels with answers, or leave out --val-labels to hold out --val-fraction of the labeled images",
+            shown(given.paths)
+        ));
+    } else if !given.paths.is_empty() {
+        let copies: Vec<&str> = given
+            .files
+            .iter()
+            .filter(|v| given.train_files.iter().any(|t| t.sha256 == v.sha256))
+            .map(|v| v.path.as_str())
+            .collect();
+        let key = |p: &Pair| {
+            let (a, b) = ((p.a_image, p.a), (p.b_image, p.b));
+            if a <= b {
+                (a, b)
+            } else {
+                (b, a)
+            }
+        };
+        let trained: std::collections::HashSet<_> = train.iter().map(key).collect();
+        let shared = val.iter().filter(|p| trained.contains(&key(p))).count();
+        if !copies.is_empty() {
+            lines.push(format!(
+                "warning: --val-labels {} is also a training label file (--labels, the same file or a copy), so validation scores pairs the model trains on: its HDR measures fit, not generalisation, and `best` is chosen on it. Pass labels kept out of --labels, or leave out --val-labels to hold out --val-fraction of the images",
+                copies.join(", ")
+            ));
+        } else if shared > 0 {
+            lines.push(format!(
+                "warning: {shared} of the {} validation pairs (--val-labels) are also training pairs (the same points of the same images), so validation partly scores what the model trains on: its HDR overstates generalisation, and `best` is chosen on it. Remove those pairs from one of the two, or leave out --val-labels to hold out --val-fraction of the images",
+                val.len()
+            ));
+        }
+    }
+    if !train.is_empty() && train.iter().all(|p| p.t == 0) {
+        lines.push(format!(
+            "warning: {} \"equal\": a constant map fits them perfectly, so training can learn no ranking (a flat map, HDR≠ cannot improve). Add labels where one point is more traversable than the other, or check the annotator's answers",
+            if train.len() == 1 {
+                "the one training label is".to_string()
+            } else {
+                format!("all {} training labels are", train.len())
+            }
+        ));
+    }
+    lines
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn pair(a_image: usize, a: (u32, u32), b_image: usize, b: (u32, u32), t: i8) -> Pair {
+        Pair {
+            a_image,
+            a,
+            b_image,
+            b,
+            t,
+        }
+    }
+
+    fn file(path: &str, sha256: &str) -> LabelFile {
+        LabelFile {
+            path: path.into(),
+            sha256: sha256.into(),
+        }
+    }
+
+    #[test]
+    fn empty_copied_or_overlapping_validation_and_all_equal_labels_are_warned_about() {
+        let train = vec![pair(0, (1, 1), 0, (5, 5), 1), pair(1, (2, 2), 1, (3, 3), 0)];
+        let other = vec![pair(2, (1, 1), 2, (5, 5), -1)];
+        let train_files = vec![file("labels.json", "aa")];
+        let paths = vec![std::path::PathBuf::from("val.json")];
+        let val_file = vec![file("val.json", "bb")];
+        let given = ValLabels {
+            paths: &paths,
+            files: &val_file,
+            train_files: &train_files,
+        };
+        // Disjoint validation, mixed training labels: nothing to say.
+        assert!(data_warnings(&train, &other, &given).is_empty());
+        // No --val-labels (the held-out split warns on its own): nothing to say here either.
+        let none = ValLabels {
+            paths: &[],
+            files: &[],
+            train_files: &train_files,
+        };
+        assert!(data_warnings(&train, &[], &none).is_empty());
+
+        let w = data_warnings(&train, &[], &given);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(
+            w[0].starts_with("warning: --val-labels val.json hold no usable pairs")
+                && w[0].contains("`best` is the latest epoch"),
+            "{w:?}"
+        );
+
+        // The same pair, its ends swapped, counts as shared.
+        let val = vec![pair(0, (5, 5), 0, (1, 1), -1), other[0]];
+        let w = data_warnings(&train, &val, &given);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(
+            w[0].starts_with(
+                "warning: 1 of the 2 validation pairs (--val-labels) are also training pairs"
+            ),
+            "{w:?}"
+        );
+
+        let same = vec![file("val.json", "aa")];
+        let copy = ValLabels {
+            files: &same,
+            ..given
+        };
+        let w = data_warnings(&train, &train, &copy);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(
+            w[0].contains("--val-labels val.json is also a training label file"),
+            "{w:?}"
+        );
+
+        let equal = vec![pair(0, (1, 1), 0, (5, 5), 0), pair(1, (2, 2), 1, (3, 3), 0)];
+        let w = data_warnings(&equal, &other, &given);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(
+            w[0].starts_with("warning: all 2 training labels are \"equal\": a constant map"),
+            "{w:?}"
+        );
+    }
 
     #[test]
     fn split_summary_reports_dropped_labels_and_warns_when_empty() {
