@@ -77,6 +77,28 @@ fn train_then_eval_then_predict() {
     assert_eq!(side["size"]["height"], 32);
     assert_eq!(side["variant"], "mean-teacher");
     assert_eq!(side["labels"][0]["sha256"].as_str().unwrap().len(), 64);
+    // best.json says why it holds its epoch: the criterion and the HDR at every tau it compares.
+    let best = sidecar(&run.join("best.json"));
+    let why = &best["best"];
+    assert_eq!(why["criterion"], "reference", "{best}");
+    let taus: Vec<f64> = why["hdr"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{best}"))
+        .iter()
+        .map(|h| h["tau"].as_f64().unwrap())
+        .collect();
+    assert_eq!(taus, [0.01, 0.05, 0.1, 0.25, 0.5]);
+    let lowest = why["hdr"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| h["all"].as_f64().unwrap())
+        .fold(f64::INFINITY, f64::min);
+    assert_eq!(why["score"].as_f64(), Some(lowest), "{best}");
+    assert!(
+        side.get("best").is_none(),
+        "only best.json says why: {side}"
+    );
 
     // Eval: JSON with every non-skipped label scored, and the text tables.
     let n_labels = wrizz::labels::files::load_labels(&[&labels]).unwrap().len() as u64;

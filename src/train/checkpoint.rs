@@ -79,6 +79,29 @@ pub struct Sidecar {
     /// A segmentation model (`wrizz train --task segment`): its classes; absent for W-RIZZ.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub segment: Option<SegmentInfo>,
+    /// In `best.json` of a W-RIZZ run: why this epoch is the best (`--best-by`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best: Option<BestChoice>,
+}
+
+/// Why `best` holds the epoch it holds: the `--best-by` criterion, the figure it compares, the
+/// best figure before this epoch, and the validation HDR at every threshold the criteria look at
+/// (`config::REFERENCE_TAUS`). Without validation pairs `score` is null, `hdr` empty, and the
+/// latest epoch is the best.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct BestChoice {
+    /// `reference` or `hdr0.25`, as `--best-by` spells it.
+    pub criterion: String,
+    /// The rule, in words.
+    pub rule: String,
+    /// This epoch's figure (lower is better): the lowest HDR over the taus, or the HDR at 0.25.
+    pub score: Option<f64>,
+    /// The threshold that gave `score` (the smallest, on a tie).
+    pub tau: Option<f64>,
+    /// The best figure of the earlier epochs (null for the first), which `score` beat.
+    pub previous: Option<f64>,
+    /// HDR, HDR= and HDR≠ at tau 0.01, 0.05, 0.1, 0.25 and 0.5.
+    pub hdr: Vec<crate::metrics::Hdr>,
 }
 
 /// What a segmentation checkpoint predicts: one logit per class of a tier map.
@@ -461,6 +484,7 @@ fn foreign_sidecar(layout: Layout) -> Sidecar {
         time: crate::labels::format::now_utc(),
         resume: None,
         segment: None,
+        best: None,
     }
 }
 
@@ -585,6 +609,7 @@ pub(crate) mod tests {
             time: crate::labels::format::now_utc(),
             resume: None,
             segment: None,
+            best: None,
         }
     }
 

@@ -188,6 +188,52 @@ impl BestBy {
         }
     }
 
+    /// Why a validation `scored` (none without validation pairs) makes a new best over the
+    /// earlier epochs' best figure `previous`, for `best.json`: the criterion, the figure and
+    /// the HDR at every reference threshold.
+    #[cfg(feature = "train")]
+    pub fn choice(
+        self,
+        scored: Option<&[crate::metrics::ScoredPair]>,
+        previous: f64,
+    ) -> crate::train::checkpoint::BestChoice {
+        let hdr: Vec<_> = scored.map_or(vec![], |s| {
+            REFERENCE_TAUS.map(|t| crate::metrics::hdr(s, t)).to_vec()
+        });
+        let at = |tau: f64| hdr.iter().find(|h| h.tau == tau).and_then(|h| h.all);
+        let (score, tau) = match self {
+            BestBy::Reference => hdr
+                .iter()
+                .filter_map(|h| Some((h.all?, h.tau)))
+                .fold(None, |m: Option<(f64, f64)>, x| match m {
+                    Some(m) if m.0 <= x.0 => Some(m),
+                    _ => Some(x),
+                })
+                .map_or((None, None), |(s, t)| (Some(s), Some(t))),
+            BestBy::Hdr025 => {
+                let s = at(crate::metrics::DEFAULT_TAU);
+                (s, s.map(|_| crate::metrics::DEFAULT_TAU))
+            }
+        };
+        let rule = match (self, scored.is_some()) {
+            (_, false) => "no validation pairs: the latest epoch",
+            (BestBy::Reference, true) => {
+                "the lowest of the HDRs at tau 0.01, 0.05, 0.1, 0.25 and 0.5 below every earlier epoch's (the authors' trainer)"
+            }
+            (BestBy::Hdr025, true) => {
+                "the HDR at tau 0.25 at or below every earlier epoch's (a tie goes to the later epoch)"
+            }
+        };
+        crate::train::checkpoint::BestChoice {
+            criterion: crate::train::run_dir::value_name(self),
+            rule: rule.into(),
+            score,
+            tau,
+            previous: previous.is_finite().then_some(previous),
+            hdr,
+        }
+    }
+
     /// Whether `score` makes a new best over `best`: strictly lower for the reference (its
     /// first minimum stays), lower or equal for hdr0.25 (a tie goes to the later epoch).
     pub fn improves(self, score: f64, best: f64) -> bool {
@@ -414,6 +460,40 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(feature = "train")]
+    #[test]
+    fn the_best_choice_records_the_criterion_its_tau_and_every_reference_hdr() {
+        use crate::metrics::ScoredPair;
+        // d = 0.2, ranked right: wrong at tau 0.25 and 0.5 only. d = 0.03, equal: wrong at 0.01.
+        let scored = [
+            ScoredPair {
+                p_a: 0.3,
+                p_b: 0.5,
+                t: 1,
+            },
+            ScoredPair {
+                p_a: 0.5,
+                p_b: 0.53,
+                t: 0,
+            },
+        ];
+        let c = BestBy::Reference.choice(Some(&scored), 0.75);
+        assert_eq!(c.criterion, "reference");
+        let taus: Vec<f64> = c.hdr.iter().map(|h| h.tau).collect();
+        assert_eq!(taus, REFERENCE_TAUS);
+        let all: Vec<f64> = c.hdr.iter().map(|h| h.all.unwrap()).collect();
+        assert_eq!(all, [0.5, 0.0, 0.0, 0.5, 0.5]);
+        // The lowest HDR, at the smallest tau that reaches it; the score is what `score` says.
+        assert_eq!((c.score, c.tau), (Some(0.0), Some(0.05)));
+        assert_eq!(c.score, Some(BestBy::Reference.score(&scored)));
+        assert_eq!(c.previous, Some(0.75));
+        let c = BestBy::Hdr025.choice(Some(&scored), f64::INFINITY);
+        assert_eq!(c.criterion, "hdr0.25");
+        assert_eq!((c.score, c.tau, c.previous), (Some(0.5), Some(0.25), None));
+        let none = BestBy::Reference.choice(None, f64::INFINITY);
+        assert!(none.hdr.is_empty() && none.score.is_none() && none.rule.contains("latest epoch"));
+    }
 
     #[test]
     fn size_parses_h_x_w() {

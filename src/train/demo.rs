@@ -103,6 +103,7 @@ pub fn save_untrained(path: &Path, size: Size, seed: u64) -> Result<()> {
         time: crate::labels::format::now_utc(),
         resume: None,
         segment: None,
+        best: None,
     };
     checkpoint::save(&vs, path, &side)
 }

@@ -13,7 +13,8 @@ use std::path::{Path, PathBuf};
 
 use super::adam::{self, Adam};
 use super::checkpoint::{
-    self, LabelFile, Normalization, OptimizerInfo, Position, ResumeInfo, RunSettings, Sidecar,
+    self, BestChoice, LabelFile, Normalization, OptimizerInfo, Position, ResumeInfo, RunSettings,
+    Sidecar,
 };
 use super::config::TrainConfig;
 use super::mean_teacher::Networks;
@@ -132,16 +133,20 @@ impl<'a> RunWriter<'a> {
         }
     }
 
-    /// `best`: the evaluated model after `epoch` epochs (1-based).
+    /// `best`: the evaluated model after `epoch` epochs (1-based), chosen for `why`.
     pub fn save_best(
         &self,
         nets: &Networks,
         epoch: usize,
         loss: Option<f64>,
         metrics: Option<HdrReport>,
+        why: BestChoice,
     ) -> Result<()> {
         let (vs, _) = nets.evaluated(self.cfg.mean_teacher);
-        let side = self.sidecar(epoch, loss, metrics, false, None);
+        let side = Sidecar {
+            best: Some(why),
+            ..self.sidecar(epoch, loss, metrics, false, None)
+        };
         checkpoint::save(vs, &self.dir.best(), &side)
     }
 
@@ -214,6 +219,7 @@ impl<'a> RunWriter<'a> {
             time: crate::labels::format::now_utc(),
             resume,
             segment: None,
+            best: None,
         }
     }
 }

@@ -450,6 +450,7 @@ impl SegmentRun<'_> {
                 val_miou: score.and_then(|s| s.miou),
                 val_tier_miou: score.and_then(|s| s.tier_miou),
             }),
+            best: None,
         }
     }
 }

@@ -305,11 +305,12 @@ impl<'a> Run<'a> {
             .map_or(f64::INFINITY, |v| self.cfg.best_by.score(v));
         let save = self.cfg.checkpoint_each_epoch || epoch + 1 == self.cfg.epochs;
         if metrics.is_none() || self.cfg.best_by.improves(score, self.best_score) {
+            let why = self.cfg.best_by.choice(scored.as_deref(), self.best_score);
             self.best_score = score;
             // A validated best is saved when it happens: a later epoch can't bring it back.
             if save || metrics.is_some() {
                 self.writer
-                    .save_best(&self.nets, epoch + 1, mean_loss, metrics.clone())?;
+                    .save_best(&self.nets, epoch + 1, mean_loss, metrics.clone(), why)?;
             }
             summary.best = metrics.clone();
         }
