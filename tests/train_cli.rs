@@ -720,6 +720,45 @@ fn dry_run_prints_the_plan_without_training() {
     );
 }
 
+#[test]
+fn a_resume_removes_stale_temp_files_and_a_run_without_last_says_start_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    ok(&train_args(&images, &labels, &run, "1"));
+    // What kill -9 during a checkpoint write leaves: fsio's temp files.
+    let stale = [".wrizz-Qx7pZ2.tmp.safetensors", ".wrizz-Ab3dE5.tmp.json"];
+    for f in stale {
+        std::fs::write(run.join(f), vec![0u8; 4096]).unwrap();
+    }
+    std::fs::write(run.join("keep.txt"), b"mine").unwrap();
+    let mut args = train_args(&images, &labels, &run, "2");
+    args[5] = "--resume";
+    let stdout = ok(&args);
+    assert!(stdout.contains("removed 2 temp files"), "{stdout}");
+    for f in stale {
+        assert!(!run.join(f).exists(), "{f} stayed");
+    }
+    assert!(run.join("keep.txt").exists());
+    assert_eq!(sidecar(&run.join("last.json"))["epoch"], 2);
+
+    // Killed during the first epoch's `last`: only best.* is there.
+    for f in [
+        "last.json",
+        "last.safetensors",
+        "last.student.safetensors",
+        "last.resume.safetensors",
+    ] {
+        std::fs::remove_file(run.join(f)).unwrap();
+    }
+    let err = common::fails(&args);
+    assert!(
+        err.contains("holds only best.safetensors, best.json")
+            && err.contains(&format!("--out {} --overwrite", run.display())),
+        "{err}"
+    );
+}
+
 /// `labels` rewritten to `to` with its labels changed by `edit`.
 fn rewrite_labels(labels: &Path, to: &Path, edit: impl Fn(&mut Vec<serde_json::Value>)) {
     let mut file = sidecar(labels);

@@ -21,6 +21,26 @@ pub fn default_budget() -> u64 {
     available.map_or(4 << 30, |b| b / 2)
 }
 
+/// A byte count in the unit that shows its size: B below 1 KB, then KB, MB, GB or TB (powers of
+/// 1024, as `parse_bytes` reads them), with one decimal below 10 of the unit and none above.
+pub fn show_bytes(bytes: u64) -> String {
+    const UNITS: [&str; 4] = ["KB", "MB", "GB", "TB"];
+    if bytes < 1024 {
+        return format!("{bytes} B");
+    }
+    let mut value = bytes as f64 / 1024.0;
+    let mut unit = 0;
+    while value >= 1023.95 && unit + 1 < UNITS.len() {
+        value /= 1024.0;
+        unit += 1;
+    }
+    if value < 9.95 {
+        format!("{value:.1} {}", UNITS[unit])
+    } else {
+        format!("{value:.0} {}", UNITS[unit])
+    }
+}
+
 /// Parses a byte count: plain bytes or a number with K, M, G or T (powers of 1024, an optional
 /// trailing B or iB), e.g. `2G`, `512M`, `1.5GiB`.
 pub fn parse_bytes(text: &str) -> Result<u64> {

@@ -78,3 +78,8 @@ pub mod tier_eval;
 pub mod torch_rng;
 #[cfg(feature = "train")]
 pub mod trainer;
+
+/// `n` and the noun for it: `one` when n is 1, else `many` ("1 epoch", "3 epochs", "0 labels").
+pub fn count(n: usize, one: &str, many: &str) -> String {
+    format!("{n} {}", if n == 1 { one } else { many })
+}

@@ -15,12 +15,7 @@ pub fn check(cfg: &TrainConfig, dir: &RunDir) -> Result<Option<Sidecar>> {
         return Ok(None);
     }
     let last = dir.last();
-    let side = checkpoint::read_sidecar(&last).with_context(|| {
-        format!(
-            "--resume {}: no last checkpoint to resume from",
-            dir.root().display()
-        )
-    })?;
+    let side = read_last(dir)?;
     let diffs = mismatches(&side, cfg);
     if !diffs.is_empty() {
         bail!(
@@ -31,6 +26,26 @@ pub fn check(cfg: &TrainConfig, dir: &RunDir) -> Result<Option<Sidecar>> {
         );
     }
     Ok(Some(side))
+}
+
+/// The `last` sidecar a resume continues from, or an error saying what to do instead: a
+/// directory holding no run wants `--out`, and one holding only part of a run (a run killed
+/// before its first epoch's `last` was complete leaves `best.*`, say) can only start again.
+pub fn read_last(dir: &RunDir) -> Result<Sidecar> {
+    let last = dir.last();
+    let root = dir.root().display();
+    if !checkpoint::sidecar_path(&last).exists() {
+        let found = dir.existing_run_files();
+        if found.is_empty() {
+            bail!("--resume {root}: no last checkpoint to resume from: {root} holds no run; start one with --out {root}");
+        }
+        bail!(
+            "--resume {root}: no last checkpoint to resume from: {root} holds only {} (the run was stopped before its first epoch's checkpoint was complete), so there is nothing to continue. Start the run again with --out {root} --overwrite",
+            found.join(", ")
+        );
+    }
+    checkpoint::read_sidecar(&last)
+        .with_context(|| format!("--resume {root}: cannot read the last checkpoint's sidecar"))
 }
 
 /// Loads the run `side` describes into `nets` and `adam` and returns where it stands; `say` gets

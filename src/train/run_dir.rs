@@ -64,9 +64,54 @@ impl RunDir {
     }
 
     /// Creates the directory and claims it: a second trainer writing the same checkpoints
-    /// would interleave two runs' files. The claim lasts while the lock lives.
-    pub fn create(&self) -> Result<crate::fsio::DirLock> {
-        crate::fsio::lock_dir(&self.root, "wrizz train")
+    /// would interleave two runs' files. The claim lasts while the lock lives. Under it, the
+    /// temp files an earlier writer left when it was killed mid-write are removed (`say` hears
+    /// which): with the claim held no other writer can be filling them.
+    pub fn create(&self, say: &dyn Fn(String)) -> Result<crate::fsio::DirLock> {
+        let claim = crate::fsio::lock_dir(&self.root, "wrizz train")?;
+        let removed = self.remove_stale_temps()?;
+        if !removed.is_empty() {
+            say(format!(
+                "removed {} left in {} by a write that was cut off (a killed run): {}",
+                crate::train::count(removed.len(), "temp file", "temp files"),
+                self.root.display(),
+                removed
+                    .iter()
+                    .map(|r| format!("{} ({})", r.0, crate::train::budget::show_bytes(r.1)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+        }
+        Ok(claim)
+    }
+
+    /// Deletes the temp files of interrupted checkpoint and sidecar writes
+    /// (`.wrizz-XXXXXX.tmp.safetensors`, `.wrizz-XXXXXX.tmp.json`, as `fsio` names them) and
+    /// returns their names and sizes. Only under the run's claim: a live writer's temp file
+    /// would be deleted under it.
+    fn remove_stale_temps(&self) -> Result<Vec<(String, u64)>> {
+        let mut removed = Vec::new();
+        let entries = std::fs::read_dir(&self.root)
+            .with_context(|| format!("listing {}", self.root.display()))?;
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if !is_stale_temp(&name) || !e.file_type().is_ok_and(|t| t.is_file()) {
+                continue;
+            }
+            let size = e.metadata().map_or(0, |m| m.len());
+            std::fs::remove_file(e.path()).with_context(|| {
+                format!(
+                    "removing {}, a temp file of an interrupted write (delete it by hand)",
+                    e.path().display()
+                )
+            })?;
+            removed.push((name, size));
+        }
+        removed.sort();
+        if !removed.is_empty() {
+            crate::fsio::sync_dir(&self.root);
+        }
+        Ok(removed)
     }
 
     /// The names of the run files (`RUN_FILES`) already in the directory.
@@ -108,6 +153,15 @@ impl RunDir {
         }
         Ok(found)
     }
+}
+
+/// Whether `name` is a temp file of a checkpoint or sidecar write (`fsio`'s `.wrizz-` prefix and
+/// `.tmp.<ext>` suffix, for the extensions a run writes).
+fn is_stale_temp(name: &str) -> bool {
+    name.starts_with(".wrizz-")
+        && [".tmp.safetensors", ".tmp.json"]
+            .iter()
+            .any(|s| name.ends_with(s))
 }
 
 /// Writes one run's checkpoints; holds what every sidecar of the run shares.
@@ -262,5 +316,54 @@ pub fn adam_info(cfg: &TrainConfig, adam: &Adam) -> OptimizerInfo {
         eps: adam::EPS,
         weight_decay: 0.0,
         step: adam.step_count(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn taking_the_claim_removes_stale_checkpoint_temps_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("run");
+        std::fs::create_dir_all(&root).unwrap();
+        let stale = [".wrizz-a1B2c3.tmp.safetensors", ".wrizz-x9y8z7.tmp.json"];
+        let kept = [
+            "best.safetensors",
+            "best.json",
+            "notes.tmp.json",
+            ".wrizz-a1B2c3.tmp.png",
+            ".wrizz.lock.bak",
+        ];
+        for f in stale.iter().chain(&kept) {
+            std::fs::write(root.join(f), vec![0u8; 3000]).unwrap();
+        }
+        std::fs::create_dir(root.join(".wrizz-dir.tmp.json")).unwrap();
+        let said = std::cell::RefCell::new(vec![]);
+        let claim = RunDir::new(&root)
+            .create(&|m| said.borrow_mut().push(m))
+            .unwrap();
+        for f in stale {
+            assert!(!root.join(f).exists(), "{f} stayed");
+        }
+        for f in kept {
+            assert!(root.join(f).exists(), "{f} was removed");
+        }
+        assert!(root.join(".wrizz-dir.tmp.json").is_dir());
+        let said = said.into_inner();
+        assert_eq!(said.len(), 1, "{said:?}");
+        assert!(
+            said[0].starts_with("removed 2 temp files left in")
+                && said[0].contains(".wrizz-a1B2c3.tmp.safetensors (2.9 KB)"),
+            "{said:?}"
+        );
+        drop(claim);
+        // Nothing left to remove: nothing said.
+        let said = std::cell::RefCell::new(vec![]);
+        let _claim = RunDir::new(&root)
+            .create(&|m| said.borrow_mut().push(m))
+            .unwrap();
+        assert!(said.into_inner().is_empty());
     }
 }

@@ -7,7 +7,7 @@
 //! `segment` section (the map's name and class names, in head order), so `eval --tiers` knows
 //! what it loads and `--init` of a W-RIZZ run takes everything but the head (the paper's PT).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -89,7 +89,7 @@ pub fn train(
         map.name,
         data.val.len()
     ));
-    let _claim = dir.create()?;
+    let _claim = dir.create(say)?;
     if !cfg.resume {
         super::trainer::say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
     }
@@ -144,12 +144,7 @@ pub fn train(
 
 /// Reads the run's `last` sidecar and checks that the flags repeat the run's.
 fn check_resume(cfg: &TrainConfig, map: &TierMap, dir: &RunDir) -> Result<Sidecar> {
-    let side = checkpoint::read_sidecar(&dir.last()).with_context(|| {
-        format!(
-            "--resume {}: no last checkpoint to resume from",
-            dir.root().display()
-        )
-    })?;
+    let side = super::resume::read_last(dir)?;
     let Some(seg) = &side.segment else {
         bail!(
             "--resume {}: a W-RIZZ run, not a segmentation run (drop --task segment)",

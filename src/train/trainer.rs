@@ -164,7 +164,7 @@ impl<'a> Run<'a> {
             Some(_) => None,
         };
         let ds = Dataset::prepare(cfg, say)?;
-        let claim = dir.create()?;
+        let claim = dir.create(say)?;
         if !cfg.resume {
             say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
         }
