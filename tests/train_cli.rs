@@ -759,6 +759,95 @@ fn a_resume_removes_stale_temp_files_and_a_run_without_last_says_start_again() {
     );
 }
 
+/// Each option of `wrizz CMD --help`: its flags line, and the text under it.
+fn help_options(cmd: &str) -> Vec<(String, String)> {
+    let help = ok(&[cmd, "--help"]);
+    let mut options: Vec<(String, String)> = vec![];
+    for line in help.lines() {
+        let flag_line = line.starts_with("  -") || line.starts_with("      --");
+        match options.last_mut() {
+            _ if flag_line => options.push((line.trim().to_string(), String::new())),
+            Some(o) if line.starts_with("          ") => {
+                o.1.push_str(line.trim());
+                o.1.push('\n');
+            }
+            _ => {}
+        }
+    }
+    options
+}
+
+/// The long name of a flags line (`-o, --out <RUN_DIR>` -> `--out`).
+fn long_name(flags: &str) -> &str {
+    flags
+        .split([' ', ','])
+        .find(|w| w.starts_with("--"))
+        .unwrap_or(flags)
+}
+
+#[test]
+fn every_flag_has_help_and_every_train_flag_is_in_the_docs_with_its_default() {
+    for cmd in ["train", "bench-train", "eval", "predict"] {
+        for (flags, text) in help_options(cmd) {
+            let first = text.lines().next().unwrap_or("");
+            assert!(
+                !first.is_empty() && !first.starts_with('['),
+                "{cmd} {flags}: no description"
+            );
+        }
+    }
+    let docs =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/training.md"))
+            .unwrap();
+    let table: Vec<&str> = docs
+        .split("## Flags of `wrizz train`")
+        .nth(1)
+        .unwrap()
+        .lines()
+        .skip_while(|l| !l.starts_with('|'))
+        .take_while(|l| l.starts_with('|'))
+        .collect();
+    for (flags, text) in help_options("train") {
+        let name = long_name(&flags);
+        if ["--help", "--version"].contains(&name) {
+            continue;
+        }
+        let row = table
+            .iter()
+            .find(|r| {
+                let cell = r.split('|').nth(1).unwrap_or("");
+                cell.split(['`', ' ', ',', '/', '[', ']'])
+                    .any(|w| w == name)
+            })
+            .unwrap_or_else(|| panic!("{name} is not in the flag table of docs/training.md"));
+        let Some(default) = text
+            .split("[default: ")
+            .nth(1)
+            .and_then(|d| d.split(']').next())
+        else {
+            continue;
+        };
+        // A row of several flags gives their defaults in the same order.
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        let names: Vec<&str> = cells[1]
+            .split(", ")
+            .map(|f| f.trim_matches('`').split(' ').next().unwrap())
+            .collect();
+        let documented = match names.iter().position(|n| *n == name) {
+            Some(i) if names.len() > 1 => cells[2].split(", ").nth(i).unwrap_or(cells[2]),
+            _ => cells[2],
+        };
+        let same = documented == default
+            || matches!(
+                (documented.parse::<f64>(), default.parse::<f64>()),
+                (Ok(a), Ok(b)) if a == b
+            )
+            || (default.contains("plan") && documented.contains("plan"))
+            || (default.contains("half") && documented.contains("half"));
+        assert!(same, "{name}: docs say {documented:?}, --help {default:?}");
+    }
+}
+
 /// `labels` rewritten to `to` with its labels changed by `edit`.
 fn rewrite_labels(labels: &Path, to: &Path, edit: impl Fn(&mut Vec<serde_json::Value>)) {
     let mut file = sidecar(labels);

@@ -85,7 +85,8 @@ pub struct Args {
     /// cache and once streaming, --steps steps each: start-up time and images/s of both.
     #[arg(long, value_name = "DIR", requires = "stream_labels")]
     pub stream_images: Option<PathBuf>,
-    #[arg(long, value_name = "FILE")]
+    /// With --stream-images: the labels of those images (shards or a merged file) to train on.
+    #[arg(long, value_name = "FILE", requires = "stream_images")]
     pub stream_labels: Option<PathBuf>,
     /// --compare-precision: keep scenes, labels and runs here (default: a temporary directory).
     /// Rerunning the same command there scores finished runs and continues unfinished ones.

@@ -26,6 +26,7 @@ pub struct Args {
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
+    /// Where to score: cpu, or cuda (needs a CUDA build of libtorch: make build-cuda).
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     pub device: DeviceChoice,
     /// Inference arithmetic (BatchNorm is folded into the convolutions either way): bf16

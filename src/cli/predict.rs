@@ -32,6 +32,7 @@ pub struct Args {
     /// Also show each heatmap in the terminal (needs the png format).
     #[arg(long)]
     pub show: bool,
+    /// Where to predict: cpu, or cuda (needs a CUDA build of libtorch: make build-cuda).
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     pub device: DeviceChoice,
     /// Inference arithmetic (BatchNorm is folded into the convolutions either way): bf16

@@ -123,6 +123,8 @@ pub struct Args {
     /// Which validation result makes RUN_DIR/best.
     #[arg(long, value_enum, default_value_t = defaults().best_by)]
     pub best_by: BestBy,
+    /// Epochs to train. With --resume it may differ from the run's: a larger value trains a
+    /// finished run further.
     #[arg(long, default_value_t = defaults().epochs, value_parser = ranges::at_least_one)]
     pub epochs: usize,
     /// Image pairs per batch (each pair is two images).
@@ -134,6 +136,7 @@ pub struct Args {
     /// Multiply the learning rate by --lr-gamma every this many epochs.
     #[arg(long, default_value_t = defaults().lr_step, value_parser = ranges::at_least_one)]
     pub lr_step: usize,
+    /// Factor the learning rate is multiplied by every --lr-step epochs (StepLR).
     #[arg(long, default_value_t = defaults().lr_gamma, value_parser = ranges::positive)]
     pub lr_gamma: f64,
     /// Network input size, HxW.
@@ -142,15 +145,18 @@ pub struct Args {
     /// Seed for initialisation, shuffling and augmentation (repeatable on CPU).
     #[arg(long, default_value_t = defaults().seed)]
     pub seed: u64,
+    /// Where to train: cpu, or cuda (needs a CUDA build of libtorch: make build-cuda).
     #[arg(long, value_enum, default_value_t = defaults().device)]
     pub device: DeviceChoice,
     /// Training arithmetic. bf16 computes in bf16 channels-last with fp32 master weights and
     /// loss: about 2.4x faster on CPUs with AMX-BF16, with held-out HDR within 0.003 of fp32's in a
-    /// 3-seed comparison (docs/benchmarks.md). Default: fp32. Evaluation is always fp32.
+    /// 3-seed comparison (docs/benchmarks.md). Evaluation is always fp32. [default: fp32]
+    // Written by hand: a clap default would make the flag always given, and the bf16 tip is only
+    // for runs where it was not.
     #[arg(long, value_enum)]
     pub precision: Option<Precision>,
     /// Memory the image cache may take (e.g. 2G, 512M); past it, training images are decoded
-    /// per batch from disk on worker threads instead. Default: half the available memory.
+    /// per batch from disk on worker threads instead [default: half the available memory].
     #[arg(long, value_name = "BYTES", value_parser = crate::train::budget::parse_bytes)]
     pub cache_budget: Option<u64>,
     /// Do not oversample image pairs holding inequality labels.
