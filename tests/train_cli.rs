@@ -725,7 +725,13 @@ fn a_resume_removes_stale_temp_files_and_a_run_without_last_says_start_again() {
     let dir = tempfile::tempdir().unwrap();
     let (images, labels) = dataset(dir.path());
     let run = dir.path().join("run");
-    ok(&train_args(&images, &labels, &run, "1"));
+    let stdout = ok(&train_args(&images, &labels, &run, "1"));
+    // One epoch is "1 epoch"; sizes show in a unit that shows them.
+    assert!(
+        stdout.contains(" steps per epoch, 1 epoch, 32x48") && stdout.contains("done: 1 epoch;"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("0 MB"), "{stdout}");
     // What kill -9 during a checkpoint write leaves: fsio's temp files.
     let stale = [".wrizz-Qx7pZ2.tmp.safetensors", ".wrizz-Ab3dE5.tmp.json"];
     for f in stale {

@@ -126,9 +126,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .collect();
     if !unreadable.is_empty() {
         anyhow::bail!(
-            "{}\nthey have no maps; the other {} images do",
+            "{}\nthey have no maps; {}",
             crate::images::unreadable_report(&unreadable, done.len()),
-            done.len() - unreadable.len()
+            match done.len() - unreadable.len() {
+                0 => "there were no other images".to_string(),
+                1 => "the other image does".to_string(),
+                n => format!("the other {n} images do"),
+            }
         );
     }
     Ok(())

@@ -267,8 +267,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let summary = crate::train::trainer::train(&cfg, stop, &say)?;
     if !summary.interrupted && !summary.nothing_to_do {
         println!(
-            "done: {} epochs; best checkpoint {}",
-            summary.epochs_done,
+            "done: {}; best checkpoint {}",
+            crate::train::count(summary.epochs_done, "epoch", "epochs"),
             summary.best_path.display()
         );
     }
@@ -316,8 +316,8 @@ fn run_segment(
     let summary = crate::train::segment::train(cfg, &task, stop, &say)?;
     if !summary.interrupted {
         println!(
-            "done: {} epochs; best checkpoint {}",
-            summary.epochs_done,
+            "done: {}; best checkpoint {}",
+            crate::train::count(summary.epochs_done, "epoch", "epochs"),
             summary.best_path.display()
         );
     }

@@ -73,6 +73,26 @@ mod tests {
     use super::*;
 
     #[test]
+    fn byte_counts_show_in_the_unit_of_their_size() {
+        let cases = [
+            (0, "0 B"),
+            (1023, "1023 B"),
+            (1024, "1.0 KB"),
+            (27_648, "27 KB"),
+            (1_048_575, "1.0 MB"),
+            (5 << 20, "5.0 MB"),
+            (11_150 << 20, "11 GB"),
+            (3 << 40, "3.0 TB"),
+            (4096 << 40, "4096 TB"),
+        ];
+        for (bytes, shown) in cases {
+            assert_eq!(show_bytes(bytes), shown, "{bytes}");
+        }
+        // What it shows, `--cache-budget` reads back.
+        assert_eq!(parse_bytes("27KB").unwrap(), 27 << 10);
+    }
+
+    #[test]
     fn sizes_parse_with_binary_units_and_reject_nonsense() {
         assert_eq!(parse_bytes("2G").unwrap(), 2 << 30);
         assert_eq!(parse_bytes("512M").unwrap(), 512 << 20);

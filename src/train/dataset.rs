@@ -54,10 +54,10 @@ impl Dataset {
         }
         let (intra, cross) = data::count_kinds(&labels);
         say(format!(
-            "loading {} images at {} ({} labels: {intra} intra, {cross} cross)",
-            names.len(),
+            "loading {} at {} ({}: {intra} intra, {cross} cross)",
+            super::count(names.len(), "image", "images"),
             cfg.size,
-            labels.len()
+            super::count(labels.len(), "label", "labels")
         ));
         let budget = cfg.cache_budget.unwrap_or_else(stream::default_budget);
         let need = stream::cache_bytes(names.len(), cfg.size);
@@ -106,16 +106,21 @@ impl Dataset {
         for line in data_warnings(&train_pairs, &val_pairs, &given) {
             say(line);
         }
-        let mb = |b: u64| b as f64 / (1 << 20) as f64;
+        let bytes = super::budget::show_bytes;
         let source = if streamed {
             let held = decode_validation(&mut cache, &paths, &val_pairs)?;
             say(format!(
-                "streaming training images from disk (decoded per batch on worker threads, {} batches ahead): caching all {} at {} would take {:.0} MB, over the {:.0} MB budget (--cache-budget); the {held} validation images are cached",
+                "streaming training images from disk (decoded per batch on worker threads, {} batches ahead): caching the {} at {} would take {}, over the {} budget (--cache-budget); {} cached",
                 stream::DECODE_AHEAD,
-                cache.names.len(),
+                super::count(cache.names.len(), "image", "images"),
                 cfg.size,
-                mb(need),
-                mb(budget)
+                bytes(need),
+                bytes(budget),
+                if held == 1 {
+                    "the 1 validation image is".to_string()
+                } else {
+                    format!("the {held} validation images are")
+                }
             ));
             Source::Streamed(paths)
         } else {
@@ -123,14 +128,14 @@ impl Dataset {
             let of_budget = if budget >= 1 << 60 {
                 "no budget".to_string()
             } else {
-                format!("of the {:.0} MB budget, --cache-budget", mb(budget))
+                format!("of the {} budget, --cache-budget", bytes(budget))
             };
             say(format!(
-                "cached {} images at {} in {:.1} s ({:.0} MB {of_budget})",
-                cache.names.len(),
+                "cached {} at {} in {:.1} s ({} {of_budget})",
+                super::count(cache.names.len(), "image", "images"),
                 cfg.size,
                 started.elapsed().as_secs_f64(),
-                mb(need),
+                bytes(need),
             ));
             Source::Cached
         };
@@ -223,11 +228,11 @@ pub fn split_summary(split: &ImageSplit, fraction: f64) -> Vec<String> {
         )];
     }
     let mut lines = vec![format!(
-        "held out {} of {} images ({} labels) for validation (--val-fraction {fraction}); {} cross labels between held-out and training images left out of both",
+        "held out {} of {} images ({}) for validation (--val-fraction {fraction}); {} between held-out and training images left out of both",
         split.val_images.len(),
         split.images,
-        split.val.len(),
-        split.straddling
+        super::count(split.val.len(), "label", "labels"),
+        super::count(split.straddling, "cross label", "cross labels")
     )];
     if split.val.is_empty() {
         lines.push(format!(
@@ -289,8 +294,13 @@ pub fn data_warnings(train: &[Pair], val: &[Pair], given: &ValLabels) -> Vec<Str
             ));
         } else if shared > 0 {
             lines.push(format!(
-                "warning: {shared} of the {} validation pairs (--val-labels) are also training pairs (the same points of the same images), so validation partly scores what the model trains on: its HDR overstates generalisation, and `best` is chosen on it. Remove those pairs from one of the two, or leave out --val-labels to hold out --val-fraction of the images",
-                val.len()
+                "warning: {shared} of the {} (--val-labels) {} (the same points of the same images), so validation partly scores what the model trains on: its HDR overstates generalisation, and `best` is chosen on it. Remove those pairs from one of the two, or leave out --val-labels to hold out --val-fraction of the images",
+                super::count(val.len(), "validation pair", "validation pairs"),
+                if shared == 1 {
+                    "is also a training pair"
+                } else {
+                    "are also training pairs"
+                }
             ));
         }
     }
@@ -364,7 +374,7 @@ mod tests {
         assert_eq!(w.len(), 1, "{w:?}");
         assert!(
             w[0].starts_with(
-                "warning: 1 of the 2 validation pairs (--val-labels) are also training pairs"
+                "warning: 1 of the 2 validation pairs (--val-labels) is also a training pair ("
             ),
             "{w:?}"
         );

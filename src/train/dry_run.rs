@@ -125,19 +125,21 @@ impl RunPlan {
                 .join(" ")
         };
         let mut out = format!(
-            "dry run: training {} for {} epochs at {}, batch {}\n",
+            "dry run: training {} for {} at {}, batch {}\n",
             if self.mean_teacher {
                 "with mean teacher"
             } else {
                 "without mean teacher (INIT)"
             },
-            self.epochs,
+            super::count(self.epochs, "epoch", "epochs"),
             self.size,
             self.batch
         );
         out += &format!(
-            "labels: {} intra, {} cross; {} validation pairs\n",
-            self.labels_intra, self.labels_cross, self.val_pairs
+            "labels: {} intra, {} cross; {}\n",
+            self.labels_intra,
+            self.labels_cross,
+            super::count(self.val_pairs, "validation pair", "validation pairs")
         );
         out += &format!(
             "image pairs: {} ({} equal, {} unequal); after rebalancing {} per epoch ({} equal, {} unequal)\n",
@@ -146,8 +148,12 @@ impl RunPlan {
         );
         if self.first_epoch > self.epochs {
             out += &format!(
-                "nothing to train: the run has done all {} epochs (pass a larger --epochs to train more)\n",
-                self.epochs
+                "nothing to train: the run has done {} (pass a larger --epochs to train more)\n",
+                if self.epochs == 1 {
+                    "its 1 epoch".to_string()
+                } else {
+                    format!("all {} epochs", self.epochs)
+                }
             );
         } else if self.first_epoch > 1 || self.first_epoch_steps_done > 0 {
             out += &format!(

@@ -83,3 +83,16 @@ pub mod trainer;
 pub fn count(n: usize, one: &str, many: &str) -> String {
     format!("{n} {}", if n == 1 { one } else { many })
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_count_of_one_takes_the_singular() {
+        assert_eq!(super::count(1, "epoch", "epochs"), "1 epoch");
+        assert_eq!(super::count(0, "label", "labels"), "0 labels");
+        assert_eq!(
+            super::count(3, "image pair", "image pairs"),
+            "3 image pairs"
+        );
+    }
+}

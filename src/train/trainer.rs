@@ -180,14 +180,18 @@ impl<'a> Run<'a> {
         let steps_per_epoch = epoch_items.len().div_ceil(cfg.batch);
         if start.epoch < cfg.epochs {
             say(format!(
-            "training {} on {} image pairs ({} per epoch after rebalancing), {} steps per epoch, {} epochs, {}",
-            if cfg.mean_teacher { "with mean teacher" } else { "without mean teacher (INIT)" },
-            ds.train_items.len(),
-            epoch_items.len(),
-            steps_per_epoch,
-            cfg.epochs,
-            cfg.size
-        ));
+                "training {} on {} ({} per epoch after rebalancing), {} per epoch, {}, {}",
+                if cfg.mean_teacher {
+                    "with mean teacher"
+                } else {
+                    "without mean teacher (INIT)"
+                },
+                super::count(ds.train_items.len(), "image pair", "image pairs"),
+                epoch_items.len(),
+                super::count(steps_per_epoch, "step", "steps"),
+                super::count(cfg.epochs, "epoch", "epochs"),
+                cfg.size
+            ));
         }
         let writer = RunWriter::new(dir, cfg, ds.label_files.clone(), ds.val_files.clone());
         Ok(Run {
@@ -350,8 +354,8 @@ pub(super) fn start_fresh(
     if let Some(init) = &cfg.init {
         let r = checkpoint::init_encoder(&mut nets.student_vs, init)?;
         say(format!(
-            "initialised {} tensors from {} ({} ignored)",
-            r.loaded,
+            "initialised {} from {} ({} ignored)",
+            super::count(r.loaded, "tensor", "tensors"),
             init.display(),
             r.ignored.len()
         ));
@@ -398,11 +402,11 @@ fn hdr_text(metrics: Option<&HdrReport>) -> String {
     let pct = |r: Option<f64>| r.map_or("-".into(), |r| format!("{:.1}%", 100.0 * r));
     match metrics {
         Some(m) => format!(
-            "val HDR {} (= {}, ≠ {}) at tau 0.25 on {} pairs",
+            "val HDR {} (= {}, ≠ {}) at tau 0.25 on {}",
             pct(m.table_i.all),
             pct(m.table_i.equal),
             pct(m.table_i.unequal),
-            m.table_i.pairs
+            super::count(m.table_i.pairs, "pair", "pairs")
         ),
         None => "no validation pairs".into(),
     }

@@ -142,6 +142,12 @@ fn streamed_images_and_end_only_checkpoints_train_exactly_like_the_cache() {
         said_streamed.contains("streaming training images"),
         "{said_streamed}"
     );
+    // Sizes in the unit that shows them: 6 images of 32x48 RGB are 27 KB, not "0 MB".
+    assert!(
+        said_streamed
+            .contains("caching the 6 images at 32x48 would take 27 KB, over the 0 B budget"),
+        "{said_streamed}"
+    );
     assert_eq!(cached.epoch_losses.len(), 2);
     assert_eq!(cached.epoch_losses, streamed.epoch_losses);
     assert_eq!(cached.best, streamed.best);
