@@ -148,6 +148,15 @@ fn an_unreadable_image_costs_only_its_own_map(run: &Path, images: &Path, dir: &P
         );
     }
     assert!(!out.join("scene_0000.trav.png").exists());
+    assert!(err.contains("the other 2 images do"), "{err}");
+    // One other image: the singular.
+    std::fs::remove_file(folder.join("scene_0002.png")).unwrap();
+    let o = wrizz(&["predict", "--model", s(run), s(&folder), "-o", s(&out)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("they have no maps; the other image does"),
+        "{err}"
+    );
 }
 
 /// `eval --json` carries the reference test.py's keys, equal to our HDR, HDR= and HDR≠ at each
