@@ -77,6 +77,28 @@ fn train_then_eval_then_predict() {
     assert_eq!(side["size"]["height"], 32);
     assert_eq!(side["variant"], "mean-teacher");
     assert_eq!(side["labels"][0]["sha256"].as_str().unwrap().len(), 64);
+    // best.json says why it holds its epoch: the criterion and the HDR at every tau it compares.
+    let best = sidecar(&run.join("best.json"));
+    let why = &best["best"];
+    assert_eq!(why["criterion"], "reference", "{best}");
+    let taus: Vec<f64> = why["hdr"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{best}"))
+        .iter()
+        .map(|h| h["tau"].as_f64().unwrap())
+        .collect();
+    assert_eq!(taus, [0.01, 0.05, 0.1, 0.25, 0.5]);
+    let lowest = why["hdr"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| h["all"].as_f64().unwrap())
+        .fold(f64::INFINITY, f64::min);
+    assert_eq!(why["score"].as_f64(), Some(lowest), "{best}");
+    assert!(
+        side.get("best").is_none(),
+        "only best.json says why: {side}"
+    );
 
     // Eval: JSON with every non-skipped label scored, and the text tables.
     let n_labels = wrizz::labels::files::load_labels(&[&labels]).unwrap().len() as u64;
@@ -696,6 +718,223 @@ fn dry_run_prints_the_plan_without_training() {
         2,
         "a dry run writes no run directory"
     );
+}
+
+#[test]
+fn a_resume_removes_stale_temp_files_and_a_run_without_last_says_start_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    let stdout = ok(&train_args(&images, &labels, &run, "1"));
+    // One epoch is "1 epoch"; sizes show in a unit that shows them.
+    assert!(
+        stdout.contains(" steps per epoch, 1 epoch, 32x48") && stdout.contains("done: 1 epoch;"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("0 MB"), "{stdout}");
+    // What kill -9 during a checkpoint write leaves: fsio's temp files.
+    let stale = [".wrizz-Qx7pZ2.tmp.safetensors", ".wrizz-Ab3dE5.tmp.json"];
+    for f in stale {
+        std::fs::write(run.join(f), vec![0u8; 4096]).unwrap();
+    }
+    std::fs::write(run.join("keep.txt"), b"mine").unwrap();
+    let mut args = train_args(&images, &labels, &run, "2");
+    args[5] = "--resume";
+    let stdout = ok(&args);
+    assert!(stdout.contains("removed 2 temp files"), "{stdout}");
+    for f in stale {
+        assert!(!run.join(f).exists(), "{f} stayed");
+    }
+    assert!(run.join("keep.txt").exists());
+    assert_eq!(sidecar(&run.join("last.json"))["epoch"], 2);
+
+    // Killed during the first epoch's `last`: only best.* is there.
+    for f in [
+        "last.json",
+        "last.safetensors",
+        "last.student.safetensors",
+        "last.resume.safetensors",
+    ] {
+        std::fs::remove_file(run.join(f)).unwrap();
+    }
+    let err = common::fails(&args);
+    assert!(
+        err.contains("holds only best.safetensors, best.json")
+            && err.contains(&format!("--out {} --overwrite", run.display())),
+        "{err}"
+    );
+}
+
+/// Each option of `wrizz CMD --help`: its flags line, and the text under it.
+fn help_options(cmd: &str) -> Vec<(String, String)> {
+    let help = ok(&[cmd, "--help"]);
+    let mut options: Vec<(String, String)> = vec![];
+    for line in help.lines() {
+        let flag_line = line.starts_with("  -") || line.starts_with("      --");
+        match options.last_mut() {
+            _ if flag_line => options.push((line.trim().to_string(), String::new())),
+            Some(o) if line.starts_with("          ") => {
+                o.1.push_str(line.trim());
+                o.1.push('\n');
+            }
+            _ => {}
+        }
+    }
+    options
+}
+
+/// The long name of a flags line (`-o, --out <RUN_DIR>` -> `--out`).
+fn long_name(flags: &str) -> &str {
+    flags
+        .split([' ', ','])
+        .find(|w| w.starts_with("--"))
+        .unwrap_or(flags)
+}
+
+#[test]
+fn every_flag_has_help_and_every_train_flag_is_in_the_docs_with_its_default() {
+    for cmd in ["train", "bench-train", "eval", "predict"] {
+        for (flags, text) in help_options(cmd) {
+            let first = text.lines().next().unwrap_or("");
+            assert!(
+                !first.is_empty() && !first.starts_with('['),
+                "{cmd} {flags}: no description"
+            );
+        }
+    }
+    let docs =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/training.md"))
+            .unwrap();
+    let table: Vec<&str> = docs
+        .split("## Flags of `wrizz train`")
+        .nth(1)
+        .unwrap()
+        .lines()
+        .skip_while(|l| !l.starts_with('|'))
+        .take_while(|l| l.starts_with('|'))
+        .collect();
+    for (flags, text) in help_options("train") {
+        let name = long_name(&flags);
+        if ["--help", "--version"].contains(&name) {
+            continue;
+        }
+        let row = table
+            .iter()
+            .find(|r| {
+                let cell = r.split('|').nth(1).unwrap_or("");
+                cell.split(['`', ' ', ',', '/', '[', ']'])
+                    .any(|w| w == name)
+            })
+            .unwrap_or_else(|| panic!("{name} is not in the flag table of docs/training.md"));
+        let Some(default) = text
+            .split("[default: ")
+            .nth(1)
+            .and_then(|d| d.split(']').next())
+        else {
+            continue;
+        };
+        // A row of several flags gives their defaults in the same order.
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        let names: Vec<&str> = cells[1]
+            .split(", ")
+            .map(|f| f.trim_matches('`').split(' ').next().unwrap())
+            .collect();
+        let documented = match names.iter().position(|n| *n == name) {
+            Some(i) if names.len() > 1 => cells[2].split(", ").nth(i).unwrap_or(cells[2]),
+            _ => cells[2],
+        };
+        let same = documented == default
+            || matches!(
+                (documented.parse::<f64>(), default.parse::<f64>()),
+                (Ok(a), Ok(b)) if a == b
+            )
+            || (default.contains("plan") && documented.contains("plan"))
+            || (default.contains("half") && documented.contains("half"));
+        assert!(same, "{name}: docs say {documented:?}, --help {default:?}");
+    }
+}
+
+/// `labels` rewritten to `to` with its labels changed by `edit`.
+fn rewrite_labels(labels: &Path, to: &Path, edit: impl Fn(&mut Vec<serde_json::Value>)) {
+    let mut file = sidecar(labels);
+    edit(file["labels"].as_array_mut().unwrap());
+    std::fs::write(to, serde_json::to_vec(&file).unwrap()).unwrap();
+}
+
+#[test]
+fn empty_or_overlapping_validation_and_all_equal_labels_warn_once_on_stderr() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let empty = dir.path().join("empty.json");
+    rewrite_labels(&labels, &empty, |l| l.clear());
+    let equal = dir.path().join("equal.json");
+    rewrite_labels(&labels, &equal, |l| {
+        l.iter_mut().for_each(|x| x["answer"] = 0.into())
+    });
+    let part = dir.path().join("part.json");
+    rewrite_labels(&labels, &part, |l| l.truncate(5));
+
+    // A real run: the warning is on stderr, once, and says what it means.
+    let run = dir.path().join("run");
+    let mut args = train_args(&images, &labels, &run, "1");
+    args.extend(["--val-labels", s(&empty)]);
+    let o = wrizz(&args);
+    let (out, err) = (common::stdout(&o), common::stderr(&o));
+    assert!(o.status.success(), "{out}\n{err}");
+    let warning = "hold no usable pairs";
+    assert_eq!(err.matches(warning).count(), 1, "{err}");
+    assert!(err.contains("`best` is the latest epoch"), "{err}");
+    assert!(!out.contains(warning), "{out}");
+
+    // The others, through dry runs (which load the data as a run does).
+    let cases: [(&Path, &Path, &str); 3] = [
+        (&labels, &labels, "is also a training label file"),
+        (
+            &labels,
+            &part,
+            "5 of the 5 validation pairs (--val-labels) are also training pairs",
+        ),
+        (
+            &equal,
+            &empty,
+            "training labels are \"equal\": a constant map fits them",
+        ),
+    ];
+    for (train, val, said) in cases {
+        let mut args = vec![
+            "train",
+            "--images",
+            s(&images),
+            "--labels",
+            s(train),
+            "--val-labels",
+            s(val),
+            "--dry-run",
+        ];
+        args.extend_from_slice(TINY);
+        let o = wrizz(&args);
+        let err = common::stderr(&o);
+        assert!(o.status.success(), "{err}");
+        assert_eq!(err.matches(said).count(), 1, "{said}: {err}");
+    }
+    // Disjoint validation labels of both kinds: no warning.
+    let rest = dir.path().join("rest.json");
+    rewrite_labels(&labels, &rest, |l| {
+        l.drain(..5);
+    });
+    let mut args = vec![
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&rest),
+        "--val-labels",
+        s(&part),
+        "--dry-run",
+    ];
+    args.extend_from_slice(TINY);
+    let err = common::stderr(&wrizz(&args));
+    assert!(!err.contains("warning: "), "{err}");
 }
 
 /// `bench-train --compare-precision` with `--jobs 2` (the runs in two `wrizz train` children at

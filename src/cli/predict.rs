@@ -32,6 +32,7 @@ pub struct Args {
     /// Also show each heatmap in the terminal (needs the png format).
     #[arg(long)]
     pub show: bool,
+    /// Where to predict: cpu, or cuda (needs a CUDA build of libtorch: make build-cuda).
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     pub device: DeviceChoice,
     /// Inference arithmetic (BatchNorm is folded into the convolutions either way): bf16
@@ -125,9 +126,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .collect();
     if !unreadable.is_empty() {
         anyhow::bail!(
-            "{}\nthey have no maps; the other {} images do",
+            "{}\nthey have no maps; {}",
             crate::images::unreadable_report(&unreadable, done.len()),
-            done.len() - unreadable.len()
+            match done.len() - unreadable.len() {
+                0 => "there were no other images".to_string(),
+                1 => "the other image does".to_string(),
+                n => format!("the other {n} images do"),
+            }
         );
     }
     Ok(())

@@ -164,7 +164,7 @@ impl<'a> Run<'a> {
             Some(_) => None,
         };
         let ds = Dataset::prepare(cfg, say)?;
-        let claim = dir.create()?;
+        let claim = dir.create(say)?;
         if !cfg.resume {
             say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
         }
@@ -180,14 +180,18 @@ impl<'a> Run<'a> {
         let steps_per_epoch = epoch_items.len().div_ceil(cfg.batch);
         if start.epoch < cfg.epochs {
             say(format!(
-            "training {} on {} image pairs ({} per epoch after rebalancing), {} steps per epoch, {} epochs, {}",
-            if cfg.mean_teacher { "with mean teacher" } else { "without mean teacher (INIT)" },
-            ds.train_items.len(),
-            epoch_items.len(),
-            steps_per_epoch,
-            cfg.epochs,
-            cfg.size
-        ));
+                "training {} on {} ({} per epoch after rebalancing), {} per epoch, {}, {}",
+                if cfg.mean_teacher {
+                    "with mean teacher"
+                } else {
+                    "without mean teacher (INIT)"
+                },
+                super::count(ds.train_items.len(), "image pair", "image pairs"),
+                epoch_items.len(),
+                super::count(steps_per_epoch, "step", "steps"),
+                super::count(cfg.epochs, "epoch", "epochs"),
+                cfg.size
+            ));
         }
         let writer = RunWriter::new(dir, cfg, ds.label_files.clone(), ds.val_files.clone());
         Ok(Run {
@@ -305,11 +309,12 @@ impl<'a> Run<'a> {
             .map_or(f64::INFINITY, |v| self.cfg.best_by.score(v));
         let save = self.cfg.checkpoint_each_epoch || epoch + 1 == self.cfg.epochs;
         if metrics.is_none() || self.cfg.best_by.improves(score, self.best_score) {
+            let why = self.cfg.best_by.choice(scored.as_deref(), self.best_score);
             self.best_score = score;
             // A validated best is saved when it happens: a later epoch can't bring it back.
             if save || metrics.is_some() {
                 self.writer
-                    .save_best(&self.nets, epoch + 1, mean_loss, metrics.clone())?;
+                    .save_best(&self.nets, epoch + 1, mean_loss, metrics.clone(), why)?;
             }
             summary.best = metrics.clone();
         }
@@ -349,8 +354,8 @@ pub(super) fn start_fresh(
     if let Some(init) = &cfg.init {
         let r = checkpoint::init_encoder(&mut nets.student_vs, init)?;
         say(format!(
-            "initialised {} tensors from {} ({} ignored)",
-            r.loaded,
+            "initialised {} from {} ({} ignored)",
+            super::count(r.loaded, "tensor", "tensors"),
             init.display(),
             r.ignored.len()
         ));
@@ -397,11 +402,11 @@ fn hdr_text(metrics: Option<&HdrReport>) -> String {
     let pct = |r: Option<f64>| r.map_or("-".into(), |r| format!("{:.1}%", 100.0 * r));
     match metrics {
         Some(m) => format!(
-            "val HDR {} (= {}, ≠ {}) at tau 0.25 on {} pairs",
+            "val HDR {} (= {}, ≠ {}) at tau 0.25 on {}",
             pct(m.table_i.all),
             pct(m.table_i.equal),
             pct(m.table_i.unequal),
-            m.table_i.pairs
+            super::count(m.table_i.pairs, "pair", "pairs")
         ),
         None => "no validation pairs".into(),
     }
