@@ -105,6 +105,7 @@ pub fn lock_dir(dir: &Path, what: &str) -> Result<DirLock> {
 
 // The shared steps: temp file (mode 0666 before the umask), `fill`, fsync, rename, fsync dir.
 fn replace_with(path: &Path, fill: impl FnOnce(&std::fs::File, &Path) -> Result<()>) -> Result<()> {
+    refuse_special(path)?;
     let dir = parent_dir(path);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let suffix = match path.extension() {
@@ -134,9 +135,85 @@ fn replace_with(path: &Path, fill: impl FnOnce(&std::fs::File, &Path) -> Result<
     Ok(())
 }
 
+/// An existing output that is not a regular file (a device such as /dev/null, a pipe, a folder)
+/// is refused: the rename would replace it with a file.
+fn refuse_special(path: &Path) -> Result<()> {
+    let Ok(meta) = std::fs::metadata(path) else {
+        return Ok(());
+    };
+    if meta.is_file() {
+        return Ok(());
+    }
+    let kind = special_kind(&meta.file_type());
+    anyhow::bail!(
+        "{} is {kind}, not a regular file: wrizz writes an output by replacing the file, which \
+         would replace it; give the path of a file (to discard the output, write it into a \
+         temporary folder)",
+        path.display()
+    )
+}
+
+fn special_kind(t: &std::fs::FileType) -> &'static str {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if t.is_char_device() {
+            return "a character device";
+        }
+        if t.is_block_device() {
+            return "a block device";
+        }
+        if t.is_fifo() {
+            return "a named pipe";
+        }
+        if t.is_socket() {
+            return "a socket";
+        }
+    }
+    if t.is_dir() {
+        "a folder"
+    } else {
+        "not a file"
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_output_that_is_a_device_pipe_or_folder_is_refused_and_left_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("pipe");
+        let made = std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap();
+        assert!(made.success());
+        // /dev/null through a link: were the check to fail, the rename would replace the link,
+        // never the device itself.
+        let null = dir.path().join("null");
+        std::os::unix::fs::symlink("/dev/null", &null).unwrap();
+        for (target, kind) in [
+            (null.as_path(), "a character device"),
+            (fifo.as_path(), "a named pipe"),
+            (dir.path(), "a folder"),
+        ] {
+            let e = write_atomic(target, b"x").unwrap_err().to_string();
+            assert!(e.contains(kind) && e.contains("not a regular file"), "{e}");
+        }
+        use std::os::unix::fs::FileTypeExt;
+        assert!(std::fs::metadata(&null)
+            .unwrap()
+            .file_type()
+            .is_char_device());
+        assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo());
+        // A regular file, or none, is written as before.
+        let file = dir.path().join("out.json");
+        write_atomic(&file, b"1").unwrap();
+        write_atomic(&file, b"2").unwrap();
+        assert_eq!(std::fs::read(&file).unwrap(), b"2");
+    }
 
     #[test]
     fn a_locked_directory_refuses_a_second_claim_until_released() {

@@ -514,6 +514,18 @@ fn select_random_adds_a_round_within_the_limits() {
         "2",
     ]));
     assert!(e.contains("--random-mix"), "{e}");
+    // A share of random pairs means nothing in a random round, or in a plain plan.
+    let e = fails_owned(&with(&[
+        "--select",
+        "random",
+        "--budget",
+        "5",
+        "--random-mix",
+        "0.5",
+    ]));
+    assert!(e.contains("draws every pair at random already"), "{e}");
+    let e = fails_owned(&with(&["--random-mix", "0.5"]));
+    assert!(e.contains("--select"), "{e}");
     let e = fails_owned(&with(&["--budget", "5"]));
     assert!(e.contains("--select"), "{e}");
     assert_eq!(std::fs::read(&plan_path).unwrap(), before);

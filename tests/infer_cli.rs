@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{ok, s, wrizz};
+use common::{ok, s, stderr, wrizz};
 use std::path::Path;
 use wrizz::labels::plan::PlanSettings;
 
@@ -157,6 +157,21 @@ fn an_unreadable_image_costs_only_its_own_map(run: &Path, images: &Path, dir: &P
         !o.status.success() && err.contains("they have no maps; the other image does"),
         "{err}"
     );
+    // A missing image among the paths given is skipped the same way; the others get maps.
+    let out = dir.join("out-missing");
+    let gone = folder.join("gone.png");
+    let o = wrizz(&[
+        "predict",
+        "--model",
+        s(run),
+        s(&folder.join("scene_0001.png")),
+        s(&gone),
+        "-o",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("gone.png"), "{err}");
+    assert!(out.join("scene_0001.trav.png").exists(), "{err}");
 }
 
 /// `eval --json` carries the reference test.py's keys, equal to our HDR, HDR= and HDR≠ at each
@@ -289,6 +304,51 @@ fn predict_keeps_subfolders_and_refuses_clashing_names() {
     );
 }
 
+#[test]
+fn show_draws_nothing_where_standard_output_is_not_a_terminal() {
+    // Before, --show sent a terminal query into the pipe and waited for an answer forever.
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    let img = dir.path().join("one.png");
+    common::write_png(&img, 48, 32, 3);
+    let out = dir.path().join("shown");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args([
+            "predict",
+            "--model",
+            s(&model),
+            s(&img),
+            "-o",
+            s(&out),
+            "--show",
+        ])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while child.try_wait().unwrap().is_none() {
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("predict --show still runs after 120 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let o = child.wait_with_output().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+    );
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        !stdout.contains('\x1b'),
+        "escape codes in a pipe: {stdout:?}"
+    );
+    assert!(stderr.contains("not a terminal"), "{stderr}");
+    assert!(out.join("one.heatmap.png").exists());
+}
+
 /// `wrizz predict --model MODEL` on one small image in `dir`: its stderr, the run failing.
 fn predict_fails(dir: &Path, model: &Path) -> String {
     let img = dir.join("one.png");
@@ -387,4 +447,29 @@ fn a_model_with_an_extra_tensor_is_refused_naming_it() {
         err.contains("1 tensors the model does not have") && err.contains("extra.weight"),
         "{err}"
     );
+}
+
+#[test]
+fn eval_refuses_table_iv_flags_without_tiers() {
+    // They were accepted and ignored: no maps written, exit 0.
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    for flag in ["--save-maps", "--masks"] {
+        let o = wrizz(&[
+            "eval",
+            "--model",
+            s(&model),
+            "--labels",
+            "labels.json",
+            flag,
+            s(dir.path()),
+        ]);
+        let err = stderr(&o);
+        // A usage error: Table IV's flags go with --tiers, not with --labels.
+        assert_eq!(o.status.code(), Some(2), "{flag}: {err}");
+        assert!(
+            err.contains(flag) && err.contains("cannot be used with"),
+            "{flag}: {err}"
+        );
+    }
 }

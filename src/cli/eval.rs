@@ -18,7 +18,7 @@ pub struct Args {
     #[command(flatten)]
     pub images: ImagesArgs,
     /// Label shards, directories of shards or merged label files to score against.
-    #[arg(long, value_name = "FILE", num_args = 1.., required_unless_present = "tiers")]
+    #[arg(long, value_name = "FILE", num_args = 1.., required_unless_present = "tier_map")]
     pub labels: Vec<PathBuf>,
     /// Table IV against class masks instead (`--tiers MAP` and its flags).
     #[command(flatten)]

@@ -8,22 +8,51 @@ use std::path::PathBuf;
 #[derive(clap::Args, Debug)]
 pub struct TierArgs {
     /// Score tiers against class masks instead of HDR on labels (Table IV): a tier map file or
-    /// built-in name (rugd, ycor). Needs --masks; W-RIZZ models need --train-images and
-    /// --train-masks for their cutoffs.
-    #[arg(long, value_name = "MAP", conflicts_with = "labels")]
+    /// built-in name (rugd, ycor, ycor-ranked). Needs --masks; W-RIZZ models need
+    /// --train-images and --train-masks for their cutoffs.
+    // Not the id "tiers", which is also the name of the flattened field in `eval`.
+    #[arg(
+        long = "tiers",
+        id = "tier_map",
+        value_name = "MAP",
+        conflicts_with = "labels"
+    )]
     pub tiers: Option<PathBuf>,
+    // Each also conflicts with --labels: clap drops a `requires` whose target conflicts with an
+    // argument given, so `--labels L --save-maps D` passed and ignored the maps.
     /// With --tiers: the masks of the test images (--images).
-    #[arg(long, value_name = "DIR", requires = "tiers")]
+    #[arg(
+        long,
+        value_name = "DIR",
+        requires = "tier_map",
+        conflicts_with = "labels"
+    )]
     pub masks: Option<PathBuf>,
     /// With --tiers: training images, where W-RIZZ models' score cutoffs between tiers come from.
-    #[arg(long, value_name = "DIR", requires = "tiers", requires = "train_masks")]
+    #[arg(
+        long,
+        value_name = "DIR",
+        requires = "tier_map",
+        requires = "train_masks",
+        conflicts_with = "labels"
+    )]
     pub train_images: Option<PathBuf>,
     /// With --tiers: the masks of --train-images.
-    #[arg(long, value_name = "DIR", requires = "train_images")]
+    #[arg(
+        long,
+        value_name = "DIR",
+        requires = "train_images",
+        conflicts_with = "labels"
+    )]
     pub train_masks: Option<PathBuf>,
     /// With --tiers: write each model's predicted tiers as DIR/<model name>/<image stem>.png
     /// (8-bit grey at the mask's resolution: value = tier, 255 = ignored pixel).
-    #[arg(long, value_name = "DIR", requires = "tiers")]
+    #[arg(
+        long,
+        value_name = "DIR",
+        requires = "tier_map",
+        conflicts_with = "labels"
+    )]
     pub save_maps: Option<PathBuf>,
 }
 

@@ -87,9 +87,10 @@ pub struct Args {
     /// A trained run directory (or checkpoint) from `wrizz train`, for --select active.
     #[arg(long, value_name = "RUN")]
     pub model: Option<PathBuf>,
-    /// Share of an active round drawn at random, so the labels stay representative.
-    #[arg(long, value_name = "F", default_value_t = crate::labels::plan::DEFAULT_RANDOM_MIX)]
-    pub random_mix: f64,
+    /// Share of an active round drawn at random, so the labels stay representative
+    /// [default: 0.25]. Only with --select active.
+    #[arg(long, value_name = "F", requires = "select")]
+    pub random_mix: Option<f64>,
     /// Labels so far, to fit how sharply the annotators answer (shards, folders of shards,
     /// labels files) [default: the label files the --model run trained on, if still there].
     #[arg(long, value_name = "FILE", num_args = 1..)]
@@ -267,11 +268,16 @@ fn check_round_flags(args: &Args, select: Select) -> Result<()> {
     if args.budget == Some(0) {
         bail!("--budget must be at least 1 (the number of pairs to add this round)");
     }
-    if !(0.0..=1.0).contains(&args.random_mix) {
-        bail!(
-            "--random-mix must be between 0 and 1, got {}",
-            args.random_mix
-        );
+    if let Some(mix) = args.random_mix {
+        if !(0.0..=1.0).contains(&mix) {
+            bail!("--random-mix must be between 0 and 1, got {mix}");
+        }
+        if select == Select::Random {
+            bail!(
+                "--random-mix is the share of an active round drawn at random; --select random \
+                 draws every pair at random already: drop it, or use --select active"
+            );
+        }
     }
     if select == Select::Active && !cfg!(feature = "train") {
         bail!(
@@ -338,7 +344,8 @@ fn run_round(
                 model,
                 &labels,
                 budget,
-                args.random_mix,
+                args.random_mix
+                    .unwrap_or(crate::labels::plan::DEFAULT_RANDOM_MIX),
                 seed,
             )?
         }

@@ -53,12 +53,36 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
     anyhow::bail!(super::train::NO_TRAIN_FEATURE)
 }
 
+/// How `--show` can draw here: Err(why not) when standard output is not a terminal or the
+/// terminal cannot draw (TERM unset or dumb); else whether to use kitty and iTerm2 images, from
+/// the environment only. viuer would otherwise query the terminal and wait for an answer with
+/// no time limit, which a silent terminal never gives.
+#[cfg(any(feature = "train", test))]
+fn show_mode(
+    stdout_is_terminal: bool,
+    env: &crate::tui::graphics::detect::TermEnv,
+) -> Result<(bool, bool), &'static str> {
+    if !stdout_is_terminal {
+        return Err("standard output is not a terminal");
+    }
+    let term = env.term.as_deref().unwrap_or("");
+    if term.is_empty() || term == "dumb" {
+        return Err("the terminal (TERM unset or dumb) cannot draw images");
+    }
+    let program = env.term_program.as_deref().unwrap_or("");
+    let kitty = !env.is_multiplexer() && (term.contains("kitty") || program == "ghostty");
+    let iterm = !env.is_multiplexer() && matches!(program, "iTerm.app" | "WezTerm");
+    Ok((kitty, iterm))
+}
+
 /// Draws a heatmap in the terminal (`--show`).
 #[cfg(feature = "train")]
-fn show(heatmap: &std::path::Path) -> anyhow::Result<()> {
+fn show(heatmap: &std::path::Path, (use_kitty, use_iterm): (bool, bool)) -> anyhow::Result<()> {
     let conf = viuer::Config {
         absolute_offset: false,
         width: Some(60),
+        use_kitty,
+        use_iterm,
         ..Default::default()
     };
     let img = image::open(heatmap)?;
@@ -76,6 +100,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.show && !outputs.png {
         anyhow::bail!("--show shows the heatmap PNG: add png to --format (e.g. --format png,npy)");
     }
+    let shows = match show_mode(
+        std::io::IsTerminal::is_terminal(&std::io::stdout()),
+        &crate::tui::graphics::detect::TermEnv::from_env(),
+    ) {
+        Ok(mode) => args.show.then_some(mode),
+        Err(why) => {
+            if args.show {
+                eprintln!("note: --show draws nothing: {why} (the heatmap PNGs are written)");
+            }
+            None
+        }
+    };
     let device = args.device.resolve()?;
     let files = crate::train::predict::inputs(&args.images)?;
     let model = crate::train::checkpoint::load(&args.model, device)?;
@@ -110,8 +146,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 written.push(n.display().to_string());
             }
             bar.suspend(|| println!("{} -> {}", w.source.display(), written.join(", ")));
-            if let (true, Some(p), Ok(())) = (args.show, &w.png, &shown) {
-                shown = bar.suspend(|| show(&p.heatmap));
+            if let (Some(mode), Some(p), Ok(())) = (shows, &w.png, &shown) {
+                shown = bar.suspend(|| show(&p.heatmap, mode));
             }
         },
     )?;
@@ -136,4 +172,38 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tui::graphics::detect::TermEnv;
+
+    #[test]
+    fn show_draws_only_on_a_terminal_and_queries_none() {
+        let env = |term: Option<&str>, program: Option<&str>, tmux: bool| TermEnv {
+            tmux,
+            term: term.map(String::from),
+            term_program: program.map(String::from),
+        };
+        let xterm = env(Some("xterm-256color"), None, false);
+        assert!(show_mode(false, &xterm)
+            .unwrap_err()
+            .contains("not a terminal"));
+        assert!(show_mode(true, &env(None, None, false)).is_err());
+        assert!(show_mode(true, &env(Some("dumb"), None, false)).is_err());
+        assert_eq!(show_mode(true, &xterm), Ok((false, false)));
+        assert_eq!(
+            show_mode(true, &env(Some("xterm-kitty"), None, false)),
+            Ok((true, false))
+        );
+        assert_eq!(
+            show_mode(true, &env(Some("xterm-kitty"), None, true)),
+            Ok((false, false))
+        );
+        assert_eq!(
+            show_mode(true, &env(Some("xterm-256color"), Some("iTerm.app"), false)),
+            Ok((false, true))
+        );
+    }
 }

@@ -125,7 +125,9 @@ pub fn inputs(paths: &[PathBuf]) -> Result<Vec<Input>> {
                     name: name.to_string(),
                 });
             }
-        } else if p.is_file() {
+        } else if p.is_file() || crate::images::is_image_path(p) {
+            // A missing image file is skipped and reported like a corrupt one, so one typo
+            // among many paths costs only its own map; a missing folder stops the run.
             found.push(Input::file(p));
         } else {
             anyhow::bail!("{}: no such image or directory", p.display());
