@@ -78,6 +78,7 @@ fn write_shards(dir: &Path, total: usize) {
                     pair: l.pair,
                     annotator: annotator.clone(),
                     time: l.time,
+                    repeat: None,
                 })));
             }
         }

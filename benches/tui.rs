@@ -139,7 +139,10 @@ fn label_session(
         utc: now_utc(),
     };
     let n = pairs.len();
-    let mut state = State::new("bench", pairs, 0, &clock()).drawn_with(mode, graphics);
+    // Keys come on the bench's clock, not a person's: no minimum view time (MIN_VIEW_MS).
+    let mut state = State::new("bench", pairs, 0, &clock())
+        .answering_unseen()
+        .drawn_with(mode, graphics);
     let mut background = Background::new(expected, graphics, 2);
     if loupe {
         state.update(Action::ToggleLoupe, &clock());

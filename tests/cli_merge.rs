@@ -38,6 +38,7 @@ fn setup(root: &Path) -> Plan {
         pair: plan.pairs[0].id.clone(),
         annotator: "ann".into(),
         time: "2026-12-13T06:01:00.000Z".into(),
+        repeat: None,
     }))
     .unwrap();
     let mut bob = ShardWriter::create(&shards, "bob").unwrap();

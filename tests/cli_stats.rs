@@ -196,6 +196,7 @@ fn a_repeat_answer_in_the_same_shard_keeps_the_first_and_undo_takes_the_latest()
             pair: plan.pairs[0].id.clone(),
             annotator: "ann".into(),
             time: "2026-12-13T10:00:20.000Z".into(),
+            repeat: None,
         })
     };
     let effective = |path: &Path| -> Vec<(i8, bool)> {

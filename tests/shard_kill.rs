@@ -47,6 +47,7 @@ fn append_records(dir: &Path, annotator: &str, count: u64, out: &mut impl Write)
                 pair,
                 annotator: annotator.into(),
                 time: now_utc(),
+                repeat: None,
             }),
             _ => Record::Label(PairLabel {
                 pair: PairId::of(

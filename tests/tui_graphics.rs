@@ -136,6 +136,8 @@ impl Session {
     }
 
     fn key(&mut self, k: &str) {
+        // The labeler takes no answer within 150 ms of a pair coming into view.
+        std::thread::sleep(Duration::from_millis(200));
         self.keys.write_all(k.as_bytes()).unwrap();
     }
 

@@ -259,6 +259,10 @@ pub struct Retraction {
     pub pair: PairId,
     pub annotator: String,
     pub time: String,
+    /// Which answer it withdraws: the repeat answer (true) or the first (false). Absent (in
+    /// shards written before it existed): the latest of the two.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub repeat: Option<bool>,
 }
 
 /// One line of a shard.

@@ -734,6 +734,7 @@ mod tests {
                 pair: lab(2, None, "", T0).pair,
                 annotator: "alice".into(),
                 time: t(6),
+                repeat: None,
             }))
             .unwrap();
         alice

@@ -341,10 +341,15 @@ fn effective_indices(records: &[Record]) -> (Vec<bool>, Vec<usize>) {
                 below[i] = std::mem::replace(t, i);
             }
             Record::Retract(r) => {
-                // The latest label of the pair and annotator, first answer or repeat.
+                // The latest label of the pair and annotator of the answer it names (first or
+                // repeat); of either when it names none (shards from before the field).
                 let key = |repeat| (r.pair.0.as_str(), r.annotator.as_str(), repeat);
                 let latest = |repeat| top.get(&key(repeat)).copied().filter(|&t| t != NONE);
-                match latest(false).max(latest(true)) {
+                let target = match r.repeat {
+                    Some(repeat) => latest(repeat),
+                    None => latest(false).max(latest(true)),
+                };
+                match target {
                     Some(t) => {
                         let repeat = matches!(&records[t], Record::Label(l) if l.repeat);
                         top.insert(key(repeat), below[t]);
@@ -446,6 +451,7 @@ mod tests {
             pair: l.pair.clone(),
             annotator: l.annotator.clone(),
             time: "2026-12-13T06:00:01.000Z".into(),
+            repeat: None,
         })
     }
 
@@ -573,6 +579,45 @@ mod tests {
             crate::labels::files::read_labels_file(&json).unwrap(),
             vec![label(1, 1, "ann")]
         );
+    }
+
+    #[test]
+    fn a_retraction_naming_the_first_answer_leaves_the_repeat_answer() {
+        let first = label(1, -1, "ann");
+        let mut repeat = label(1, 1, "ann");
+        repeat.repeat = true;
+        let relabel = label(1, 0, "ann");
+        let withdraw = |which: Option<bool>| {
+            let Record::Retract(mut r) = retract(&first) else {
+                unreachable!()
+            };
+            r.repeat = which;
+            Record::Retract(r)
+        };
+        let recs = |which| {
+            vec![
+                Record::Label(first.clone()),
+                Record::Label(repeat.clone()),
+                withdraw(which),
+                Record::Label(relabel.clone()),
+            ]
+        };
+        let (eff, _) = apply_retractions(recs(Some(false)));
+        assert_eq!(eff.len(), 2);
+        assert!(eff.contains(&repeat) && eff.contains(&relabel));
+        // Naming none (older shards): the latest of the two goes, the repeat here.
+        let (eff, _) = apply_retractions(recs(None));
+        assert!(!eff.contains(&repeat) && eff.contains(&relabel));
+        // The field survives a shard line round trip, and is absent when unnamed.
+        for which in [Some(false), Some(true), None] {
+            let line = line::encode_record(&withdraw(which));
+            assert_eq!(
+                String::from_utf8_lossy(&line).contains("\"repeat\""),
+                which.is_some()
+            );
+            let back = line::decode_record(&line[..line.len() - 1]).unwrap();
+            assert_eq!(back, withdraw(which));
+        }
     }
 
     #[test]

@@ -27,6 +27,11 @@ pub fn too_small(width: u16, height: u16) -> bool {
     width < MIN_WIDTH || height < MIN_HEIGHT
 }
 
+/// The least time a pair is in full view (shown, both pictures decoded) before an answer counts.
+/// Nobody judges a pair faster; keys that come quicker were typed ahead, held down and
+/// repeating, or bunched up by a stalled connection, and would label pairs unseen.
+pub const MIN_VIEW_MS: u64 = 150;
+
 /// The time as `update` needs it, given by the caller so tests can fake it.
 #[derive(Clone, Debug)]
 pub struct Clock {
@@ -151,6 +156,8 @@ pub struct State {
     view: View,
     /// When the pair on screen appeared (Clock::ms).
     shown_at_ms: u64,
+    /// When the pair on screen came into full view: shown, and its pictures decoded.
+    visible_at_ms: u64,
     started_ms: u64,
     /// Plan pairs this annotator had done before this session.
     done_before: usize,
@@ -202,6 +209,7 @@ impl State {
             history: Vec::new(),
             view: View::Next,
             shown_at_ms: clock.ms,
+            visible_at_ms: clock.ms,
             started_ms: clock.ms,
             done_before,
             total,
@@ -221,8 +229,9 @@ impl State {
         }
     }
 
-    /// The same state, taking answers before the pair's images arrive: for tests and benches
-    /// of the logic alone, which feed no images. A labeling session never does this.
+    /// The same state, taking answers before the pair's images arrive and however soon after
+    /// it appears (`MIN_VIEW_MS`): for tests and benches of the logic alone, which feed no
+    /// images and no real time. A labeling session never does this.
     pub fn answering_unseen(mut self) -> Self {
         self.answers_need_pictures = false;
         self
@@ -410,17 +419,21 @@ impl State {
         })
     }
 
-    fn retraction(&self, pair: &PlannedPair, clock: &Clock) -> Record {
+    /// Withdraws this annotator's latest first answer to `pair`, or with `repeat` its latest
+    /// repeat answer: always named, so re-labeling a first answer never withdraws the repeat.
+    fn retraction(&self, pair: &PlannedPair, repeat: bool, clock: &Clock) -> Record {
         Record::Retract(Retraction {
             pair: pair.id.clone(),
             annotator: self.annotator.clone(),
             time: clock.utc.clone(),
+            repeat: Some(repeat),
         })
     }
 
     fn show(&mut self, view: View, clock: &Clock) {
         self.view = view;
         self.shown_at_ms = clock.ms;
+        self.visible_at_ms = clock.ms;
     }
 
     /// The one state transition. Returns what the run loop must do, in order.
@@ -435,7 +448,11 @@ impl State {
             Event::ImageReady(name, slot) => {
                 let wanted = self.wanted_images(LOOKAHEAD).contains(&name);
                 if wanted {
+                    let was_loading = self.loading_image().is_some();
                     self.set_image(&name, slot);
+                    if was_loading && self.loading_image().is_none() {
+                        self.visible_at_ms = clock.ms;
+                    }
                 }
                 wanted
             }
@@ -539,6 +556,13 @@ impl State {
                 ));
                 return vec![];
             }
+            // Nor a skip or a judgement quicker than anyone looks: keys typed ahead or held.
+            if clock.ms.saturating_sub(self.visible_at_ms) < MIN_VIEW_MS {
+                self.message = Some(format!(
+                    "key not taken: the pair was on screen under {MIN_VIEW_MS} ms (typed ahead, or a key held down?)"
+                ));
+                return vec![];
+            }
         }
         match self.view {
             View::Next => {
@@ -580,7 +604,7 @@ impl State {
                 }
                 let (pair, repeat) = (old.pair.clone(), old.repeat);
                 let effects = vec![
-                    Effect::Append(self.retraction(&pair, clock)),
+                    Effect::Append(self.retraction(&pair, repeat, clock)),
                     Effect::Append(self.label_record(&pair, answer, repeat, clock)),
                 ];
                 // The changed answer is this session's latest label now: it moves to the end
@@ -604,7 +628,7 @@ impl State {
             self.message = Some("nothing to undo this session".into());
             return vec![];
         };
-        let record = self.retraction(&last.pair, clock);
+        let record = self.retraction(&last.pair, last.repeat, clock);
         let mut effects = vec![Effect::Append(record)];
         if self.claims {
             effects.push(Effect::ReopenClaim(self.key_of(&last.pair, last.repeat)));

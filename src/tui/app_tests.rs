@@ -233,6 +233,77 @@ fn a_pair_still_loading_takes_no_judgement_only_a_skip() {
 }
 
 #[test]
+fn relabeling_a_first_answer_leaves_its_repeat_answer_standing() {
+    let pairs: Vec<PlannedPair> = (0..2)
+        .map(|i| {
+            let mut p = pair(i, false);
+            p.repeat = true;
+            p
+        })
+        .collect();
+    let mut s = State::new("me", pairs.clone(), 0, &at(0)).answering_unseen();
+    let mut records = Vec::new();
+    let mut press = |s: &mut State, key: Action, ms: u64| {
+        let fx = s.update(key, &at(ms));
+        records.extend(appended(&fx).into_iter().cloned());
+    };
+    // Both first answers, then the first pair's repeat: A, A, then B as its repeat.
+    press(&mut s, A, 10);
+    press(&mut s, A, 20);
+    assert!(s.pending().next().unwrap().repeat);
+    press(&mut s, B, 30);
+    // Back to the first pair's first answer, and change it.
+    for ms in [40, 41, 42] {
+        press(&mut s, Action::Back, ms);
+    }
+    assert_eq!(s.view(), View::Review(0));
+    press(&mut s, EQ, 50);
+    let Some(Record::Retract(r)) = records.iter().rev().nth(1) else {
+        panic!("{records:?}")
+    };
+    assert_eq!(r.repeat, Some(false), "it names the first answer");
+    let (effective, _) = crate::labels::shard::apply_retractions(records.clone());
+    let of_first: Vec<_> = effective
+        .iter()
+        .filter(|l| l.pair == pairs[0].id)
+        .map(|l| (l.repeat, l.answer))
+        .collect();
+    assert!(
+        of_first.contains(&(false, Answer::Ordinal(Ordinal::Equal))),
+        "{of_first:?}"
+    );
+    assert!(
+        of_first.contains(&(true, Answer::Ordinal(Ordinal::BMore))),
+        "{of_first:?}"
+    );
+    assert_eq!(of_first.len(), 2);
+}
+
+#[test]
+fn keys_quicker_than_anyone_looks_are_not_taken() {
+    let mut s = State::new("me", (0..3).map(|i| pair(i, false)).collect(), 0, &at(0));
+    let picture = || {
+        ImageSlot::Ready(Arc::new(crate::tui::halfblock::Picture::new(
+            image::RgbImage::new(10, 10),
+        )))
+    };
+    // The first pair's picture arrives at 1000 ms: it is in full view from then.
+    s.update(Event::ImageReady("img0.png".into(), picture()), &at(1000));
+    s.update(Event::ImageReady("img1.png".into(), picture()), &at(1000));
+    assert!(appended(&s.update(B, &at(1000 + MIN_VIEW_MS - 1))).is_empty());
+    assert!(s.message.as_deref().unwrap().contains("key not taken"));
+    assert_eq!(appended(&s.update(B, &at(1000 + MIN_VIEW_MS))).len(), 1);
+    // A key held down: the repeats that follow within the next pair's first moments, skips
+    // too, label nothing.
+    let t = 1000 + MIN_VIEW_MS;
+    for (i, key) in [B, B, Action::Answer(Answer::Skip)].into_iter().enumerate() {
+        assert!(appended(&s.update(key, &at(t + 30 * (i as u64 + 1)))).is_empty());
+    }
+    assert_eq!(s.shown().unwrap().pair.a.image, "img1.png");
+    assert_eq!(appended(&s.update(A, &at(t + MIN_VIEW_MS))).len(), 1);
+}
+
+#[test]
 fn a_terminal_too_small_to_show_a_pair_takes_only_quit() {
     let mut s = state(3);
     let first = s.shown().unwrap().pair.id.clone();

@@ -179,6 +179,8 @@ mod tests {
             if state.shown().is_none() {
                 break;
             }
+            // As a person would: a moment to look (MIN_VIEW_MS).
+            std::thread::sleep(Duration::from_millis(crate::tui::app::MIN_VIEW_MS + 10));
             let action = Action::Answer(Answer::Ordinal(Ordinal::BMore));
             let effects = state.update(action, &clock());
             assert!(

@@ -130,6 +130,7 @@ pub(crate) mod tests {
             pair: p.id.clone(),
             annotator: who.into(),
             time: "2026-12-13T06:00:01.000Z".into(),
+            repeat: None,
         })
     }
 

@@ -88,6 +88,8 @@ impl Tmux {
     /// decoded: as a person would, since the labeler takes no judgement of a pair still loading.
     pub fn keys(&self, name: &str, key: &str) {
         self.wait_for(name, "the pictures to load", |s| !s.contains("loading "));
+        // The labeler takes no key within MIN_VIEW_MS of a pair coming into view.
+        std::thread::sleep(Duration::from_millis(200));
         self.cmd(&["send-keys", "-t", name, key]);
     }
 }

@@ -37,6 +37,8 @@ struct RetractLineOut<'a> {
     pair: &'a PairId,
     annotator: &'a str,
     time: &'a str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    repeat: Option<bool>,
 }
 
 /// Any line, as read: one flat struct (no serde tagging or flattening, which buffer every line
@@ -58,8 +60,9 @@ struct LineIn {
     time: String,
     #[serde(default)]
     shown_ms: Option<u64>,
+    /// A label's, or which answer a retraction withdraws (absent: the latest).
     #[serde(default)]
-    repeat: bool,
+    repeat: Option<bool>,
 }
 
 /// The JSON line (with its `\n`) for a record.
@@ -84,6 +87,7 @@ pub fn encode_record(record: &Record) -> Vec<u8> {
             pair: &r.pair,
             annotator: &r.annotator,
             time: &r.time,
+            repeat: r.repeat,
         }),
     }
     .expect("label records always serialize");
@@ -116,13 +120,14 @@ pub fn decode_record(line: &[u8]) -> std::result::Result<Record, String> {
                 annotator: raw.annotator,
                 time: raw.time,
                 shown_ms: raw.shown_ms.ok_or_else(|| missing("shown_ms"))?,
-                repeat: raw.repeat,
+                repeat: raw.repeat.unwrap_or(false),
             })
         }
         Op::Retract => Record::Retract(Retraction {
             pair: raw.pair,
             annotator: raw.annotator,
             time: raw.time,
+            repeat: raw.repeat,
         }),
     };
     validate_record(&record).map_err(|e| e.to_string())?;

@@ -64,6 +64,7 @@ impl State {
                 self.pending[0].claimed = true;
                 // The pair appears now: its time on screen starts here.
                 self.shown_at_ms = clock.ms;
+                self.visible_at_ms = clock.ms;
             }
             ClaimOutcome::Held => {
                 let p = self.pending.pop_front().expect("front exists");
