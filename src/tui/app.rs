@@ -93,6 +93,9 @@ pub struct Pending {
     pub claimed: bool,
     /// The second showing of a repeat pair (self-agreement): its label says `repeat: true`.
     pub repeat: bool,
+    /// For a second showing queued this session: after how many of this session's labels it
+    /// is due (`State::place_repeats` keeps it there).
+    pub due: Option<usize>,
 }
 
 impl Pending {
@@ -102,6 +105,7 @@ impl Pending {
             previous: None,
             claimed: false,
             repeat,
+            due: None,
         }
     }
 }
@@ -587,6 +591,7 @@ impl State {
                     answer,
                     repeat: done.repeat,
                 });
+                self.place_repeats();
                 self.show(View::Next, clock);
                 effects
             }
@@ -643,6 +648,7 @@ impl State {
             previous: Some(last.answer),
             claimed: true,
             repeat: last.repeat,
+            due: None,
         });
         self.show(View::Next, clock);
         effects

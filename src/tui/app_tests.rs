@@ -443,6 +443,45 @@ fn with_claims_only_a_claimed_pair_is_shown_and_held_ones_wait_their_turn() {
 }
 
 #[test]
+fn second_showings_keep_their_gap_when_every_pair_is_a_repeat_pair() {
+    // Each second showing queued by index used to push the earlier ones back: with every pair
+    // a repeat pair, the first one had not come back after 26 labels.
+    let pairs: Vec<PlannedPair> = (0..30)
+        .map(|i| {
+            let mut p = pair(i, false);
+            p.repeat = true;
+            p
+        })
+        .collect();
+    let mut s = State::new("me", pairs.clone(), 0, &at(0)).answering_unseen();
+    let mut first_at = std::collections::HashMap::new();
+    let mut between = Vec::new();
+    let mut n = 0;
+    while let Some(shown) = s.shown() {
+        let id = shown.pair.id.clone();
+        match first_at.get(&id) {
+            None => {
+                first_at.insert(id, n);
+            }
+            Some(&f) => between.push((id.clone(), n, n - f - 1)),
+        }
+        s.update(B, &at(10 * n as u64 + 10));
+        n += 1;
+    }
+    assert_eq!(n, 60, "every pair twice");
+    // Once the new pairs run out, the second showings left come one after another, sooner.
+    let last_new = *first_at.values().max().unwrap();
+    for (id, second, got) in &between {
+        let gap = repeat_gap(pairs.iter().find(|p| &p.id == id).unwrap());
+        // Exactly the gap, or a few more when several fall due at once.
+        assert!(*got <= gap + 3, "{id}: {got} between, gap {gap}");
+        if *second < last_new {
+            assert!(*got >= gap, "{id}: {got} between, gap {gap}");
+        }
+    }
+}
+
+#[test]
 fn a_repeat_pair_comes_back_later_marked_and_does_not_count_twice() {
     let mut pairs: Vec<PlannedPair> = (0..30).map(|i| pair(i, false)).collect();
     pairs[0].repeat = true;

@@ -80,15 +80,42 @@ impl State {
         true
     }
 
-    /// Queues the second showing of a repeat pair just answered, `repeat_gap` pairs later or
-    /// at the end; with nothing else left it waits for a later session (resume), as back to
-    /// back would be no test.
+    /// Queues the second showing of a repeat pair being answered, due `repeat_gap` labels
+    /// after this one (or at the end; `place_repeats` puts it there); with nothing else left it
+    /// waits for a later session (resume), as back to back would be no test.
     pub(super) fn schedule_repeat(&mut self, pair: &PlannedPair) {
         if self.pending.is_empty() {
             return;
         }
-        let at = repeat_gap(pair).min(self.pending.len());
-        self.pending.insert(at, Pending::new(pair.clone(), true));
+        let mut second = Pending::new(pair.clone(), true);
+        // This label is about to join the history: the gap counts from it.
+        second.due = Some(self.history.len() + 1 + repeat_gap(pair));
+        self.pending.push_back(second);
+    }
+
+    /// Puts each second showing queued this session where its `due` says, counting this
+    /// session's labels: inserting one by index would push those queued earlier further back
+    /// each time (with every pair a repeat pair, the first never came back).
+    pub(super) fn place_repeats(&mut self) {
+        if self.pending.iter().all(|p| p.due.is_none()) {
+            return;
+        }
+        let now = self.history.len();
+        let (mut due, rest): (Vec<Pending>, Vec<Pending>) =
+            self.pending.drain(..).partition(|p| p.due.is_some());
+        due.sort_by_key(|p| p.due);
+        let mut rest = rest.into_iter();
+        for second in due {
+            let at = second.due.unwrap_or(0).saturating_sub(now);
+            while self.pending.len() < at {
+                match rest.next() {
+                    Some(p) => self.pending.push_back(p),
+                    None => break,
+                }
+            }
+            self.pending.push_back(second);
+        }
+        self.pending.extend(rest);
     }
 }
 
