@@ -341,22 +341,38 @@ pub fn half_color(cell: &ratatui::buffer::Cell, half: Half) -> Color {
 }
 
 fn draw_help(frame: &mut Frame, body: Rect) {
-    let lines = help_lines();
-    let h = (lines.len() as u16 + 2).min(body.height);
-    let w = 90.min(body.width);
+    let all = help_lines();
+    // The key table matters most (the hint line leaves keys out in narrow terminals and points
+    // here): when the whole text does not fit over the pair, it may cover the whole screen,
+    // and then the text around the table goes.
+    let keys: Vec<Line> = all.iter().filter(|l| l.spans.len() == 2).cloned().collect();
+    let full = frame.area();
+    let rows = |lines: &[Line], r: Rect| -> u16 {
+        let inner = usize::from(90.min(r.width).saturating_sub(2).max(1));
+        let wrapped: usize = lines.iter().map(|l| l.width().div_ceil(inner).max(1)).sum();
+        wrapped as u16 + 2
+    };
+    let (lines, area) = [(&all, body), (&all, full), (&keys, body), (&keys, full)]
+        .into_iter()
+        .find(|(l, r)| rows(l, *r) <= r.height)
+        .unwrap_or((&keys, full));
+    let h = rows(lines, area).min(area.height);
+    let w = 90.min(area.width);
     let r = Rect::new(
-        body.x + (body.width - w) / 2,
-        body.y + (body.height - h) / 2,
+        area.x + (area.width - w) / 2,
+        area.y + (area.height - h) / 2,
         w,
         h,
     );
     frame.render_widget(Clear, r);
     frame.render_widget(
-        Paragraph::new(lines).wrap(Wrap { trim: false }).block(
-            Block::default()
-                .borders(Borders::ALL)
-                .title(" help (? closes) "),
-        ),
+        Paragraph::new(lines.clone())
+            .wrap(Wrap { trim: false })
+            .block(
+                Block::default()
+                    .borders(Borders::ALL)
+                    .title(" help (? closes) "),
+            ),
         r,
     );
 }

@@ -217,6 +217,16 @@ fn help_placeholder_and_done_screens() {
     for b in KEYS {
         assert!(text.contains(b.help), "help lacks {}", b.help);
     }
+    // At the smallest size that shows a pair, every key is still on the help screen.
+    let t = render(&s, 60, 16);
+    let text = format!("{}", t.backend());
+    for b in KEYS {
+        assert!(
+            text.contains(b.label),
+            "help at 60x16 lacks {}:\n{text}",
+            b.label
+        );
+    }
     let mut s = state(PairKind::Intra);
     s.set_image(
         "one.png",
