@@ -261,3 +261,108 @@ fn table_iv_matches_the_saved_maps() {
         "{text}"
     );
 }
+
+/// A synth set of 12 scenes in `d/synth` (images, masks, tiers.json).
+fn synth_set(d: &Path) -> std::path::PathBuf {
+    let synth = d.join("synth");
+    ok(&[
+        "synth",
+        "-o",
+        s(&synth),
+        "--count",
+        "12",
+        "--size",
+        "80x48",
+        "--seed",
+        "5",
+    ]);
+    synth
+}
+
+/// `wrizz train --task segment` on `synth` with tiny settings, then `more`.
+fn segment_args<'a>(synth: &'a Path, more: &[&'a str]) -> Vec<String> {
+    let mut args: Vec<String> = [
+        "train",
+        "--task",
+        "segment",
+        "--images",
+        s(&synth.join("images")),
+        "--masks",
+        s(&synth.join("masks")),
+        "--tiers",
+        s(&synth.join("tiers.json")),
+        "--size",
+        "48x80",
+        "--batch",
+        "4",
+        "--seed",
+        "1",
+    ]
+    .iter()
+    .map(|a| a.to_string())
+    .collect();
+    args.extend(more.iter().map(|a| a.to_string()));
+    args
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+#[test]
+fn a_segment_dry_run_prints_its_plan_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = synth_set(dir.path());
+    let run = dir.path().join("run");
+    let args = segment_args(
+        &synth,
+        &[
+            "--out",
+            s(&run),
+            "--epochs",
+            "3",
+            "--lr-step",
+            "2",
+            "--val-fraction",
+            "0.25",
+        ],
+    );
+    let mut json = args.clone();
+    json.extend(["--dry-run".into(), "--json".into()]);
+    let plan: Value = serde_json::from_str(&ok(&strs(&json))).unwrap();
+    assert_eq!(plan["task"], "segment");
+    assert_eq!(plan["tier_map"], "synth");
+    assert_eq!(plan["classes"].as_array().unwrap().len(), 10, "{plan}");
+    // 12 images, the last 3 held out; 9 in batches of 4.
+    assert_eq!(
+        (&plan["images"], &plan["train_images"], &plan["val_images"]),
+        (&Value::from(12), &Value::from(9), &Value::from(3)),
+        "{plan}"
+    );
+    assert_eq!(plan["steps_per_epoch"], 3, "{plan}");
+    let lr: Vec<f64> = plan["lr_by_epoch"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(lr.len(), 3);
+    assert!(
+        (lr[1] - 1e-3).abs() < 1e-12 && (lr[2] - 1e-4).abs() < 1e-12,
+        "{lr:?}"
+    );
+    let mut text = args.clone();
+    text.push("--dry-run".into());
+    let text = ok(&strs(&text));
+    assert!(
+        text.contains("training segmentation for 3 epochs")
+            && text.contains("10 of tier map synth")
+            && text.contains("steps per epoch: 3"),
+        "{text}"
+    );
+    assert!(!run.exists(), "a dry run writes no run directory");
+    // Without --out, too.
+    let mut bare = segment_args(&synth, &["--dry-run"]);
+    bare.push("--json".into());
+    ok(&strs(&bare));
+}

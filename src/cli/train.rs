@@ -246,11 +246,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "--masks and --tiers are for --task segment"
     );
     if args.dry_run {
-        let plan = crate::train::dry_run::plan(&cfg, &|m| eprintln!("{m}"))?;
-        if args.json {
-            println!("{}", serde_json::to_string_pretty(&plan)?);
+        let say = |m| eprintln!("{m}");
+        let (json, text) = if args.task == Task::Segment {
+            let plan = crate::train::dry_run::segment_plan(&cfg, &segment_task(&args)?, &say)?;
+            (serde_json::to_string_pretty(&plan)?, plan.text())
         } else {
-            print!("{}", plan.text());
+            let plan = crate::train::dry_run::plan(&cfg, &say)?;
+            (serde_json::to_string_pretty(&plan)?, plan.text())
+        };
+        if args.json {
+            println!("{json}");
+        } else {
+            print!("{text}");
         }
         return Ok(());
     }
@@ -295,13 +302,9 @@ fn bf16_tip(given: Option<Precision>, device: DeviceChoice, amx: bool) -> Option
     )
 }
 
-/// `--task segment`: the segmentation baseline.
+/// What `--task segment` learns from: `--masks` read through `--tiers`.
 #[cfg(feature = "train")]
-fn run_segment(
-    args: &Args,
-    cfg: &TrainConfig,
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-) -> anyhow::Result<()> {
+fn segment_task(args: &Args) -> anyhow::Result<crate::train::segment::SegmentTask> {
     let (Some(masks), Some(tiers)) = (&args.masks, &args.tiers) else {
         anyhow::bail!("--task segment needs --masks DIR and --tiers MAP");
     };
@@ -309,10 +312,20 @@ fn run_segment(
         args.labels.is_empty(),
         "--labels is for --task wrizz; a segmentation run learns from --masks"
     );
-    let task = crate::train::segment::SegmentTask {
+    Ok(crate::train::segment::SegmentTask {
         masks: masks.clone(),
         tiers: tiers.clone(),
-    };
+    })
+}
+
+/// `--task segment`: the segmentation baseline.
+#[cfg(feature = "train")]
+fn run_segment(
+    args: &Args,
+    cfg: &TrainConfig,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> anyhow::Result<()> {
+    let task = segment_task(args)?;
     let summary = crate::train::segment::train(cfg, &task, stop, &say)?;
     if !summary.interrupted {
         println!(

@@ -1,5 +1,7 @@
 //! `wrizz train --dry-run`: everything a run loads and checks, then its plan (image pairs before
 //! and after rebalancing, labels by kind, steps, and the per-epoch schedules) without training.
+//! `--task segment` has its own plan (`segment_plan`): images and masks, classes, split, steps
+//! and learning rates.
 
 use anyhow::Result;
 use serde::Serialize;
@@ -10,6 +12,7 @@ use super::dataset::Dataset;
 use super::mean_teacher::{self, Networks};
 use super::resume;
 use super::run_dir::RunDir;
+use super::segment::{self, SegmentTask};
 
 /// The plan of a run, as `--dry-run --json` prints it.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -146,26 +149,9 @@ impl RunPlan {
             self.rows, self.rows_equal_before, self.rows_inequal_before, self.rows_after,
             self.rows_equal, self.rows_inequal
         );
-        if self.first_epoch > self.epochs {
-            out += &format!(
-                "nothing to train: the run has done {} (pass a larger --epochs to train more)\n",
-                if self.epochs == 1 {
-                    "its 1 epoch".to_string()
-                } else {
-                    format!("all {} epochs", self.epochs)
-                }
-            );
-        } else if self.first_epoch > 1 || self.first_epoch_steps_done > 0 {
-            out += &format!(
-                "resuming at epoch {} of {}, after step {} of it\n",
-                self.first_epoch, self.epochs, self.first_epoch_steps_done
-            );
-        }
+        out += &position_text(self.first_epoch, self.first_epoch_steps_done, self.epochs);
         out += &format!("steps per epoch: {}\n", self.steps_per_epoch);
-        let from = match self.first_epoch {
-            1 => String::new(),
-            e => format!(" from epoch {e}"),
-        };
+        let from = from_epoch(self.first_epoch);
         if self.mean_teacher {
             out += &format!(
                 "beta by epoch{from}: {}\n",
@@ -177,6 +163,141 @@ impl RunPlan {
             );
         }
         out += &format!("lr by epoch{from}: {}\n", list(&self.lr_by_epoch, true));
+        out
+    }
+}
+
+/// Where a resumed run stands, as a line (none for a run starting at its beginning).
+fn position_text(first_epoch: usize, steps_done: usize, epochs: usize) -> String {
+    if first_epoch > epochs {
+        format!(
+            "nothing to train: the run has done {} (pass a larger --epochs to train more)\n",
+            if epochs == 1 {
+                "its 1 epoch".to_string()
+            } else {
+                format!("all {epochs} epochs")
+            }
+        )
+    } else if first_epoch > 1 || steps_done > 0 {
+        format!("resuming at epoch {first_epoch} of {epochs}, after step {steps_done} of it\n")
+    } else {
+        String::new()
+    }
+}
+
+/// " from epoch E" after a schedule's name when it does not start at epoch 1.
+fn from_epoch(first_epoch: usize) -> String {
+    match first_epoch {
+        1 => String::new(),
+        e => format!(" from epoch {e}"),
+    }
+}
+
+/// The plan of a segmentation run (`--task segment --dry-run`), as `--json` prints it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SegmentPlan {
+    /// Always "segment".
+    pub task: &'static str,
+    /// The tier map's name, its number of tiers, its classes in head order and those of them
+    /// that are ignored (no loss, never predicted).
+    pub tier_map: String,
+    pub tiers: u8,
+    pub classes: Vec<String>,
+    pub ignored_classes: Vec<String>,
+    /// Images with their masks, and how they are split (the held-out block is the last in name
+    /// order).
+    pub images: usize,
+    pub train_images: usize,
+    pub val_images: usize,
+    pub first_epoch: usize,
+    pub first_epoch_steps_done: usize,
+    pub epochs: usize,
+    pub batch: usize,
+    pub size: String,
+    pub augment: bool,
+    pub steps_per_epoch: usize,
+    /// Over epochs `first_epoch`..E.
+    pub lr_by_epoch: Vec<f64>,
+}
+
+/// `plan` of a segmentation run: loads and checks the map, every image and mask, and what the
+/// run would start from (`--init`, or the run `--resume` continues), as a run does.
+pub fn segment_plan(
+    cfg: &TrainConfig,
+    task: &SegmentTask,
+    say: &dyn Fn(String),
+) -> Result<SegmentPlan> {
+    let (run, _) = segment::prepare(cfg, task, say, true)?;
+    let map = &run.map;
+    let first_epoch = run.start.epoch + 1;
+    Ok(SegmentPlan {
+        task: segment::VARIANT,
+        tier_map: map.name.clone(),
+        tiers: map.tiers,
+        classes: map.classes.iter().map(|c| c.name.clone()).collect(),
+        ignored_classes: map
+            .classes
+            .iter()
+            .filter(|c| c.tier.is_none())
+            .map(|c| c.name.clone())
+            .collect(),
+        images: run.data.cache.names.len(),
+        train_images: run.data.train.len(),
+        val_images: run.data.val.len(),
+        first_epoch,
+        first_epoch_steps_done: run.start.steps_done,
+        epochs: cfg.epochs,
+        batch: cfg.batch,
+        size: cfg.size.to_string(),
+        augment: cfg.augment,
+        steps_per_epoch: run.data.train.len().div_ceil(cfg.batch),
+        lr_by_epoch: (first_epoch..=cfg.epochs)
+            .map(|e| cfg.lr_at(e - 1))
+            .collect(),
+    })
+}
+
+impl SegmentPlan {
+    /// The plan as lines for a person.
+    pub fn text(&self) -> String {
+        let mut out = format!(
+            "dry run: training segmentation for {} at {}, batch {}{}\n",
+            super::count(self.epochs, "epoch", "epochs"),
+            self.size,
+            self.batch,
+            if self.augment {
+                ""
+            } else {
+                ", no augmentation"
+            }
+        );
+        out += &format!(
+            "classes: {} of tier map {} ({}; {})\n",
+            self.classes.len(),
+            self.tier_map,
+            super::count(self.tiers as usize, "tier", "tiers"),
+            if self.ignored_classes.is_empty() {
+                "none ignored".to_string()
+            } else {
+                format!("ignored: {}", self.ignored_classes.join(", "))
+            }
+        );
+        out += &format!(
+            "images: {} with masks; {} for training, the last {} in name order held out for validation\n",
+            self.images, self.train_images, self.val_images
+        );
+        out += &position_text(self.first_epoch, self.first_epoch_steps_done, self.epochs);
+        out += &format!("steps per epoch: {}\n", self.steps_per_epoch);
+        let lrs: Vec<String> = self
+            .lr_by_epoch
+            .iter()
+            .map(|x| format!("{x:.1e}"))
+            .collect();
+        out += &format!(
+            "lr by epoch{}: {}\n",
+            from_epoch(self.first_epoch),
+            lrs.join(" ")
+        );
         out
     }
 }

@@ -65,6 +65,54 @@ pub fn train(
     stop: Arc<AtomicBool>,
     say: &dyn Fn(String),
 ) -> Result<SegmentSummary> {
+    let (run, claim) = prepare(cfg, task, say, false)?;
+    let Prepared {
+        map,
+        device,
+        dir,
+        data,
+        vs,
+        net,
+        adam,
+        start,
+    } = run;
+    let run = SegmentRun {
+        cfg,
+        map: &map,
+        device,
+        data,
+        vs,
+        net,
+        dir,
+    };
+    let summary = run.train(adam, start, &stop, say);
+    drop(claim);
+    summary
+}
+
+/// What a segmentation run starts from: the map, its data, the network with the weights it
+/// starts from (`--init`, or the run `--resume` continues) and where it stands.
+pub(super) struct Prepared {
+    pub map: TierMap,
+    pub device: Device,
+    pub dir: RunDir,
+    pub data: SegmentData,
+    pub vs: nn::VarStore,
+    pub net: TravNet,
+    pub adam: Adam,
+    pub start: Position,
+}
+
+/// Everything a run loads and checks before its first step, in the order a run does it. A
+/// `dry_run` claims and changes nothing in the run directory (and needs none: an empty `out`
+/// skips its checks); otherwise the directory is claimed (the lock is returned, to hold while
+/// training) and a new run's old files are removed.
+pub(super) fn prepare(
+    cfg: &TrainConfig,
+    task: &SegmentTask,
+    say: &dyn Fn(String),
+    dry_run: bool,
+) -> Result<(Prepared, Option<crate::fsio::DirLock>)> {
     cfg.check_numbers()?;
     if cfg.resume && cfg.init.is_some() {
         bail!(
@@ -77,7 +125,9 @@ pub fn train(
     let resumed = if cfg.resume {
         Some(check_resume(cfg, &map, &dir)?)
     } else {
-        dir.check_fresh(cfg.overwrite)?;
+        if !(dry_run && cfg.out.as_os_str().is_empty()) {
+            dir.check_fresh(cfg.overwrite)?;
+        }
         None
     };
     let data = SegmentData::load(&cfg.images, &task.masks, &map, cfg.size, cfg.val_fraction)?;
@@ -89,10 +139,15 @@ pub fn train(
         map.name,
         data.val.len()
     ));
-    let _claim = dir.create(say)?;
-    if !cfg.resume {
-        super::trainer::say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
-    }
+    let claim = if dry_run {
+        None
+    } else {
+        let claim = dir.create(say)?;
+        if !cfg.resume {
+            super::trainer::say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
+        }
+        Some(claim)
+    };
     let rng = super::torch_rng::seeded(cfg.seed);
     let mut vs = nn::VarStore::new(device);
     let net = TravNet::with_classes(&vs.root(), map.classes.len() as i64);
@@ -130,16 +185,17 @@ pub fn train(
             }
         }
     };
-    let run = SegmentRun {
-        cfg,
-        map: &map,
+    let prepared = Prepared {
+        map,
         device,
+        dir,
         data,
         vs,
         net,
-        dir,
+        adam,
+        start,
     };
-    run.train(adam, start, &stop, say)
+    Ok((prepared, claim))
 }
 
 /// Reads the run's `last` sidecar and checks that the flags repeat the run's.
