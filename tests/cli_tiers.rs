@@ -366,3 +366,31 @@ fn a_segment_dry_run_prints_its_plan_and_writes_nothing() {
     bare.push("--json".into());
     ok(&strs(&bare));
 }
+
+#[test]
+fn a_segment_run_refuses_wrizz_only_flags_naming_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = synth_set(dir.path());
+    let run = dir.path().join("run");
+    for extra in [&["--dry-run"][..], &[]] {
+        let mut args = segment_args(
+            &synth,
+            &[
+                "--out",
+                s(&run),
+                "--loss",
+                "rizz",
+                "--no-mean-teacher",
+                "--beta",
+                "3",
+            ],
+        );
+        args.extend(extra.iter().map(|a| a.to_string()));
+        let err = fails(&strs(&args));
+        assert!(
+            err.contains("--loss, --no-mean-teacher, --beta are for --task wrizz"),
+            "{err}"
+        );
+    }
+    assert!(!run.exists(), "nothing was trained");
+}

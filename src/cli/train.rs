@@ -40,12 +40,105 @@ fn defaults() -> TrainConfig {
     TrainConfig::default()
 }
 
-/// Arguments of `wrizz train`.
+/// Arguments of `wrizz train`: its flags, and which of the W-RIZZ-only ones were given on the
+/// command line (a default value is no choice, so `--task segment` refuses only those given).
+#[derive(Debug)]
+pub struct Args {
+    pub flags: Flags,
+    /// The flags of `WRIZZ_ONLY` given, as the command line spells them (`--loss`).
+    pub wrizz_only: Vec<&'static str>,
+}
+
+/// The flags that shape a W-RIZZ run only, by clap id and as spelt: a segmentation run trains
+/// on cross-entropy against masks, without labels, mean teacher, rebalancing or image cache.
+pub const WRIZZ_ONLY: &[(&str, &str)] = &[
+    ("labels", "--labels"),
+    ("val_labels", "--val-labels"),
+    ("loss", "--loss"),
+    ("margin", "--margin"),
+    ("snow_clamp", "--snow-clamp"),
+    ("no_mean_teacher", "--no-mean-teacher"),
+    ("alpha", "--alpha"),
+    ("beta", "--beta"),
+    ("ramp_epochs", "--ramp-epochs"),
+    ("teacher_norm", "--teacher-norm"),
+    ("no_ema_warmup", "--no-ema-warmup"),
+    ("best_by", "--best-by"),
+    ("cache_budget", "--cache-budget"),
+    ("no_rebalance", "--no-rebalance"),
+];
+
+fn wrizz_only_given(m: &clap::ArgMatches) -> Vec<&'static str> {
+    WRIZZ_ONLY
+        .iter()
+        .filter(|(id, _)| m.value_source(id) == Some(clap::parser::ValueSource::CommandLine))
+        .map(|&(_, flag)| flag)
+        .collect()
+}
+
+impl clap::FromArgMatches for Args {
+    fn from_arg_matches(m: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        Ok(Args {
+            flags: Flags::from_arg_matches(m)?,
+            wrizz_only: wrizz_only_given(m),
+        })
+    }
+
+    fn update_from_arg_matches(&mut self, m: &clap::ArgMatches) -> Result<(), clap::Error> {
+        self.flags.update_from_arg_matches(m)?;
+        for flag in wrizz_only_given(m) {
+            if !self.wrizz_only.contains(&flag) {
+                self.wrizz_only.push(flag);
+            }
+        }
+        Ok(())
+    }
+}
+
+impl clap::Args for Args {
+    fn augment_args(cmd: clap::Command) -> clap::Command {
+        Flags::augment_args(cmd)
+    }
+
+    fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
+        Flags::augment_args_for_update(cmd)
+    }
+}
+
+impl std::ops::Deref for Args {
+    type Target = Flags;
+    fn deref(&self) -> &Flags {
+        &self.flags
+    }
+}
+
+impl Args {
+    /// For `--task segment`: an error naming the W-RIZZ-only flags given, which such a run
+    /// would ignore.
+    pub fn check_task(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.task == Task::Segment || (self.masks.is_none() && self.tiers.is_none()),
+            "--masks and --tiers are for --task segment"
+        );
+        if self.task == Task::Segment && !self.wrizz_only.is_empty() {
+            anyhow::bail!(
+                "{} {} for --task wrizz: a segmentation run learns from --masks by per-pixel cross-entropy, so {} would change nothing; drop {}",
+                self.wrizz_only.join(", "),
+                if self.wrizz_only.len() == 1 { "is" } else { "are" },
+                if self.wrizz_only.len() == 1 { "it" } else { "they" },
+                if self.wrizz_only.len() == 1 { "it" } else { "them" },
+            );
+        }
+        Ok(())
+    }
+}
+
+/// The flags of `wrizz train`.
 #[derive(clap::Args, Debug)]
 #[command(
     after_help = "Example:\n  wrizz train --images data/images --labels labels/ --out runs/first\n\nWrites RUN_DIR/best.safetensors (the best validation result, per --best-by) and RUN_DIR/last.safetensors, each with a .json sidecar. Ctrl-C writes a checkpoint and stops; continue with --resume RUN_DIR (with the same flags). --dry-run shows the plan of a run without training."
 )]
-pub struct Args {
+pub struct Flags {
     #[command(flatten)]
     pub images: ImagesArgs,
     /// Label shards, directories of shards, or merged label files (--task wrizz).
@@ -174,7 +267,7 @@ pub struct Args {
     pub json: bool,
 }
 
-impl Args {
+impl Flags {
     /// The run these flags ask for (the only place flags become a `TrainConfig`).
     pub fn config(&self) -> anyhow::Result<TrainConfig> {
         let (out, resume) = match (&self.out, &self.resume) {
@@ -240,11 +333,8 @@ pub fn stop_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBoo
 
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
+    args.check_task()?;
     let cfg = args.config()?;
-    anyhow::ensure!(
-        args.task == Task::Segment || (args.masks.is_none() && args.tiers.is_none()),
-        "--masks and --tiers are for --task segment"
-    );
     if args.dry_run {
         let say = |m| eprintln!("{m}");
         let (json, text) = if args.task == Task::Segment {
@@ -308,10 +398,6 @@ fn segment_task(args: &Args) -> anyhow::Result<crate::train::segment::SegmentTas
     let (Some(masks), Some(tiers)) = (&args.masks, &args.tiers) else {
         anyhow::bail!("--task segment needs --masks DIR and --tiers MAP");
     };
-    anyhow::ensure!(
-        args.labels.is_empty(),
-        "--labels is for --task wrizz; a segmentation run learns from --masks"
-    );
     Ok(crate::train::segment::SegmentTask {
         masks: masks.clone(),
         tiers: tiers.clone(),
@@ -359,6 +445,53 @@ mod tests {
             .args
             .config()
             .unwrap()
+    }
+
+    fn parse(line: &str) -> Args {
+        Train::try_parse_from(line.split_whitespace()).unwrap().args
+    }
+
+    #[test]
+    fn every_wrizz_only_flag_is_a_flag_of_train() {
+        use clap::Args as _;
+        let cmd = Flags::augment_args(clap::Command::new("train"));
+        for (id, flag) in WRIZZ_ONLY {
+            let arg = cmd
+                .get_arguments()
+                .find(|a| a.get_id() == id)
+                .unwrap_or_else(|| panic!("no flag with id {id}"));
+            assert_eq!(format!("--{}", arg.get_long().unwrap()), *flag);
+        }
+    }
+
+    #[test]
+    fn a_segment_run_refuses_the_wrizz_only_flags_given_even_at_their_defaults() {
+        let seg = "train --task segment --images i --masks m --tiers t --out o";
+        assert!(parse(seg).check_task().is_ok());
+        // At its default value, --loss rizz is still a choice the run would ignore.
+        let args = parse(&format!(
+            "{seg} --loss rizz --val-labels v.json --no-mean-teacher --best-by hdr0.25 --beta 3 --no-rebalance --cache-budget 1G"
+        ));
+        let err = args.check_task().unwrap_err().to_string();
+        assert!(
+            err.starts_with(
+                "--val-labels, --loss, --no-mean-teacher, --beta, --best-by, --cache-budget, --no-rebalance are for --task wrizz"
+            ),
+            "{err}"
+        );
+        let err = parse(&format!("{seg} --labels l.json"))
+            .check_task()
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("--labels is for --task wrizz"), "{err}");
+        // A W-RIZZ run takes them, and refuses the segment flags.
+        let wrizz = "train --images i --labels l --out o --loss diw --beta 3";
+        assert!(parse(wrizz).check_task().is_ok());
+        let err = parse(&format!("{wrizz} --masks m"))
+            .check_task()
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--task segment"), "{err}");
     }
 
     #[test]
