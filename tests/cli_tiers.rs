@@ -394,3 +394,90 @@ fn a_segment_run_refuses_wrizz_only_flags_naming_them() {
     }
     assert!(!run.exists(), "nothing was trained");
 }
+
+/// `synth`'s tier map edited by `edit`, written to `to`.
+fn edited_map(synth: &Path, to: &Path, edit: impl Fn(&mut Value)) {
+    let mut map: Value =
+        serde_json::from_slice(&std::fs::read(synth.join("tiers.json")).unwrap()).unwrap();
+    edit(&mut map);
+    std::fs::write(to, serde_json::to_vec_pretty(&map).unwrap()).unwrap();
+}
+
+#[test]
+fn a_segment_resume_compares_the_maps_content_and_eval_says_what_differs() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let synth = synth_set(d);
+    let run = d.join("run");
+    ok(&strs(&segment_args(
+        &synth,
+        &["--out", s(&run), "--epochs", "1"],
+    )));
+    assert!(run.join("tiers.json").is_file(), "the run keeps its map");
+    let resume_with = |map: &Path| {
+        let mut args = segment_args(&synth, &["--resume", s(&run), "--epochs", "2", "--dry-run"]);
+        let at = args.iter().position(|a| a == "--tiers").unwrap();
+        args[at + 1] = s(map).to_string();
+        args
+    };
+    // The same content under another path (and another description) is the run's map.
+    let copy = d.join("copy.json");
+    edited_map(&synth, &copy, |m| m["description"] = "a copy".into());
+    let plan = ok(&strs(&resume_with(&copy)));
+    assert!(plan.contains("resuming at epoch 2 of 2"), "{plan}");
+
+    let sky_ignored = d.join("sky-ignored.json");
+    edited_map(&synth, &sky_ignored, |m| {
+        let sky = m["classes"][0].as_object_mut().unwrap();
+        sky.remove("tier");
+        sky.insert("ignore".into(), Value::Bool(true));
+    });
+    let err = fails(&strs(&resume_with(&sky_ignored)));
+    assert!(
+        err.contains("not the map the run trained with")
+            && err.contains(r#"class "sky" is ignored (the run's: tier 0)"#),
+        "{err}"
+    );
+    let renamed = d.join("renamed.json");
+    edited_map(&synth, &renamed, |m| {
+        m["name"] = "other".into();
+        m["classes"][1]["tier"] = 3.into();
+        m["classes"][2]["index"] = 200.into();
+    });
+    let err = fails(&strs(&resume_with(&renamed)));
+    assert!(
+        err.contains("its name is other (the run's: synth)")
+            && err.contains(r#"class "grass" is tier 3 (the run's: tier 2)"#)
+            && err.contains(r#"class "bush" is index 200 (the run's: index 2)"#),
+        "{err}"
+    );
+    let reordered = d.join("reordered.json");
+    edited_map(&synth, &reordered, |m| {
+        m["classes"].as_array_mut().unwrap().swap(0, 1);
+    });
+    let err = fails(&strs(&resume_with(&reordered)));
+    assert!(
+        err.contains(
+            r#"the same classes in another order: class 1 is "grass" in the map, "sky" in the run's map"#
+        ),
+        "{err}"
+    );
+    // eval --tiers with the reordered map says the same of the model.
+    let err = fails(&[
+        "eval",
+        "--tiers",
+        s(&reordered),
+        "--images",
+        s(&synth.join("images")),
+        "--masks",
+        s(&synth.join("masks")),
+        "--model",
+        s(&run),
+    ]);
+    assert!(
+        err.contains(
+            r#"class 1 is "grass" in this map, "sky" in the model (trained with tier map synth)"#
+        ),
+        "{err}"
+    );
+}

@@ -7,11 +7,11 @@
 //! `segment` section (the map's name and class names, in head order), so `eval --tiers` knows
 //! what it loads and `--init` of a W-RIZZ run takes everything but the head (the paper's PT).
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
@@ -27,10 +27,14 @@ use super::run_dir::{adam_info, run_settings, RunDir, RESUME};
 use super::seeds::{self, derive_seed};
 use super::segment_data::{self, SegmentBatch, SegmentData, IGNORED, IGNORE_INDEX};
 use crate::tiers::metrics::ConfusionMatrix;
-use crate::tiers::TierMap;
+use crate::tiers::{Encoding, TierMap, TierMapFile};
 
 /// The sidecar's variant of a segmentation run.
 pub const VARIANT: &str = "segment";
+
+/// The copy of its tier map a segmentation run keeps in its directory, as it trained with it: a
+/// resume compares the map it is given with this one.
+pub const TIER_MAP_FILE: &str = "tiers.json";
 
 /// Where the masks are and how to read them.
 #[derive(Clone, Debug)]
@@ -120,10 +124,11 @@ pub(super) fn prepare(
         );
     }
     let map = TierMap::open(&task.tiers)?;
+    let map_file = tier_map_file(&task.tiers)?;
     let device = cfg.device.resolve()?;
     let dir = RunDir::new(&cfg.out);
     let resumed = if cfg.resume {
-        Some(check_resume(cfg, &map, &dir)?)
+        Some(check_resume(cfg, &map, &map_file, &task.tiers, &dir)?)
     } else {
         if !(dry_run && cfg.out.as_os_str().is_empty()) {
             dir.check_fresh(cfg.overwrite)?;
@@ -145,6 +150,9 @@ pub(super) fn prepare(
         let claim = dir.create(say)?;
         if !cfg.resume {
             super::trainer::say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
+            let mut bytes = serde_json::to_vec_pretty(&map_file)?;
+            bytes.push(b'\n');
+            crate::fsio::write_atomic(&dir.root().join(TIER_MAP_FILE), &bytes)?;
         }
         Some(claim)
     };
@@ -198,8 +206,30 @@ pub(super) fn prepare(
     Ok((prepared, claim))
 }
 
-/// Reads the run's `last` sidecar and checks that the flags repeat the run's.
-fn check_resume(cfg: &TrainConfig, map: &TierMap, dir: &RunDir) -> Result<Sidecar> {
+/// The map file `spec` names (`TierMap::open`'s file or built-in map), as written: `TierMap`
+/// keeps no colours or indices by class, the file has them.
+fn tier_map_file(spec: &Path) -> Result<TierMapFile> {
+    let bytes = if spec.exists() {
+        crate::fsio::read_named(spec)?
+    } else {
+        let name = spec.to_string_lossy();
+        let Some((_, text)) = crate::tiers::BUILT_IN.iter().find(|(n, _)| *n == name) else {
+            bail!("{}: no such tier map file", spec.display());
+        };
+        text.as_bytes().to_vec()
+    };
+    serde_json::from_slice(&bytes).with_context(|| format!("reading {}", spec.display()))
+}
+
+/// Reads the run's `last` sidecar and checks that the flags, and the map's content, repeat the
+/// run's.
+fn check_resume(
+    cfg: &TrainConfig,
+    map: &TierMap,
+    map_file: &TierMapFile,
+    spec: &Path,
+    dir: &RunDir,
+) -> Result<Sidecar> {
     let side = super::resume::read_last(dir)?;
     let Some(seg) = &side.segment else {
         bail!(
@@ -208,8 +238,38 @@ fn check_resume(cfg: &TrainConfig, map: &TierMap, dir: &RunDir) -> Result<Sideca
         );
     };
     let mut diffs = Vec::new();
-    if seg.classes != class_names(map) {
-        diffs.push(format!("--tiers: the run's map is {}", seg.tier_map));
+    let kept = dir.root().join(TIER_MAP_FILE);
+    let map_diffs = if kept.exists() {
+        let bytes = crate::fsio::read_named(&kept)?;
+        let run: TierMapFile = serde_json::from_slice(&bytes).with_context(|| {
+            format!("reading {}, the run's copy of its tier map", kept.display())
+        })?;
+        map_differences(&run, map_file)
+    } else {
+        // A run from before the copy was kept: its sidecar has the class names alone.
+        let mut d: Vec<String> =
+            classes_differ(&seg.classes, &class_names(map), "the run's map", "the map")
+                .into_iter()
+                .collect();
+        if seg.tier_map != map.name {
+            d.push(format!(
+                "its name is {} (the run's: {})",
+                map.name, seg.tier_map
+            ));
+        }
+        d
+    };
+    if !map_diffs.is_empty() {
+        let source = if kept.exists() {
+            kept.display().to_string()
+        } else {
+            "its sidecar".into()
+        };
+        diffs.push(format!(
+            "--tiers {}: not the map the run trained with ({source}): {}",
+            spec.display(),
+            map_diffs.join(", ")
+        ));
     }
     if side.size != cfg.size {
         diffs.push(format!("--size: the run's is {}", side.size));
@@ -234,6 +294,116 @@ fn check_resume(cfg: &TrainConfig, map: &TierMap, dir: &RunDir) -> Result<Sideca
         );
     }
     Ok(side)
+}
+
+/// How the class list `now` differs from `then` (names in head order), in words naming both
+/// (`then_is`: "the run's map", "the model"); None when they are the same.
+pub fn classes_differ(
+    then: &[String],
+    now: &[String],
+    then_is: &str,
+    now_is: &str,
+) -> Option<String> {
+    if then == now {
+        return None;
+    }
+    let missing: Vec<&str> = then
+        .iter()
+        .filter(|c| !now.contains(c))
+        .map(String::as_str)
+        .collect();
+    let added: Vec<&str> = now
+        .iter()
+        .filter(|c| !then.contains(c))
+        .map(String::as_str)
+        .collect();
+    if missing.is_empty() && added.is_empty() {
+        let (i, (a, b)) = then
+            .iter()
+            .zip(now)
+            .enumerate()
+            .find(|(_, (a, b))| a != b)
+            .expect("lists of the same names that differ differ somewhere");
+        return Some(format!(
+            "the same classes in another order: class {} is \"{b}\" in {now_is}, \"{a}\" in {then_is}",
+            i + 1
+        ));
+    }
+    let mut parts = Vec::new();
+    if !added.is_empty() {
+        parts.push(format!(
+            "{now_is} has classes {then_is} lacks: {}",
+            added.join(", ")
+        ));
+    }
+    if !missing.is_empty() {
+        parts.push(format!(
+            "{then_is} has classes {now_is} lacks: {}",
+            missing.join(", ")
+        ));
+    }
+    Some(parts.join("; "))
+}
+
+/// What differs between the map a run trained with and the one given now: the name, the encoding,
+/// the number of tiers, the classes (names and their order, the head's), and each class's
+/// colour or index, tier and ignore. Ranks (autolabel's only) and the description do not count.
+pub fn map_differences(run: &TierMapFile, now: &TierMapFile) -> Vec<String> {
+    let mut out = Vec::new();
+    if run.name != now.name {
+        out.push(format!(
+            "its name is {} (the run's: {})",
+            now.name, run.name
+        ));
+    }
+    if run.encoding != now.encoding {
+        out.push(format!(
+            "its encoding is {} (the run's: {})",
+            encoding_name(now.encoding),
+            encoding_name(run.encoding)
+        ));
+    }
+    if run.tiers != now.tiers {
+        out.push(format!(
+            "it has {} tiers (the run's: {})",
+            now.tiers, run.tiers
+        ));
+    }
+    let names = |f: &TierMapFile| f.classes.iter().map(|c| c.name.clone()).collect::<Vec<_>>();
+    if let Some(d) = classes_differ(&names(run), &names(now), "the run's map", "the map") {
+        out.push(d);
+    }
+    for c in &now.classes {
+        let Some(r) = run.classes.iter().find(|r| r.name == c.name) else {
+            continue;
+        };
+        let code = |c: &crate::tiers::ClassSpec| match (c.rgb, c.index) {
+            (Some([r, g, b]), _) => format!("colour ({r}, {g}, {b})"),
+            (None, Some(i)) => format!("index {i}"),
+            (None, None) => "no colour or index".into(),
+        };
+        let tier = |c: &crate::tiers::ClassSpec| match (c.ignore, c.tier) {
+            (true, _) => "ignored".to_string(),
+            (false, Some(t)) => format!("tier {t}"),
+            (false, None) => "no tier".into(),
+        };
+        for (now_is, then) in [(code(c), code(r)), (tier(c), tier(r))] {
+            if now_is != then {
+                out.push(format!(
+                    "class \"{}\" is {now_is} (the run's: {then})",
+                    c.name
+                ));
+            }
+        }
+    }
+    out
+}
+
+fn encoding_name(e: Encoding) -> &'static str {
+    match e {
+        Encoding::Rgb => "rgb",
+        Encoding::Index => "index",
+    }
 }
 
 fn class_names(map: &TierMap) -> Vec<String> {
@@ -613,6 +783,23 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("--seed"), "{err}");
+    }
+
+    #[test]
+    fn class_lists_differ_by_order_or_by_names() {
+        let v = |s: &[&str]| s.iter().map(|c| c.to_string()).collect::<Vec<_>>();
+        let run = v(&["sky", "grass", "bush"]);
+        assert_eq!(classes_differ(&run, &run, "the run's map", "the map"), None);
+        let d = classes_differ(&run, &v(&["sky", "bush", "grass"]), "then", "now").unwrap();
+        assert_eq!(
+            d,
+            r#"the same classes in another order: class 2 is "bush" in now, "grass" in then"#
+        );
+        let d = classes_differ(&run, &v(&["sky", "grass", "rock"]), "then", "now").unwrap();
+        assert_eq!(
+            d,
+            "now has classes then lacks: rock; then has classes now lacks: bush"
+        );
     }
 
     #[test]

@@ -149,15 +149,17 @@ fn model_kind(loaded: &Loaded, map: &TierMap) -> Result<ModelKind> {
     let Some(seg) = &loaded.sidecar.segment else {
         return Ok(ModelKind::Wrizz);
     };
-    let ours: Vec<&str> = map.classes.iter().map(|c| c.name.as_str()).collect();
-    if seg.classes != ours {
+    let ours: Vec<String> = map.classes.iter().map(|c| c.name.clone()).collect();
+    let model_is = format!("the model (trained with tier map {})", seg.tier_map);
+    let map_is = if seg.tier_map == map.name {
+        "this map".to_string()
+    } else {
+        format!("this map ({})", map.name)
+    };
+    if let Some(d) = super::segment::classes_differ(&seg.classes, &ours, &model_is, &map_is) {
         bail!(
-            "{}: a segmentation model of tier map {} ({} classes), not of {} ({} classes): evaluate it with its own map",
+            "{}: a segmentation model of other classes than the tier map's: {d}; evaluate it with the map it was trained with",
             loaded.path.display(),
-            seg.tier_map,
-            seg.classes.len(),
-            map.name,
-            ours.len()
         );
     }
     Ok(ModelKind::Segment)
