@@ -27,6 +27,8 @@ scored on the test pairs. Writes DIR/scaling.json (every point), DIR/ratio.json 
 with a bootstrap 95% interval, when both arms ran) and DIR/scaling.png, and prints a table. \
 scaling.json is rewritten after every seed: run the same command in the same DIR again and it \
 keeps the finished seeds (DIR/study.json holds the settings; other settings there are refused). \
+With --images, the data counts, not its paths: every image's fingerprint, its mask's sha256 and the \
+tier map's content; the same data under another path resumes, changed data is refused, naming it. \
 Protocol: docs/results.md, \"Scaling study\".")]
 pub struct ScalingArgs {
     /// Output directory.

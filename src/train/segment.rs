@@ -208,7 +208,7 @@ pub(super) fn prepare(
 
 /// The map file `spec` names (`TierMap::open`'s file or built-in map), as written: `TierMap`
 /// keeps no colours or indices by class, the file has them.
-fn tier_map_file(spec: &Path) -> Result<TierMapFile> {
+pub(crate) fn tier_map_file(spec: &Path) -> Result<TierMapFile> {
     let bytes = if spec.exists() {
         crate::fsio::read_named(spec)?
     } else {

@@ -343,8 +343,9 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
     arms.sort();
     arms.dedup();
     let json = out.join("scaling.json");
-    let mut scaling = earlier_seeds(cfg)?;
-    write_json(&out.join("study.json"), cfg)?;
+    let settings = settings(cfg)?;
+    let mut scaling = earlier_seeds(cfg, &settings)?;
+    write_json(&out.join("study.json"), &settings)?;
     for seed in 1..=cfg.seeds {
         if seed_is_done(&scaling, &arms, &cfg.budgets, seed) {
             say(format!(
@@ -434,9 +435,123 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
     })
 }
 
+/// `study.json`: the settings a study resumes with. With `--images`, the paths are recorded
+/// (under `paths`, for people) but not compared: the data is, under `data`: every image (sorted)
+/// with its fingerprint, its mask's sha256, and the tier map's content. So the same data under
+/// another spelling of its path resumes, and changed data is refused.
+fn settings(cfg: &StudyConfig) -> Result<serde_json::Value> {
+    let mut v = serde_json::to_value(cfg).context("serializing the study's settings")?;
+    if let Scenes::Masks {
+        images,
+        masks,
+        tiers,
+        ..
+    } = &cfg.scenes
+    {
+        if let Some(m) = v
+            .pointer_mut("/scenes/masks")
+            .and_then(serde_json::Value::as_object_mut)
+        {
+            for k in ["images", "masks", "tiers"] {
+                m.remove(k);
+            }
+        }
+        v["data"] = data_fingerprint(images, masks, tiers)?;
+        v["paths"] = serde_json::json!({ "images": images, "masks": masks, "tiers": tiers });
+    }
+    Ok(v)
+}
+
+/// The study's data by content: `images` as [path, fingerprint] in name order, `masks` as
+/// [image path, sha256 of its mask], `tier_map` the map file (`tiers` a file or built-in name).
+fn data_fingerprint(images: &Path, masks: &Path, tiers: &Path) -> Result<serde_json::Value> {
+    use sha2::{Digest, Sha256};
+    crate::tiers::TierMap::open(tiers)?;
+    let map = super::segment::tier_map_file(tiers)?;
+    let mut all = crate::labels::plan::scan_images(images)?;
+    all.sort_by(|a, b| a.path.cmp(&b.path));
+    let mut mask_sums = Vec::with_capacity(all.len());
+    for im in &all {
+        let path = crate::tiers::mask::mask_path(masks, &im.path)?;
+        let bytes = crate::fsio::read_named(&path)?;
+        mask_sums.push((
+            im.path.clone(),
+            format!("sha256:{}", hex::encode(Sha256::digest(&bytes))),
+        ));
+    }
+    let images: Vec<(String, String)> = all.into_iter().map(|i| (i.path, i.fp)).collect();
+    Ok(serde_json::json!({ "images": images, "masks": mask_sums, "tier_map": map }))
+}
+
+/// How the data recorded `before` (`data_fingerprint`) differs from `now`, one entry per part.
+fn data_differences(before: &serde_json::Value, now: &serde_json::Value) -> Vec<String> {
+    type Files = Vec<(String, String)>;
+    let files = |v: &serde_json::Value, k: &str| -> Files {
+        serde_json::from_value(v[k].clone()).unwrap_or_default()
+    };
+    let names = |v: Vec<&String>| {
+        let n = v.len();
+        let mut shown: Vec<String> = v.into_iter().take(5).cloned().collect();
+        if n > 5 {
+            shown.push(format!("and {} more", n - 5));
+        }
+        format!("{n} ({})", shown.join(", "))
+    };
+    let mut out = Vec::new();
+    for (key, what) in [
+        ("images", "the images (--images)"),
+        ("masks", "their masks (--masks)"),
+    ] {
+        let (b, n) = (files(before, key), files(now, key));
+        let find = |v: &Files, p: &String| v.iter().find(|f| &f.0 == p).map(|f| f.1.clone());
+        let removed: Vec<&String> = b
+            .iter()
+            .filter(|f| find(&n, &f.0).is_none())
+            .map(|f| &f.0)
+            .collect();
+        let added: Vec<&String> = n
+            .iter()
+            .filter(|f| find(&b, &f.0).is_none())
+            .map(|f| &f.0)
+            .collect();
+        let changed: Vec<&String> = n
+            .iter()
+            .filter(|f| find(&b, &f.0).is_some_and(|was| was != f.1))
+            .map(|f| &f.0)
+            .collect();
+        let mut parts = Vec::new();
+        for (list, verb) in [(removed, "gone"), (added, "new"), (changed, "changed")] {
+            if !list.is_empty() {
+                parts.push(format!("{} {verb}", names(list)));
+            }
+        }
+        if !parts.is_empty() {
+            out.push(format!("{what}: {}", parts.join(", ")));
+        }
+    }
+    let map = |v: &serde_json::Value| -> Option<crate::tiers::TierMapFile> {
+        serde_json::from_value(v["tier_map"].clone()).ok()
+    };
+    match (map(before), map(now)) {
+        (Some(b), Some(n)) => {
+            let d = super::segment::map_differences(&b, &n);
+            if !d.is_empty() {
+                out.push(format!(
+                    "the tier map (--tiers): {}",
+                    d.join(", ").replace("the run's", "there")
+                ));
+            }
+        }
+        (b, n) if b != n => out.push("the tier map (--tiers)".into()),
+        _ => {}
+    }
+    out
+}
+
 /// The points of an earlier run of this study in `cfg.out` (`scaling.json`), if there is one
-/// with the same settings (`study.json`); otherwise an error naming what differs.
-fn earlier_seeds(cfg: &StudyConfig) -> Result<Scaling> {
+/// with the same settings (`study.json`, as `settings` makes them: `now`); otherwise an error
+/// naming what differs.
+fn earlier_seeds(cfg: &StudyConfig, now: &serde_json::Value) -> Result<Scaling> {
     let json = cfg.out.join("scaling.json");
     let settings = cfg.out.join("study.json");
     if !json.exists() {
@@ -452,19 +567,27 @@ fn earlier_seeds(cfg: &StudyConfig) -> Result<Scaling> {
             cfg.out.display()
         )
     })?;
-    let now = serde_json::to_value(cfg).context("serializing the study's settings")?;
-    if before != now {
-        let (serde_json::Value::Object(b), serde_json::Value::Object(n)) = (&before, &now) else {
-            bail!("{} is not a study's settings", settings.display());
-        };
-        let differ: Vec<String> = n
-            .iter()
-            .filter(|(k, v)| b.get(*k) != Some(*v))
-            .map(|(k, v)| {
-                let was = b.get(k).map_or("nothing".to_string(), |w| w.to_string());
-                format!("{k}: {was} there, {v} now")
-            })
-            .collect();
+    let (serde_json::Value::Object(b), serde_json::Value::Object(n)) = (&before, now) else {
+        bail!("{} is not a study's settings", settings.display());
+    };
+    // The paths are a record; the data they hold is compared instead.
+    let mut differ: Vec<String> = n
+        .iter()
+        .filter(|(k, v)| !["data", "paths"].contains(&k.as_str()) && b.get(*k) != Some(*v))
+        .map(|(k, v)| {
+            let was = b.get(k).map_or("nothing".to_string(), |w| w.to_string());
+            format!("{k}: {was} there, {v} now")
+        })
+        .collect();
+    match (b.get("data"), n.get("data")) {
+        (Some(b), Some(n)) => differ.extend(data_differences(b, n)),
+        (None, Some(_)) if differ.is_empty() => bail!(
+            "{} holds a study from an older wrizz that recorded its images by path, not by content; use a new -o folder",
+            cfg.out.display()
+        ),
+        _ => {}
+    }
+    if !differ.is_empty() {
         bail!(
             "{} holds a study with other settings ({}); run it with the same ones to resume it, \
              or use a new -o folder",
@@ -523,7 +646,78 @@ fn hold_out_block<T>(mut sorted: Vec<T>, n_test: usize, seed: u64) -> (Vec<T>, V
 
 #[cfg(test)]
 mod tests {
-    use super::hold_out_block;
+    use super::*;
+
+    /// A study of `images`, `masks`, `tiers` in `out` that has finished nothing yet: its
+    /// settings and an empty scaling.json, as a stopped run leaves them.
+    fn masks_study(out: &Path, images: &Path, masks: &Path, tiers: &Path) -> StudyConfig {
+        let mut cfg = StudyConfig::quick(out.to_path_buf());
+        cfg.scenes = Scenes::Masks {
+            images: images.to_path_buf(),
+            masks: masks.to_path_buf(),
+            tiers: tiers.to_path_buf(),
+            test_fraction: 0.2,
+        };
+        cfg
+    }
+
+    fn resume_error(cfg: &StudyConfig) -> Option<String> {
+        let now = settings(cfg).unwrap();
+        earlier_seeds(cfg, &now).err().map(|e| format!("{e:#}"))
+    }
+
+    #[test]
+    fn a_resumed_study_compares_its_data_not_its_paths() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let set = d.join("set");
+        crate::synth::write_dataset(&set, 10, 40, 24, 3).unwrap();
+        let (images, masks) = (set.join("images"), set.join("masks"));
+        // A file with the built-in ycor map's content (another description) stands for it.
+        let ycor = d.join("ycor.json");
+        let mut file: serde_json::Value =
+            serde_json::from_str(crate::tiers::BUILT_IN[1].1).unwrap();
+        file["description"] = "a copy".into();
+        std::fs::write(&ycor, serde_json::to_vec(&file).unwrap()).unwrap();
+        let out = d.join("study");
+        std::fs::create_dir_all(&out).unwrap();
+        let first = masks_study(&out, &images, &masks, Path::new("ycor"));
+        write_json(&out.join("study.json"), &settings(&first).unwrap()).unwrap();
+        write_json(&out.join("scaling.json"), &Scaling::default()).unwrap();
+        // Another spelling of the same folders, and the map as a file: the same study.
+        let respelt = masks_study(
+            &out,
+            &set.join(".").join("images"),
+            &set.join("images/../masks"),
+            &ycor,
+        );
+        assert_eq!(resume_error(&respelt), None);
+
+        // Changed data is refused, naming what changed.
+        std::fs::copy(masks.join("scene_0000.png"), masks.join("scene_0001.png")).unwrap();
+        for i in [8, 9] {
+            let name = crate::synth::scene_name(i);
+            std::fs::remove_file(images.join(&name)).unwrap();
+        }
+        let err = resume_error(&first).unwrap();
+        assert!(
+            err.contains("other settings")
+                && err.contains("the images (--images): 2 (scene_0008.png, scene_0009.png) gone")
+                && err.contains("their masks (--masks): 2 (scene_0008.png, scene_0009.png) gone, 1 (scene_0001.png) changed"),
+            "{err}"
+        );
+        let mut map = file.clone();
+        map["classes"][1]["tier"] = 0.into();
+        map["name"] = "mine".into();
+        let mine = d.join("mine.json");
+        std::fs::write(&mine, serde_json::to_vec(&map).unwrap()).unwrap();
+        let err = resume_error(&masks_study(&out, &images, &masks, &mine)).unwrap();
+        assert!(
+            err.contains("the tier map (--tiers): its name is mine (there: ycor)")
+                && err.contains(r#"class "smooth trail" is tier 0 (there: tier 2)"#),
+            "{err}"
+        );
+    }
 
     #[test]
     fn the_test_block_is_consecutive_and_moves_with_the_seed() {
