@@ -772,7 +772,18 @@ fn help_options(cmd: &str) -> Vec<(String, String)> {
     for line in help.lines() {
         let flag_line = line.starts_with("  -") || line.starts_with("      --");
         match options.last_mut() {
-            _ if flag_line => options.push((line.trim().to_string(), String::new())),
+            // The description follows on the flags' line after two spaces, or on the next.
+            _ if flag_line => {
+                let line = line.trim();
+                let (flags, text) = line.split_once("  ").unwrap_or((line, ""));
+                let text = text.trim();
+                let text = if text.is_empty() {
+                    String::new()
+                } else {
+                    format!("{text}\n")
+                };
+                options.push((flags.to_string(), text))
+            }
             Some(o) if line.starts_with("          ") => {
                 o.1.push_str(line.trim());
                 o.1.push('\n');
@@ -793,7 +804,16 @@ fn long_name(flags: &str) -> &str {
 
 #[test]
 fn every_flag_has_help_and_every_train_flag_is_in_the_docs_with_its_default() {
-    for cmd in ["train", "bench-train", "eval", "predict"] {
+    for cmd in [
+        "train",
+        "bench-train",
+        "eval",
+        "predict",
+        "autolabel",
+        "synth",
+        "simulate",
+        "demo",
+    ] {
         for (flags, text) in help_options(cmd) {
             let first = text.lines().next().unwrap_or("");
             assert!(

@@ -30,6 +30,7 @@ pub struct Args {
     /// Labels file to write.
     #[arg(short, long, value_name = "LABELS.json")]
     pub output: PathBuf,
+    /// Seed of the pair sampling: the same images, masks, map and seed give the same labels.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Fraction of points forced into the bottom half of the image; the rest are uniform (the

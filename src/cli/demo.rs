@@ -20,6 +20,7 @@ pub struct Args {
     /// Train the student alone (the paper's INIT variant) instead of with the mean teacher.
     #[arg(long)]
     pub no_mean_teacher: bool,
+    /// Seed of the whole demo: scenes, labels, initialisation and training.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
 }

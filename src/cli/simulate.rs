@@ -45,6 +45,7 @@ pub struct Args {
     /// Ground-truth differences up to this are answered "equal".
     #[arg(long, value_name = "D", default_value_t = 0.1)]
     pub equal_band: f64,
+    /// Seed of the simulated annotator's mistakes (its annotator name is sim:<seed>).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }

@@ -17,6 +17,7 @@ pub struct Args {
     /// Scene size, WxH (width first).
     #[arg(long, default_value = "424x240", value_name = "WxH")]
     pub size: String,
+    /// Seed of the scenes: the same seed, count and size give the same files.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
