@@ -67,8 +67,13 @@ pub struct ScalingArgs {
     /// Class masks of --images, laid out as they are.
     #[arg(long, value_name = "DIR", requires = "images")]
     pub masks: Option<PathBuf>,
-    /// The masks' tier map: a file, or a built-in name (rugd, ycor, ycor-ranked).
-    #[arg(long, value_name = "MAP", requires = "images")]
+    // The help names the built-in maps from their list.
+    #[arg(
+        long,
+        value_name = "MAP",
+        requires = "images",
+        help = super::train::tiers_help("The masks' tier map")
+    )]
     pub tiers: Option<PathBuf>,
     /// With --images: the share of images each seed holds out for testing.
     #[arg(long, value_name = "F", default_value_t = 0.2)]

@@ -35,6 +35,13 @@ pub enum Task {
     Segment,
 }
 
+/// The help of a `--tiers` flag: `what`, then "(a file, or a built-in name: ...)" naming every
+/// built-in map (`tiers::BUILT_IN`).
+pub fn tiers_help(what: &str) -> String {
+    let names: Vec<&str> = crate::tiers::BUILT_IN.iter().map(|(n, _)| *n).collect();
+    format!("{what} (a file, or a built-in name: {})", names.join(", "))
+}
+
 /// The defaults shown in `--help`: the library's, so there is one copy.
 fn defaults() -> TrainConfig {
     TrainConfig::default()
@@ -151,8 +158,8 @@ pub struct Flags {
     /// --task segment: the class masks of --images (same relative path, .png preferred).
     #[arg(long, value_name = "DIR")]
     pub masks: Option<PathBuf>,
-    /// --task segment: the masks' tier map (a file, or a built-in name: rugd, ycor).
-    #[arg(long, value_name = "MAP")]
+    // The help names the built-in maps from their list (`tiers_help`).
+    #[arg(long, value_name = "MAP", help = tiers_help("--task segment: the masks' tier map"))]
     pub tiers: Option<PathBuf>,
     /// Validation labels; without them a fraction of the training images is held out.
     #[arg(long, value_name = "FILES", num_args = 1..)]
@@ -449,6 +456,18 @@ mod tests {
 
     fn parse(line: &str) -> Args {
         Train::try_parse_from(line.split_whitespace()).unwrap().args
+    }
+
+    #[test]
+    fn the_tiers_help_names_every_built_in_map() {
+        use clap::Args as _;
+        let cmd = Flags::augment_args(clap::Command::new("train"));
+        let tiers = cmd.get_arguments().find(|a| a.get_id() == "tiers").unwrap();
+        let help = tiers.get_help().unwrap().to_string();
+        for (name, _) in crate::tiers::BUILT_IN {
+            assert!(help.contains(name), "{help}");
+        }
+        assert!(help.contains("ycor-ranked"), "{help}");
     }
 
     #[test]
