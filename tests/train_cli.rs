@@ -554,6 +554,17 @@ fn a_dry_run_loads_init_and_resume_as_a_run_would() {
         text.contains("nothing to do") && text.contains("--epochs") && !text.contains("done:"),
         "{text}"
     );
+    // Training it further notes the new --epochs on stderr, beside the warnings.
+    args[8] = "2";
+    let o = wrizz(&args);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let note = "note: --epochs 2 (the run: 1)";
+    assert!(common::stderr(&o).contains(note), "{}", common::stderr(&o));
+    assert!(
+        !common::stdout(&o).contains("note:"),
+        "{}",
+        common::stdout(&o)
+    );
 }
 
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.

@@ -379,11 +379,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A line of a run: warnings go to stderr, where they are not lost among the progress lines (and
-/// a script piping stdout still sees them), the rest to stdout.
+/// A line of a run: warnings and notes go to stderr, where they are not lost among the progress
+/// lines (and a script piping stdout still sees them), the rest to stdout.
 #[cfg(feature = "train")]
 fn say(line: String) {
-    if line.starts_with("warning:") {
+    if line.starts_with("warning:") || line.starts_with("note:") {
         eprintln!("{line}");
     } else {
         println!("{line}");
