@@ -130,14 +130,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.noise = a.noise;
     cfg.equal_band = a.equal_band;
     cfg.random_mix = a.random_mix;
-    println!(
-        "scaling study: {} seed(s), budgets {:?}, arms {}, {} epochs at {}",
-        cfg.seeds,
-        cfg.budgets,
-        a.arms.join(","),
-        cfg.epochs,
-        cfg.size
-    );
     let stop = super::train::stop_flag()?;
     let r = study::run(&cfg, stop, &|m| println!("{m}"))?;
     println!();

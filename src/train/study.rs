@@ -152,6 +152,19 @@ impl StudyConfig {
         self.annotator(0).check()
     }
 
+    /// The line a study starts with, once its settings are accepted.
+    pub fn header(&self) -> String {
+        let arms: Vec<&str> = self.arms.iter().map(|a| a.name()).collect();
+        format!(
+            "scaling study: {}, budgets {:?}, arms {}, {} at {}",
+            super::count(self.seeds as usize, "seed", "seeds"),
+            self.budgets,
+            arms.join(","),
+            super::count(self.epochs, "epoch", "epochs"),
+            self.size
+        )
+    }
+
     fn annotator(&self, seed: u64) -> Annotator {
         Annotator {
             noise: self.noise,
@@ -334,7 +347,8 @@ fn round_seed(seed: u64, arm: &str, k: usize) -> u64 {
 }
 
 /// Runs the study, writing `scaling.json`, `ratio.json` (with both arms) and `scaling.png` under
-/// `cfg.out`; `say` gets one line per trained model.
+/// `cfg.out`; `say` gets the header once the settings are accepted (`header`), then one line per
+/// trained model.
 pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Result<StudyOutcome> {
     cfg.check()?;
     let out = &cfg.out;
@@ -345,6 +359,7 @@ pub fn run(cfg: &StudyConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Re
     let json = out.join("scaling.json");
     let settings = settings(cfg)?;
     let mut scaling = earlier_seeds(cfg, &settings)?;
+    say(cfg.header());
     write_json(&out.join("study.json"), &settings)?;
     for seed in 1..=cfg.seeds {
         if seed_is_done(&scaling, &arms, &cfg.budgets, seed) {
@@ -717,6 +732,34 @@ mod tests {
                 && err.contains(r#"class "smooth trail" is tier 0 (there: tier 2)"#),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_refused_study_says_nothing_and_the_header_counts_in_the_singular() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("study");
+        std::fs::create_dir_all(&out).unwrap();
+        let cfg = StudyConfig::quick(out.clone());
+        write_json(&out.join("study.json"), &settings(&cfg).unwrap()).unwrap();
+        write_json(&out.join("scaling.json"), &Scaling::default()).unwrap();
+        let other = StudyConfig {
+            epochs: 3,
+            ..cfg.clone()
+        };
+        let lines = std::sync::Mutex::new(Vec::new());
+        let stop = Arc::new(AtomicBool::new(false));
+        let err = run(&other, stop, &|l| lines.lock().unwrap().push(l))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("epochs: 2 there, 3 now"), "{err}");
+        assert_eq!(lines.into_inner().unwrap(), Vec::<String>::new());
+        assert_eq!(
+            cfg.header(),
+            "scaling study: 1 seed, budgets [8, 16], arms random,active, 2 epochs at 32x48"
+        );
+        let one = StudyConfig { epochs: 1, ..cfg };
+        assert!(one.header().contains(", 1 epoch at"), "{}", one.header());
     }
 
     #[test]

@@ -232,10 +232,10 @@ impl LabelRatio {
             )
         };
         format!(
-            "label ratio, active / random, for the random arm's HDR@{} at {:?} labels ({} seeds)\n  {}\n  {}\n  {}",
+            "label ratio, active / random, for the random arm's HDR@{} at {:?} labels ({})\n  {}\n  {}\n  {}",
             self.tau,
             self.target_budgets,
-            self.seeds,
+            crate::train::count(self.seeds, "seed", "seeds"),
             line("labels", &self.labels),
             line("simulated seconds", &self.seconds),
             if self.half_the_labels {
@@ -321,6 +321,13 @@ mod tests {
         let r = label_ratio(&same, 1).unwrap();
         assert!((r.labels.estimate - 1.0).abs() < 1e-9);
         assert!(!r.half_the_labels);
+        assert!(r.summary().contains(" labels (3 seeds)"), "{}", r.summary());
+        let one = LabelRatio { seeds: 1, ..r };
+        assert!(
+            one.summary().contains(" labels (1 seed)"),
+            "{}",
+            one.summary()
+        );
         let worse = Scaling {
             arms: [
                 ("random".into(), arm(0.0, 3)),
