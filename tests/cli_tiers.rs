@@ -409,10 +409,11 @@ fn a_segment_resume_compares_the_maps_content_and_eval_says_what_differs() {
     let d = dir.path();
     let synth = synth_set(d);
     let run = d.join("run");
-    ok(&strs(&segment_args(
+    let out = ok(&strs(&segment_args(
         &synth,
         &["--out", s(&run), "--epochs", "1"],
     )));
+    assert!(out.contains("steps per epoch, 1 epoch, 48x80"), "{out}");
     assert!(run.join("tiers.json").is_file(), "the run keeps its map");
     let resume_with = |map: &Path| {
         let mut args = segment_args(&synth, &["--resume", s(&run), "--epochs", "2", "--dry-run"]);

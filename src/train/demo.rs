@@ -118,6 +118,20 @@ pub struct DemoResult {
     pub heatmaps: Vec<PathBuf>,
 }
 
+/// Step 2's line: what the demo trains.
+fn training_line(cfg: &DemoConfig) -> String {
+    format!(
+        "[2/4] training on CPU at {} for {} ({})",
+        cfg.size,
+        super::count(cfg.epochs, "epoch", "epochs"),
+        if cfg.mean_teacher {
+            "mean teacher"
+        } else {
+            "student only, --no-mean-teacher"
+        }
+    )
+}
+
 pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Result<DemoResult> {
     let out = &cfg.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -165,16 +179,7 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
     let untrained = out.join("untrained.safetensors");
     save_untrained(&untrained, cfg.size, cfg.seed)?;
     let run_dir = out.join("run");
-    say(format!(
-        "[2/4] training on CPU at {} for {} epochs ({})",
-        cfg.size,
-        cfg.epochs,
-        if cfg.mean_teacher {
-            "mean teacher"
-        } else {
-            "student only, --no-mean-teacher"
-        }
-    ));
+    say(training_line(cfg));
     let mut tc = TrainConfig::new(
         train_images.clone(),
         vec![train_labels.clone()],
@@ -240,4 +245,21 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
         truth: truth_report,
         heatmaps: written.into_iter().map(|w| w.overlay).collect(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_training_line_counts_epochs_in_the_singular_for_one() {
+        let mut cfg = DemoConfig::new(PathBuf::from("demo"));
+        assert!(training_line(&cfg).contains("for 12 epochs (mean teacher)"));
+        cfg.epochs = 1;
+        assert!(
+            training_line(&cfg).contains("for 1 epoch (mean teacher)"),
+            "{}",
+            training_line(&cfg)
+        );
+    }
 }

@@ -431,9 +431,9 @@ impl SegmentRun<'_> {
         let cfg = self.cfg;
         let steps_per_epoch = self.data.train.len().div_ceil(cfg.batch);
         say(format!(
-            "training segmentation on {} images, {steps_per_epoch} steps per epoch, {} epochs, {}",
+            "training segmentation on {} images, {steps_per_epoch} steps per epoch, {}, {}",
             self.data.train.len(),
-            cfg.epochs,
+            super::count(cfg.epochs, "epoch", "epochs"),
             cfg.size
         ));
         let mut summary = SegmentSummary {
