@@ -261,3 +261,224 @@ fn table_iv_matches_the_saved_maps() {
         "{text}"
     );
 }
+
+/// A synth set of 12 scenes in `d/synth` (images, masks, tiers.json).
+fn synth_set(d: &Path) -> std::path::PathBuf {
+    let synth = d.join("synth");
+    ok(&[
+        "synth",
+        "-o",
+        s(&synth),
+        "--count",
+        "12",
+        "--size",
+        "80x48",
+        "--seed",
+        "5",
+    ]);
+    synth
+}
+
+/// `wrizz train --task segment` on `synth` with tiny settings, then `more`.
+fn segment_args<'a>(synth: &'a Path, more: &[&'a str]) -> Vec<String> {
+    let mut args: Vec<String> = [
+        "train",
+        "--task",
+        "segment",
+        "--images",
+        s(&synth.join("images")),
+        "--masks",
+        s(&synth.join("masks")),
+        "--tiers",
+        s(&synth.join("tiers.json")),
+        "--size",
+        "48x80",
+        "--batch",
+        "4",
+        "--seed",
+        "1",
+    ]
+    .iter()
+    .map(|a| a.to_string())
+    .collect();
+    args.extend(more.iter().map(|a| a.to_string()));
+    args
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+#[test]
+fn a_segment_dry_run_prints_its_plan_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = synth_set(dir.path());
+    let run = dir.path().join("run");
+    let args = segment_args(
+        &synth,
+        &[
+            "--out",
+            s(&run),
+            "--epochs",
+            "3",
+            "--lr-step",
+            "2",
+            "--val-fraction",
+            "0.25",
+        ],
+    );
+    let mut json = args.clone();
+    json.extend(["--dry-run".into(), "--json".into()]);
+    let plan: Value = serde_json::from_str(&ok(&strs(&json))).unwrap();
+    assert_eq!(plan["task"], "segment");
+    assert_eq!(plan["tier_map"], "synth");
+    assert_eq!(plan["classes"].as_array().unwrap().len(), 10, "{plan}");
+    // 12 images, the last 3 held out; 9 in batches of 4.
+    assert_eq!(
+        (&plan["images"], &plan["train_images"], &plan["val_images"]),
+        (&Value::from(12), &Value::from(9), &Value::from(3)),
+        "{plan}"
+    );
+    assert_eq!(plan["steps_per_epoch"], 3, "{plan}");
+    let lr: Vec<f64> = plan["lr_by_epoch"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(lr.len(), 3);
+    assert!(
+        (lr[1] - 1e-3).abs() < 1e-12 && (lr[2] - 1e-4).abs() < 1e-12,
+        "{lr:?}"
+    );
+    let mut text = args.clone();
+    text.push("--dry-run".into());
+    let text = ok(&strs(&text));
+    assert!(
+        text.contains("training segmentation for 3 epochs")
+            && text.contains("10 of tier map synth")
+            && text.contains("steps per epoch: 3"),
+        "{text}"
+    );
+    assert!(!run.exists(), "a dry run writes no run directory");
+    // Without --out, too.
+    let mut bare = segment_args(&synth, &["--dry-run"]);
+    bare.push("--json".into());
+    ok(&strs(&bare));
+}
+
+#[test]
+fn a_segment_run_refuses_wrizz_only_flags_naming_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = synth_set(dir.path());
+    let run = dir.path().join("run");
+    for extra in [&["--dry-run"][..], &[]] {
+        let mut args = segment_args(
+            &synth,
+            &[
+                "--out",
+                s(&run),
+                "--loss",
+                "rizz",
+                "--no-mean-teacher",
+                "--beta",
+                "3",
+            ],
+        );
+        args.extend(extra.iter().map(|a| a.to_string()));
+        let err = fails(&strs(&args));
+        assert!(
+            err.contains("--loss, --no-mean-teacher, --beta are for --task wrizz"),
+            "{err}"
+        );
+    }
+    assert!(!run.exists(), "nothing was trained");
+}
+
+/// `synth`'s tier map edited by `edit`, written to `to`.
+fn edited_map(synth: &Path, to: &Path, edit: impl Fn(&mut Value)) {
+    let mut map: Value =
+        serde_json::from_slice(&std::fs::read(synth.join("tiers.json")).unwrap()).unwrap();
+    edit(&mut map);
+    std::fs::write(to, serde_json::to_vec_pretty(&map).unwrap()).unwrap();
+}
+
+#[test]
+fn a_segment_resume_compares_the_maps_content_and_eval_says_what_differs() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let synth = synth_set(d);
+    let run = d.join("run");
+    let out = ok(&strs(&segment_args(
+        &synth,
+        &["--out", s(&run), "--epochs", "1"],
+    )));
+    assert!(out.contains("steps per epoch, 1 epoch, 48x80"), "{out}");
+    assert!(run.join("tiers.json").is_file(), "the run keeps its map");
+    let resume_with = |map: &Path| {
+        let mut args = segment_args(&synth, &["--resume", s(&run), "--epochs", "2", "--dry-run"]);
+        let at = args.iter().position(|a| a == "--tiers").unwrap();
+        args[at + 1] = s(map).to_string();
+        args
+    };
+    // The same content under another path (and another description) is the run's map.
+    let copy = d.join("copy.json");
+    edited_map(&synth, &copy, |m| m["description"] = "a copy".into());
+    let plan = ok(&strs(&resume_with(&copy)));
+    assert!(plan.contains("resuming at epoch 2 of 2"), "{plan}");
+
+    let sky_ignored = d.join("sky-ignored.json");
+    edited_map(&synth, &sky_ignored, |m| {
+        let sky = m["classes"][0].as_object_mut().unwrap();
+        sky.remove("tier");
+        sky.insert("ignore".into(), Value::Bool(true));
+    });
+    let err = fails(&strs(&resume_with(&sky_ignored)));
+    assert!(
+        err.contains("not the map the run trained with")
+            && err.contains(r#"class "sky" is ignored (the run's: tier 0)"#),
+        "{err}"
+    );
+    let renamed = d.join("renamed.json");
+    edited_map(&synth, &renamed, |m| {
+        m["name"] = "other".into();
+        m["classes"][1]["tier"] = 3.into();
+        m["classes"][2]["index"] = 200.into();
+    });
+    let err = fails(&strs(&resume_with(&renamed)));
+    assert!(
+        err.contains("its name is other (the run's: synth)")
+            && err.contains(r#"class "grass" is tier 3 (the run's: tier 2)"#)
+            && err.contains(r#"class "bush" is index 200 (the run's: index 2)"#),
+        "{err}"
+    );
+    let reordered = d.join("reordered.json");
+    edited_map(&synth, &reordered, |m| {
+        m["classes"].as_array_mut().unwrap().swap(0, 1);
+    });
+    let err = fails(&strs(&resume_with(&reordered)));
+    assert!(
+        err.contains(
+            r#"the same classes in another order: class 1 is "grass" in the map, "sky" in the run's map"#
+        ),
+        "{err}"
+    );
+    // eval --tiers with the reordered map says the same of the model.
+    let err = fails(&[
+        "eval",
+        "--tiers",
+        s(&reordered),
+        "--images",
+        s(&synth.join("images")),
+        "--masks",
+        s(&synth.join("masks")),
+        "--model",
+        s(&run),
+    ]);
+    assert!(
+        err.contains(
+            r#"class 1 is "grass" in this map, "sky" in the model (trained with tier map synth)"#
+        ),
+        "{err}"
+    );
+}

@@ -554,6 +554,17 @@ fn a_dry_run_loads_init_and_resume_as_a_run_would() {
         text.contains("nothing to do") && text.contains("--epochs") && !text.contains("done:"),
         "{text}"
     );
+    // Training it further notes the new --epochs on stderr, beside the warnings.
+    args[8] = "2";
+    let o = wrizz(&args);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let note = "note: --epochs 2 (the run: 1)";
+    assert!(common::stderr(&o).contains(note), "{}", common::stderr(&o));
+    assert!(
+        !common::stdout(&o).contains("note:"),
+        "{}",
+        common::stdout(&o)
+    );
 }
 
 /// Runs `wrizz ARGS` in `cwd` and asserts success, returning stdout.
@@ -772,7 +783,18 @@ fn help_options(cmd: &str) -> Vec<(String, String)> {
     for line in help.lines() {
         let flag_line = line.starts_with("  -") || line.starts_with("      --");
         match options.last_mut() {
-            _ if flag_line => options.push((line.trim().to_string(), String::new())),
+            // The description follows on the flags' line after two spaces, or on the next.
+            _ if flag_line => {
+                let line = line.trim();
+                let (flags, text) = line.split_once("  ").unwrap_or((line, ""));
+                let text = text.trim();
+                let text = if text.is_empty() {
+                    String::new()
+                } else {
+                    format!("{text}\n")
+                };
+                options.push((flags.to_string(), text))
+            }
             Some(o) if line.starts_with("          ") => {
                 o.1.push_str(line.trim());
                 o.1.push('\n');
@@ -793,7 +815,16 @@ fn long_name(flags: &str) -> &str {
 
 #[test]
 fn every_flag_has_help_and_every_train_flag_is_in_the_docs_with_its_default() {
-    for cmd in ["train", "bench-train", "eval", "predict"] {
+    for cmd in [
+        "train",
+        "bench-train",
+        "eval",
+        "predict",
+        "autolabel",
+        "synth",
+        "simulate",
+        "demo",
+    ] {
         for (flags, text) in help_options(cmd) {
             let first = text.lines().next().unwrap_or("");
             assert!(

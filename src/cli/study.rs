@@ -27,6 +27,8 @@ scored on the test pairs. Writes DIR/scaling.json (every point), DIR/ratio.json 
 with a bootstrap 95% interval, when both arms ran) and DIR/scaling.png, and prints a table. \
 scaling.json is rewritten after every seed: run the same command in the same DIR again and it \
 keeps the finished seeds (DIR/study.json holds the settings; other settings there are refused). \
+With --images, the data counts, not its paths: every image's fingerprint, its mask's sha256 and the \
+tier map's content; the same data under another path resumes, changed data is refused, naming it. \
 Protocol: docs/results.md, \"Scaling study\".")]
 pub struct ScalingArgs {
     /// Output directory.
@@ -65,8 +67,13 @@ pub struct ScalingArgs {
     /// Class masks of --images, laid out as they are.
     #[arg(long, value_name = "DIR", requires = "images")]
     pub masks: Option<PathBuf>,
-    /// The masks' tier map: a file, or a built-in name (rugd, ycor, ycor-ranked).
-    #[arg(long, value_name = "MAP", requires = "images")]
+    // The help names the built-in maps from their list.
+    #[arg(
+        long,
+        value_name = "MAP",
+        requires = "images",
+        help = super::train::tiers_help("The masks' tier map")
+    )]
     pub tiers: Option<PathBuf>,
     /// With --images: the share of images each seed holds out for testing.
     #[arg(long, value_name = "F", default_value_t = 0.2)]
@@ -123,14 +130,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.noise = a.noise;
     cfg.equal_band = a.equal_band;
     cfg.random_mix = a.random_mix;
-    println!(
-        "scaling study: {} seed(s), budgets {:?}, arms {}, {} epochs at {}",
-        cfg.seeds,
-        cfg.budgets,
-        a.arms.join(","),
-        cfg.epochs,
-        cfg.size
-    );
     let stop = super::train::stop_flag()?;
     let r = study::run(&cfg, stop, &|m| println!("{m}"))?;
     println!();

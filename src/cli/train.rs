@@ -35,17 +35,117 @@ pub enum Task {
     Segment,
 }
 
+/// The help of a `--tiers` flag: `what`, then "(a file, or a built-in name: ...)" naming every
+/// built-in map (`tiers::BUILT_IN`).
+pub fn tiers_help(what: &str) -> String {
+    let names: Vec<&str> = crate::tiers::BUILT_IN.iter().map(|(n, _)| *n).collect();
+    format!("{what} (a file, or a built-in name: {})", names.join(", "))
+}
+
 /// The defaults shown in `--help`: the library's, so there is one copy.
 fn defaults() -> TrainConfig {
     TrainConfig::default()
 }
 
-/// Arguments of `wrizz train`.
+/// Arguments of `wrizz train`: its flags, and which of the W-RIZZ-only ones were given on the
+/// command line (a default value is no choice, so `--task segment` refuses only those given).
+#[derive(Debug)]
+pub struct Args {
+    pub flags: Flags,
+    /// The flags of `WRIZZ_ONLY` given, as the command line spells them (`--loss`).
+    pub wrizz_only: Vec<&'static str>,
+}
+
+/// The flags that shape a W-RIZZ run only, by clap id and as spelt: a segmentation run trains
+/// on cross-entropy against masks, without labels, mean teacher, rebalancing or image cache.
+pub const WRIZZ_ONLY: &[(&str, &str)] = &[
+    ("labels", "--labels"),
+    ("val_labels", "--val-labels"),
+    ("loss", "--loss"),
+    ("margin", "--margin"),
+    ("snow_clamp", "--snow-clamp"),
+    ("no_mean_teacher", "--no-mean-teacher"),
+    ("alpha", "--alpha"),
+    ("beta", "--beta"),
+    ("ramp_epochs", "--ramp-epochs"),
+    ("teacher_norm", "--teacher-norm"),
+    ("no_ema_warmup", "--no-ema-warmup"),
+    ("best_by", "--best-by"),
+    ("cache_budget", "--cache-budget"),
+    ("no_rebalance", "--no-rebalance"),
+];
+
+fn wrizz_only_given(m: &clap::ArgMatches) -> Vec<&'static str> {
+    WRIZZ_ONLY
+        .iter()
+        .filter(|(id, _)| m.value_source(id) == Some(clap::parser::ValueSource::CommandLine))
+        .map(|&(_, flag)| flag)
+        .collect()
+}
+
+impl clap::FromArgMatches for Args {
+    fn from_arg_matches(m: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        Ok(Args {
+            flags: Flags::from_arg_matches(m)?,
+            wrizz_only: wrizz_only_given(m),
+        })
+    }
+
+    fn update_from_arg_matches(&mut self, m: &clap::ArgMatches) -> Result<(), clap::Error> {
+        self.flags.update_from_arg_matches(m)?;
+        for flag in wrizz_only_given(m) {
+            if !self.wrizz_only.contains(&flag) {
+                self.wrizz_only.push(flag);
+            }
+        }
+        Ok(())
+    }
+}
+
+impl clap::Args for Args {
+    fn augment_args(cmd: clap::Command) -> clap::Command {
+        Flags::augment_args(cmd)
+    }
+
+    fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
+        Flags::augment_args_for_update(cmd)
+    }
+}
+
+impl std::ops::Deref for Args {
+    type Target = Flags;
+    fn deref(&self) -> &Flags {
+        &self.flags
+    }
+}
+
+impl Args {
+    /// For `--task segment`: an error naming the W-RIZZ-only flags given, which such a run
+    /// would ignore.
+    pub fn check_task(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.task == Task::Segment || (self.masks.is_none() && self.tiers.is_none()),
+            "--masks and --tiers are for --task segment"
+        );
+        if self.task == Task::Segment && !self.wrizz_only.is_empty() {
+            anyhow::bail!(
+                "{} {} for --task wrizz: a segmentation run learns from --masks by per-pixel cross-entropy, so {} would change nothing; drop {}",
+                self.wrizz_only.join(", "),
+                if self.wrizz_only.len() == 1 { "is" } else { "are" },
+                if self.wrizz_only.len() == 1 { "it" } else { "they" },
+                if self.wrizz_only.len() == 1 { "it" } else { "them" },
+            );
+        }
+        Ok(())
+    }
+}
+
+/// The flags of `wrizz train`.
 #[derive(clap::Args, Debug)]
 #[command(
     after_help = "Example:\n  wrizz train --images data/images --labels labels/ --out runs/first\n\nWrites RUN_DIR/best.safetensors (the best validation result, per --best-by) and RUN_DIR/last.safetensors, each with a .json sidecar. Ctrl-C writes a checkpoint and stops; continue with --resume RUN_DIR (with the same flags). --dry-run shows the plan of a run without training."
 )]
-pub struct Args {
+pub struct Flags {
     #[command(flatten)]
     pub images: ImagesArgs,
     /// Label shards, directories of shards, or merged label files (--task wrizz).
@@ -58,8 +158,8 @@ pub struct Args {
     /// --task segment: the class masks of --images (same relative path, .png preferred).
     #[arg(long, value_name = "DIR")]
     pub masks: Option<PathBuf>,
-    /// --task segment: the masks' tier map (a file, or a built-in name: rugd, ycor).
-    #[arg(long, value_name = "MAP")]
+    // The help names the built-in maps from their list (`tiers_help`).
+    #[arg(long, value_name = "MAP", help = tiers_help("--task segment: the masks' tier map"))]
     pub tiers: Option<PathBuf>,
     /// Validation labels; without them a fraction of the training images is held out.
     #[arg(long, value_name = "FILES", num_args = 1..)]
@@ -174,7 +274,7 @@ pub struct Args {
     pub json: bool,
 }
 
-impl Args {
+impl Flags {
     /// The run these flags ask for (the only place flags become a `TrainConfig`).
     pub fn config(&self) -> anyhow::Result<TrainConfig> {
         let (out, resume) = match (&self.out, &self.resume) {
@@ -240,17 +340,21 @@ pub fn stop_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBoo
 
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
+    args.check_task()?;
     let cfg = args.config()?;
-    anyhow::ensure!(
-        args.task == Task::Segment || (args.masks.is_none() && args.tiers.is_none()),
-        "--masks and --tiers are for --task segment"
-    );
     if args.dry_run {
-        let plan = crate::train::dry_run::plan(&cfg, &|m| eprintln!("{m}"))?;
-        if args.json {
-            println!("{}", serde_json::to_string_pretty(&plan)?);
+        let say = |m| eprintln!("{m}");
+        let (json, text) = if args.task == Task::Segment {
+            let plan = crate::train::dry_run::segment_plan(&cfg, &segment_task(&args)?, &say)?;
+            (serde_json::to_string_pretty(&plan)?, plan.text())
         } else {
-            print!("{}", plan.text());
+            let plan = crate::train::dry_run::plan(&cfg, &say)?;
+            (serde_json::to_string_pretty(&plan)?, plan.text())
+        };
+        if args.json {
+            println!("{json}");
+        } else {
+            print!("{text}");
         }
         return Ok(());
     }
@@ -275,11 +379,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A line of a run: warnings go to stderr, where they are not lost among the progress lines (and
-/// a script piping stdout still sees them), the rest to stdout.
+/// A line of a run: warnings and notes go to stderr, where they are not lost among the progress
+/// lines (and a script piping stdout still sees them), the rest to stdout.
 #[cfg(feature = "train")]
 fn say(line: String) {
-    if line.starts_with("warning:") {
+    if line.starts_with("warning:") || line.starts_with("note:") {
         eprintln!("{line}");
     } else {
         println!("{line}");
@@ -295,6 +399,18 @@ fn bf16_tip(given: Option<Precision>, device: DeviceChoice, amx: bool) -> Option
     )
 }
 
+/// What `--task segment` learns from: `--masks` read through `--tiers`.
+#[cfg(feature = "train")]
+fn segment_task(args: &Args) -> anyhow::Result<crate::train::segment::SegmentTask> {
+    let (Some(masks), Some(tiers)) = (&args.masks, &args.tiers) else {
+        anyhow::bail!("--task segment needs --masks DIR and --tiers MAP");
+    };
+    Ok(crate::train::segment::SegmentTask {
+        masks: masks.clone(),
+        tiers: tiers.clone(),
+    })
+}
+
 /// `--task segment`: the segmentation baseline.
 #[cfg(feature = "train")]
 fn run_segment(
@@ -302,17 +418,7 @@ fn run_segment(
     cfg: &TrainConfig,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
 ) -> anyhow::Result<()> {
-    let (Some(masks), Some(tiers)) = (&args.masks, &args.tiers) else {
-        anyhow::bail!("--task segment needs --masks DIR and --tiers MAP");
-    };
-    anyhow::ensure!(
-        args.labels.is_empty(),
-        "--labels is for --task wrizz; a segmentation run learns from --masks"
-    );
-    let task = crate::train::segment::SegmentTask {
-        masks: masks.clone(),
-        tiers: tiers.clone(),
-    };
+    let task = segment_task(args)?;
     let summary = crate::train::segment::train(cfg, &task, stop, &say)?;
     if !summary.interrupted {
         println!(
@@ -346,6 +452,65 @@ mod tests {
             .args
             .config()
             .unwrap()
+    }
+
+    fn parse(line: &str) -> Args {
+        Train::try_parse_from(line.split_whitespace()).unwrap().args
+    }
+
+    #[test]
+    fn the_tiers_help_names_every_built_in_map() {
+        use clap::Args as _;
+        let cmd = Flags::augment_args(clap::Command::new("train"));
+        let tiers = cmd.get_arguments().find(|a| a.get_id() == "tiers").unwrap();
+        let help = tiers.get_help().unwrap().to_string();
+        for (name, _) in crate::tiers::BUILT_IN {
+            assert!(help.contains(name), "{help}");
+        }
+        assert!(help.contains("ycor-ranked"), "{help}");
+    }
+
+    #[test]
+    fn every_wrizz_only_flag_is_a_flag_of_train() {
+        use clap::Args as _;
+        let cmd = Flags::augment_args(clap::Command::new("train"));
+        for (id, flag) in WRIZZ_ONLY {
+            let arg = cmd
+                .get_arguments()
+                .find(|a| a.get_id() == id)
+                .unwrap_or_else(|| panic!("no flag with id {id}"));
+            assert_eq!(format!("--{}", arg.get_long().unwrap()), *flag);
+        }
+    }
+
+    #[test]
+    fn a_segment_run_refuses_the_wrizz_only_flags_given_even_at_their_defaults() {
+        let seg = "train --task segment --images i --masks m --tiers t --out o";
+        assert!(parse(seg).check_task().is_ok());
+        // At its default value, --loss rizz is still a choice the run would ignore.
+        let args = parse(&format!(
+            "{seg} --loss rizz --val-labels v.json --no-mean-teacher --best-by hdr0.25 --beta 3 --no-rebalance --cache-budget 1G"
+        ));
+        let err = args.check_task().unwrap_err().to_string();
+        assert!(
+            err.starts_with(
+                "--val-labels, --loss, --no-mean-teacher, --beta, --best-by, --cache-budget, --no-rebalance are for --task wrizz"
+            ),
+            "{err}"
+        );
+        let err = parse(&format!("{seg} --labels l.json"))
+            .check_task()
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("--labels is for --task wrizz"), "{err}");
+        // A W-RIZZ run takes them, and refuses the segment flags.
+        let wrizz = "train --images i --labels l --out o --loss diw --beta 3";
+        assert!(parse(wrizz).check_task().is_ok());
+        let err = parse(&format!("{wrizz} --masks m"))
+            .check_task()
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--task segment"), "{err}");
     }
 
     #[test]
