@@ -687,7 +687,11 @@ fn dry_run_prints_the_plan_without_training() {
     let labels_file: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&labels).unwrap()).unwrap();
     let stored = labels_file["labels"].as_array().unwrap().len() as u64;
-    assert_eq!(n("labels_intra") + n("labels_cross"), stored);
+    // Skips are counted apart: they are never trained on.
+    assert_eq!(
+        n("labels_intra") + n("labels_cross") + n("labels_skipped"),
+        stored
+    );
     assert!(n("labels_cross") > 0 && n("labels_intra") > 0, "{plan}");
     assert_eq!(n("rows_equal") + n("rows_inequal"), n("rows_after"));
     assert_eq!(n("rows_equal_before") + n("rows_inequal_before"), n("rows"));

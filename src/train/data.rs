@@ -350,15 +350,69 @@ pub fn load_label_files(paths: &[std::path::PathBuf]) -> Result<Vec<PairLabel>> 
     crate::labels::files::load_labels(paths)
 }
 
-/// Keeps intra and cross pairs alike; returns how many of each, for the log.
-pub fn count_kinds(labels: &[PairLabel]) -> (usize, usize) {
-    let intra = labels.iter().filter(|l| l.kind == PairKind::Intra).count();
-    (intra, labels.len() - intra)
+/// The labels trained on, intra and cross, and the skips (recorded, never trained on), for the
+/// log and the dry run.
+pub fn count_kinds(labels: &[PairLabel]) -> (usize, usize, usize) {
+    let judged = || labels.iter().filter(|l| l.answer.ordinal().is_some());
+    let intra = judged().filter(|l| l.kind == PairKind::Intra).count();
+    let judged = judged().count();
+    (intra, judged - intra, labels.len() - judged)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn skips_are_counted_apart_from_the_labels_trained_on() {
+        use crate::labels::format::{Answer, Endpoint, Ordinal, PairId};
+        let ep = |image: &str, x| Endpoint {
+            image: image.into(),
+            x,
+            y: 1,
+            w: 8,
+            h: 8,
+            fp: String::new(),
+        };
+        let label = |kind, a: Endpoint, b: Endpoint, answer| PairLabel {
+            pair: PairId::of(&a.image, a.point(), &b.image, b.point()),
+            kind,
+            a,
+            b,
+            answer,
+            annotator: "x".into(),
+            time: String::new(),
+            shown_ms: 0,
+            repeat: false,
+        };
+        let labels = [
+            label(
+                PairKind::Intra,
+                ep("a.png", 1),
+                ep("a.png", 2),
+                Answer::Ordinal(Ordinal::AMore),
+            ),
+            label(
+                PairKind::Intra,
+                ep("a.png", 3),
+                ep("a.png", 4),
+                Answer::Skip,
+            ),
+            label(
+                PairKind::Cross,
+                ep("a.png", 1),
+                ep("b.png", 2),
+                Answer::Ordinal(Ordinal::Equal),
+            ),
+            label(
+                PairKind::Cross,
+                ep("a.png", 5),
+                ep("b.png", 6),
+                Answer::Skip,
+            ),
+        ];
+        assert_eq!(count_kinds(&labels), (1, 1, 2));
+    }
 
     #[test]
     fn every_unreadable_image_is_named_in_one_error() {

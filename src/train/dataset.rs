@@ -52,12 +52,16 @@ impl Dataset {
                     .join(", ")
             );
         }
-        let (intra, cross) = data::count_kinds(&labels);
+        let (intra, cross, skips) = data::count_kinds(&labels);
+        let skipped = match skips {
+            0 => String::new(),
+            n => format!("; {} left out", super::count(n, "skip", "skips")),
+        };
         say(format!(
-            "loading {} at {} ({}: {intra} intra, {cross} cross)",
+            "loading {} at {} ({}: {intra} intra, {cross} cross{skipped})",
             super::count(names.len(), "image", "images"),
             cfg.size,
-            super::count(labels.len(), "label", "labels")
+            super::count(intra + cross, "label", "labels")
         ));
         let budget = cfg.cache_budget.unwrap_or_else(stream::default_budget);
         let need = stream::cache_bytes(names.len(), cfg.size);

@@ -28,6 +28,8 @@ pub struct RunPlan {
     /// Labels in the training files, by kind.
     pub labels_intra: usize,
     pub labels_cross: usize,
+    /// Skips among the labels (recorded, never trained on).
+    pub labels_skipped: usize,
     pub val_pairs: usize,
     /// Image pairs (items) before rebalancing, and how many of them count as equal / unequal.
     pub rows: usize,
@@ -76,7 +78,7 @@ pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
     };
     drop((nets, adam));
     let labels = super::data::load_label_files(&cfg.labels)?;
-    let (labels_intra, labels_cross) = super::data::count_kinds(&labels);
+    let (labels_intra, labels_cross, labels_skipped) = super::data::count_kinds(&labels);
     let epoch_items = ds.epoch_items(cfg.rebalance);
     let items = &ds.train_items;
     // The classes are rebalancing's own (`data::rebalance`), so the plan cannot disagree with it.
@@ -98,6 +100,7 @@ pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
         size: cfg.size.to_string(),
         labels_intra,
         labels_cross,
+        labels_skipped,
         val_pairs: ds.val_pairs.len(),
         rows: items.len(),
         rows_equal_before: counts.before.equal,
@@ -139,9 +142,13 @@ impl RunPlan {
             self.batch
         );
         out += &format!(
-            "labels: {} intra, {} cross; {}\n",
+            "labels: {} intra, {} cross{}; {}\n",
             self.labels_intra,
             self.labels_cross,
+            match self.labels_skipped {
+                0 => String::new(),
+                n => format!(" ({} left out)", super::count(n, "skip", "skips")),
+            },
             super::count(self.val_pairs, "validation pair", "validation pairs")
         );
         out += &format!(
