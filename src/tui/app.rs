@@ -563,7 +563,7 @@ impl State {
             // Nor a skip or a judgement quicker than anyone looks: keys typed ahead or held.
             if clock.ms.saturating_sub(self.visible_at_ms) < MIN_VIEW_MS {
                 self.message = Some(format!(
-                    "key not taken: the pair was on screen under {MIN_VIEW_MS} ms (typed ahead, or a key held down?)"
+                    "key not taken: on screen under {MIN_VIEW_MS} ms (typed ahead? held down?)"
                 ));
                 return vec![];
             }
