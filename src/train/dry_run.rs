@@ -6,12 +6,9 @@
 use anyhow::Result;
 use serde::Serialize;
 
-use super::adam::Adam;
 use super::config::TrainConfig;
 use super::dataset::Dataset;
-use super::mean_teacher::{self, Networks};
-use super::resume;
-use super::run_dir::RunDir;
+use super::mean_teacher;
 use super::segment::{self, SegmentTask};
 
 /// The plan of a run, as `--dry-run --json` prints it.
@@ -51,32 +48,11 @@ pub struct RunPlan {
 /// from (`--init`, or the run `--resume` continues, its flags included) and returns its plan,
 /// from the epoch the run would start at.
 pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
-    cfg.check()?;
-    let device = cfg.device.resolve()?;
-    let dir = RunDir::new(&cfg.out);
-    let resumed = resume::check(cfg, &dir)?;
-    if !cfg.resume && !cfg.out.as_os_str().is_empty() {
-        dir.check_fresh(cfg.overwrite)?;
-    }
-    // The weights a run would start from, loaded as it loads them (`--init` before the data).
-    let rng = super::torch_rng::seeded(cfg.seed);
-    let mut nets = Networks::new(device);
-    drop(rng);
-    let mut adam = Adam::new(&nets.student_vs, cfg.lr);
-    let fresh = match &resumed {
-        None => Some(super::trainer::start_fresh(cfg, &mut nets, say)?),
-        Some(_) => None,
-    };
+    // What a run would start from, loaded as a run loads it (`--init` before the data).
+    let mut opening = super::trainer::Opening::new(cfg, say)?;
     let ds = Dataset::prepare(cfg, say)?;
-    let start = match (&resumed, fresh) {
-        (Some(side), _) => {
-            let labels = (&ds.label_files[..], &ds.val_files[..]);
-            resume::restore(side, cfg, &dir, labels, &mut nets, &mut adam, say)?
-        }
-        (None, Some(start)) => start,
-        (None, None) => unreachable!("a fresh run has its start"),
-    };
-    drop((nets, adam));
+    let start = opening.position(cfg, &ds, say)?;
+    drop(opening);
     let labels = super::data::load_label_files(&cfg.labels)?;
     let (labels_intra, labels_cross, labels_skipped) = super::data::count_kinds(&labels);
     let epoch_items = ds.epoch_items(cfg.rebalance);

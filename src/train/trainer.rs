@@ -141,41 +141,85 @@ struct Run<'a> {
     best_score: f64,
 }
 
-impl<'a> Run<'a> {
-    /// Checks the flags (against the run to resume, too) before the slow part, then loads the
-    /// data and builds or restores the networks and Adam.
-    fn open(cfg: &'a TrainConfig, say: &dyn Fn(String)) -> Result<Run<'a>> {
+/// The first steps of a run, shared with its dry run so that both load alike: the flags checked
+/// (against the run to resume, too), the networks built on torch's seeded generator, and
+/// `--init` read, all before the slow data, then the position to start from.
+pub(super) struct Opening {
+    pub device: Device,
+    pub dir: RunDir,
+    resumed: Option<checkpoint::Sidecar>,
+    pub nets: Networks,
+    pub adam: Adam,
+    fresh: Option<Position>,
+}
+
+impl Opening {
+    pub fn new(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<Opening> {
         cfg.check()?;
         let device = cfg.device.resolve()?;
         let dir = RunDir::new(&cfg.out);
         let resumed = resume::check(cfg, &dir)?;
-        if !cfg.resume {
+        if !cfg.resume && !cfg.out.as_os_str().is_empty() {
             // Before the slow part; checked again under the claim, where the old run goes.
             dir.check_fresh(cfg.overwrite)?;
         }
         let rng = super::torch_rng::seeded(cfg.seed);
         let mut nets = Networks::new(device);
         drop(rng);
-        let mut adam = Adam::new(&nets.student_vs, cfg.lr);
+        let adam = Adam::new(&nets.student_vs, cfg.lr);
         // `--init` is read before the data and before the run directory is made: a bad file
         // fails fast and leaves nothing behind.
         let fresh = match &resumed {
             None => Some(start_fresh(cfg, &mut nets, say)?),
             Some(_) => None,
         };
-        let ds = Dataset::prepare(cfg, say)?;
-        let claim = dir.create(say)?;
-        if !cfg.resume {
-            say_removed(&dir, &dir.start_fresh(cfg.overwrite)?, say);
-        }
-        let start = match (&resumed, fresh) {
+        Ok(Opening {
+            device,
+            dir,
+            resumed,
+            nets,
+            adam,
+            fresh,
+        })
+    }
+
+    /// Where the run starts: fresh, or the resumed run's weights, Adam state and position.
+    pub fn position(
+        &mut self,
+        cfg: &TrainConfig,
+        ds: &Dataset,
+        say: &dyn Fn(String),
+    ) -> Result<Position> {
+        match (&self.resumed, self.fresh.take()) {
             (Some(side), _) => {
                 let labels = (&ds.label_files[..], &ds.val_files[..]);
-                resume::restore(side, cfg, &dir, labels, &mut nets, &mut adam, say)?
+                let (nets, adam) = (&mut self.nets, &mut self.adam);
+                resume::restore(side, cfg, &self.dir, labels, nets, adam, say)
             }
-            (None, Some(start)) => start,
+            (None, Some(start)) => Ok(start),
             (None, None) => unreachable!("a fresh run has its start"),
-        };
+        }
+    }
+}
+
+impl<'a> Run<'a> {
+    /// Checks the flags (against the run to resume, too) before the slow part, then loads the
+    /// data and builds or restores the networks and Adam.
+    fn open(cfg: &'a TrainConfig, say: &dyn Fn(String)) -> Result<Run<'a>> {
+        let mut opening = Opening::new(cfg, say)?;
+        let ds = Dataset::prepare(cfg, say)?;
+        let claim = opening.dir.create(say)?;
+        if !cfg.resume {
+            say_removed(&opening.dir, &opening.dir.start_fresh(cfg.overwrite)?, say);
+        }
+        let start = opening.position(cfg, &ds, say)?;
+        let Opening {
+            device,
+            dir,
+            nets,
+            adam,
+            ..
+        } = opening;
         let epoch_items = ds.epoch_items(cfg.rebalance);
         let steps_per_epoch = epoch_items.len().div_ceil(cfg.batch);
         if start.epoch < cfg.epochs {
