@@ -60,8 +60,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("  scenes/{{train,test}}/images, scenes/*/traversability  synthetic scenes and ground truth");
     println!("  labels/train.labels.json, labels/test.labels.json     simulated labels");
     println!("  run/best.safetensors (+ .json)                        trained checkpoint");
+    // Relative to the output folder, as the lines above.
     for h in &r.heatmaps {
-        println!("  {}", h.display());
+        let shown = h.strip_prefix(&args.out).unwrap_or(h);
+        println!("  {:<53} heatmap overlay", shown.display());
     }
     println!("finished in {:.0} s", started.elapsed().as_secs_f64());
     Ok(())
