@@ -7,15 +7,19 @@ use std::path::PathBuf;
 /// The flags of `wrizz eval --tiers`.
 #[derive(clap::Args, Debug)]
 pub struct TierArgs {
-    /// Score tiers against class masks instead of HDR on labels (Table IV): a tier map file or
-    /// built-in name (rugd, ycor, ycor-ranked). Needs --masks; W-RIZZ models need
-    /// --train-images and --train-masks for their cutoffs.
-    // Not the id "tiers", which is also the name of the flattened field in `eval`.
+    // Not the id "tiers", which is also the name of the flattened field in `eval`. The help
+    // names the built-in maps from their list, as `train --tiers` does.
     #[arg(
         long = "tiers",
         id = "tier_map",
         value_name = "MAP",
-        conflicts_with = "labels"
+        conflicts_with = "labels",
+        help = format!(
+            "{}. Needs --masks; W-RIZZ models need --train-images and --train-masks for their cutoffs",
+            super::train::tiers_help(
+                "Score tiers against class masks instead of HDR on labels (Table IV): a tier map"
+            )
+        )
     )]
     pub tiers: Option<PathBuf>,
     // Each also conflicts with --labels: clap drops a `requires` whose target conflicts with an
