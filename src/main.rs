@@ -58,7 +58,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = Cli::try_parse().unwrap_or_else(|e| exit_usage(e));
     // Before any tensor exists: large libtorch tensors reuse freed heap memory instead of fresh
     // zeroed pages (src/train/malloc.rs). The labeler and its watchdog make no tensors.
     #[cfg(feature = "train")]
@@ -91,6 +91,35 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// Flags whose value may come from the environment: a bad value there is named as the
+/// variable's, since clap's own message names only the flag, which the user never typed.
+const FLAGS_FROM_ENV: &[(&str, &str)] = &[("graphics", "WRIZZ_GRAPHICS")];
+
+fn exit_usage(e: clap::Error) -> ! {
+    use clap::error::{ContextKind, ContextValue, ErrorKind};
+    if e.kind() == ErrorKind::InvalidValue {
+        if let Some(ContextValue::String(arg)) = e.get(ContextKind::InvalidArg) {
+            let typed = |flag: &str| {
+                std::env::args()
+                    .any(|a| a == format!("--{flag}") || a.starts_with(&format!("--{flag}=")))
+            };
+            for (flag, var) in FLAGS_FROM_ENV {
+                if arg.starts_with(&format!("--{flag}")) && !typed(flag) {
+                    if let Ok(value) = std::env::var(var) {
+                        let _ = e.print();
+                        eprintln!(
+                            "note: that value ({value:?}) came from the environment variable {var}; \
+                             set it to one of the values above, or unset it"
+                        );
+                        std::process::exit(2);
+                    }
+                }
+            }
+        }
+    }
+    e.exit()
 }
 
 /// The error and its causes joined with ": ", like anyhow's `{:#}`, but without a cause whose

@@ -101,6 +101,33 @@ fn replanning_after_adding_images_keeps_existing_pairs() {
         s(&t.path().join("plan.json")),
     ]);
     assert_eq!(Plan::load(&other).unwrap().pairs.len(), new.pairs.len());
+    // A plan that is not OLD's bytes is not replaced by OLD's extension.
+    let held = std::fs::read(&other).unwrap();
+    let first = t.path().join("first.json");
+    std::fs::copy(t.path().join("plan.json"), &first).unwrap();
+    ok(&[
+        "plan",
+        s(&images),
+        "-o",
+        s(&first),
+        "--overwrite",
+        "--seed",
+        "9",
+    ]);
+    let err = fails(&["plan", s(&images), "-o", s(&other), "--extend", s(&first)]);
+    assert!(
+        err.contains("already exists and is not") && err.contains("leave out --extend"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(&other).unwrap(),
+        held,
+        "the other plan was replaced"
+    );
+    // Extending a plan into a copy of itself is fine.
+    let copy = t.path().join("copy.json");
+    std::fs::copy(&first, &copy).unwrap();
+    ok(&["plan", s(&images), "-o", s(&copy), "--extend", s(&first)]);
 
     // Conflicting settings are refused, not silently ignored.
     let err = fails(&["plan", s(&images), "-o", s(&plan_path), "--seed", "6"]);

@@ -302,6 +302,14 @@ fn predict_keeps_subfolders_and_refuses_clashing_names() {
         common::fails(&["predict", "--model", s(&model), "-o", s(&none), s(&flat)])
             .contains(&format!("{}", flat.join("x.PNG").display()))
     );
+    // X.png and x.png write X.* and x.*: one file where the file system ignores case.
+    let cased = dir.path().join("cased");
+    std::fs::create_dir_all(&cased).unwrap();
+    common::write_png(&cased.join("X.png"), 48, 32, 1);
+    common::write_png(&cased.join("x.png"), 48, 32, 2);
+    let err = common::fails(&["predict", "--model", s(&model), "-o", s(&none), s(&cased)]);
+    assert!(err.contains("case-insensitive file system"), "{err}");
+    assert!(!none.exists(), "{err}");
 }
 
 #[test]

@@ -970,6 +970,24 @@ fn empty_or_overlapping_validation_and_all_equal_labels_warn_once_on_stderr() {
     args.extend_from_slice(TINY);
     let err = common::stderr(&wrizz(&args));
     assert!(!err.contains("warning: "), "{err}");
+    assert!(!err.contains("training without validation"), "{err}");
+    // No validation at all, by choice: said once, as a note.
+    let mut args = vec![
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--val-fraction",
+        "0",
+        "--dry-run",
+    ];
+    args.extend_from_slice(TINY);
+    let o = wrizz(&args);
+    let err = common::stderr(&o);
+    assert!(o.status.success(), "{err}");
+    let said = "note: --val-fraction 0 and no --val-labels: training without validation";
+    assert_eq!(err.matches(said).count(), 1, "{err}");
 }
 
 /// `bench-train --compare-precision` with `--jobs 2` (the runs in two `wrizz train` children at

@@ -290,3 +290,32 @@ fn auto_falls_back_to_halfblocks_on_silence_and_skips_the_query_in_tmux() {
         "queried despite WRIZZ_GRAPHICS=halfblocks"
     );
 }
+
+#[test]
+fn a_bad_wrizz_graphics_value_is_named_as_the_variables() {
+    let run = |envs: &[(&str, &str)], args: &[&str]| {
+        let out = Command::new(BIN)
+            .args(["label", "missing-plan.json"])
+            .args(args)
+            .envs(envs.iter().copied())
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, err) = run(&[("WRIZZ_GRAPHICS", "Kitty")], &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("environment variable WRIZZ_GRAPHICS") && err.contains("\"Kitty\""),
+        "{err}"
+    );
+    // A bad value typed on the command line is the flag's, even with the variable set.
+    let (code, err) = run(&[("WRIZZ_GRAPHICS", "Kitty")], &["--graphics", "foo"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("'foo'") && !err.contains("WRIZZ_GRAPHICS"),
+        "{err}"
+    );
+}

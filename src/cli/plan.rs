@@ -160,9 +160,36 @@ impl Args {
     }
 }
 
+/// `--extend OLD -o OUT` writes OLD's extension to OUT: when OUT is another plan (one that
+/// annotators may be labeling), that would silently swap its pairs for OLD's.
+fn refuse_replacing_another_plan(old: &Path, out: &Path) -> Result<()> {
+    if !out.exists() {
+        return Ok(());
+    }
+    let same_file = match (old.canonicalize(), out.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    let same_bytes =
+        || matches!((std::fs::read(old), std::fs::read(out)), (Ok(a), Ok(b)) if a == b);
+    if same_file || same_bytes() {
+        return Ok(());
+    }
+    bail!(
+        "{out} already exists and is not {old}: extending {old} into it would replace the pairs \
+         it holds; give -o a new file, or leave out --extend to extend {out} itself (an existing \
+         -o is extended), or move {out} away first",
+        out = out.display(),
+        old = old.display(),
+    )
+}
+
 pub fn run(args: Args) -> Result<()> {
     // Before the images are read: a labels file or CSV at -o is never replaced by a plan.
     crate::labels::files::check_output(&args.output, crate::labels::files::FileKind::Plan)?;
+    if let Some(old) = &args.extend {
+        refuse_replacing_another_plan(old, &args.output)?;
+    }
     let base = match (&args.extend, args.overwrite) {
         (Some(old), _) => Some(old.clone()),
         (None, false) if args.output.exists() => Some(args.output.clone()),

@@ -99,6 +99,8 @@ impl Dataset {
             }
             train_pairs = split.train;
             val_pairs = split.val;
+        } else if cfg.val_labels.is_empty() {
+            say(NO_VALIDATION.into());
         }
         let label_files = checkpoint::hash_label_files(&cfg.labels)?;
         let val_files = checkpoint::hash_label_files(&cfg.val_labels)?;
@@ -221,6 +223,10 @@ fn decode_validation(
     }
     Ok(wanted.len())
 }
+
+/// The start-up line of a run told to validate on nothing (`--val-fraction 0` without
+/// `--val-labels`): a choice, but one that changes what `best` means.
+pub const NO_VALIDATION: &str = "note: --val-fraction 0 and no --val-labels: training without validation, so `best` is the latest epoch and no HDR is shown per epoch. Pass --val-labels, or a --val-fraction above 0, to choose `best` on held-out pairs";
 
 /// The start-up lines about a `--val-fraction` split: what was held out, what was left out, and
 /// a warning with what to do when validation came out empty.

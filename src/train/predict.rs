@@ -142,19 +142,28 @@ pub fn inputs(paths: &[PathBuf]) -> Result<Vec<Input>> {
     Ok(found)
 }
 
-/// An error naming every two images whose outputs would have the same names.
+/// An error naming every two images whose outputs would have the same names. Names that differ
+/// only in case clash too: they are one file on a case-insensitive file system (macOS, Windows),
+/// where the output folder may be written or copied to.
 fn check_distinct(inputs: &[Input]) -> Result<()> {
-    let mut by_name: std::collections::HashMap<&str, &Path> = Default::default();
+    let mut by_name: std::collections::HashMap<String, &Input> = Default::default();
     let mut clashes = Vec::new();
     for i in inputs {
-        if let Some(first) = by_name.insert(&i.name, &i.source) {
+        if let Some(first) = by_name.insert(i.name.to_lowercase(), i) {
+            let names = if first.name == i.name {
+                format!("{}.*", i.name)
+            } else {
+                format!(
+                    "{}.* and {}.* (one name on a case-insensitive file system)",
+                    first.name, i.name
+                )
+            };
             clashes.push(format!(
-                "{} and {} would both write {}.*",
-                first.display(),
+                "{} and {} would both write {names}",
+                first.source.display(),
                 i.source.display(),
-                i.name
             ));
-            by_name.insert(&i.name, first);
+            by_name.insert(i.name.to_lowercase(), first);
         }
     }
     if !clashes.is_empty() {
