@@ -1,5 +1,10 @@
 //! Finding, decoding, fingerprinting and resizing images; shared by the planner, the TUI and the
 //! trainer.
+//!
+//! Images are taken upright, as photo viewers show them: a camera's EXIF orientation (a phone
+//! photo stored sideways with "rotate 90" in its metadata) is applied on every decode and to
+//! every size read from a header, so the planner's points, the labeler's picture, training and
+//! `predict` all see the same pixels the annotator does.
 
 use anyhow::{Context, Result};
 use fast_image_resize as fr;
@@ -66,10 +71,51 @@ pub fn fingerprint_file(path: &Path) -> Result<String> {
     Ok(fingerprint_bytes(&bytes))
 }
 
-/// An image's width and height from its header, without decoding the pixels.
+/// An image's upright width and height from its header, without decoding the pixels.
 pub fn image_size(path: &Path) -> Result<(u32, u32)> {
-    image::image_dimensions(path)
-        .with_context(|| format!("{}: not a readable image", path.display()))
+    let reader = image::ImageReader::open(path)
+        .with_context(|| format!("cannot open image {}", path.display()))?
+        .with_guessed_format()
+        .with_context(|| format!("{}: cannot tell the image format", path.display()))?;
+    upright_dimensions(reader).with_context(|| format!("{}: not a readable image", path.display()))
+}
+
+/// The width and height an image has once its EXIF orientation is applied.
+fn upright_dimensions<R: std::io::BufRead + std::io::Seek>(
+    reader: image::ImageReader<R>,
+) -> image::ImageResult<(u32, u32)> {
+    use image::ImageDecoder;
+    let mut decoder = reader.into_decoder()?;
+    let (w, h) = decoder.dimensions();
+    Ok(if turns_sideways(orientation_of(&mut decoder)) {
+        (h, w)
+    } else {
+        (w, h)
+    })
+}
+
+/// The decoder's EXIF orientation; unreadable or absent metadata counts as upright, as viewers
+/// treat it.
+fn orientation_of(decoder: &mut impl image::ImageDecoder) -> image::metadata::Orientation {
+    decoder
+        .orientation()
+        .unwrap_or(image::metadata::Orientation::NoTransforms)
+}
+
+fn turns_sideways(o: image::metadata::Orientation) -> bool {
+    use image::metadata::Orientation::*;
+    matches!(o, Rotate90 | Rotate270 | Rotate90FlipH | Rotate270FlipH)
+}
+
+/// Decodes the whole image and turns it upright (see the module's notes).
+pub fn decode_upright<R: std::io::BufRead + std::io::Seek>(
+    reader: image::ImageReader<R>,
+) -> image::ImageResult<image::DynamicImage> {
+    let mut decoder = reader.into_decoder()?;
+    let orientation = orientation_of(&mut decoder);
+    let mut img = image::DynamicImage::from_decoder(decoder)?;
+    img.apply_orientation(orientation);
+    Ok(img)
 }
 
 /// What the planner needs to know of one image: size and fingerprint, from one read of the file.
@@ -88,8 +134,7 @@ pub fn image_info(path: &Path) -> Result<ImageInfo> {
         .with_guessed_format()
         .with_context(|| format!("{}: cannot tell the image format", path.display()))?;
     let format = reader.format();
-    let (width, height) = reader
-        .into_dimensions()
+    let (width, height) = upright_dimensions(reader)
         .with_context(|| format!("{}: not a readable image", path.display()))?;
     if let Some(missing) = format.and_then(|f| missing_end(&bytes, f)) {
         anyhow::bail!("{}: truncated or corrupt image: {missing}", path.display());
@@ -137,8 +182,8 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     let img = image::ImageReader::open(path)
         .with_context(|| format!("cannot open image {}", path.display()))?
         .with_guessed_format()
-        .with_context(|| format!("cannot read image {}", path.display()))?
-        .decode()
+        .with_context(|| format!("cannot read image {}", path.display()))?;
+    let img = decode_upright(img)
         // As text, not as a cause: the image crate's decoding errors print their own source
         // too, so a cause chain would say it twice.
         .map_err(|e| anyhow::anyhow!("{}: corrupt or unsupported image: {e}", path.display()))?;
@@ -171,9 +216,69 @@ pub fn resize_rgb_with(
     dst
 }
 
+/// Test images stored sideways: 32x16 pixels, the left half red and the right half blue, with
+/// EXIF orientation 6 ("rotate 90 degrees clockwise to view"), as `ext` (png or jpg). Upright they
+/// are 16x32, red above blue.
+#[cfg(test)]
+pub(crate) fn write_sideways(path: &Path, ext: &str) {
+    use image::ImageEncoder;
+    let img = RgbImage::from_fn(32, 16, |x, _| {
+        image::Rgb(if x < 16 { [220, 20, 20] } else { [20, 20, 220] })
+    });
+    // A big-endian TIFF header and one IFD entry: tag 0x0112 (orientation), SHORT, 1, value 6.
+    let exif = [
+        b"MM\0\x2a\0\0\0\x08\0\x01".as_slice(),
+        &[0x01, 0x12, 0, 3, 0, 0, 0, 1, 0, 6, 0, 0],
+        &[0, 0, 0, 0],
+    ]
+    .concat();
+    let mut bytes = Vec::new();
+    let (w, h) = img.dimensions();
+    let color = image::ExtendedColorType::Rgb8;
+    match ext {
+        "png" => {
+            let mut enc = image::codecs::png::PngEncoder::new(&mut bytes);
+            enc.set_exif_metadata(exif).unwrap();
+            enc.write_image(&img, w, h, color).unwrap();
+        }
+        _ => {
+            let mut enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 95);
+            enc.set_exif_metadata(exif).unwrap();
+            enc.write_image(&img, w, h, color).unwrap();
+        }
+    }
+    std::fs::write(path, bytes).unwrap();
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exif_orientation_is_applied_to_sizes_and_pixels_alike() {
+        let dir = tempfile::tempdir().unwrap();
+        for ext in ["png", "jpg"] {
+            let path = dir.path().join(format!("sideways.{ext}"));
+            write_sideways(&path, ext);
+            assert_eq!(
+                image::image_dimensions(&path).unwrap(),
+                (32, 16),
+                "{ext}: stored"
+            );
+            assert_eq!(image_size(&path).unwrap(), (16, 32), "{ext}");
+            let info = image_info(&path).unwrap();
+            assert_eq!((info.width, info.height), (16, 32), "{ext}");
+            let img = load_rgb(&path).unwrap();
+            assert_eq!(img.dimensions(), (16, 32), "{ext}");
+            // Stored left (red) is upright top; stored right (blue) upright bottom.
+            let (top, bottom) = (img.get_pixel(8, 4).0, img.get_pixel(8, 28).0);
+            assert!(top[0] > 150 && top[2] < 100, "{ext}: top {top:?}");
+            assert!(
+                bottom[2] > 150 && bottom[0] < 100,
+                "{ext}: bottom {bottom:?}"
+            );
+        }
+    }
 
     #[test]
     fn find_images_is_recursive_sorted_and_filters_extensions() {

@@ -165,12 +165,15 @@ fn bad_input_is_one_clear_error() {
     assert!(err.contains("--bottom-bias"), "{err}");
     std::fs::write(empty.join("broken.png"), b"not a png").unwrap();
     std::fs::write(empty.join("cut.png"), b"\x89PNG\r\n").unwrap();
+    // One pixel holds no two points: named like an unreadable file, and skipped the same way.
+    write_png(&empty.join("tiny.png"), 1, 1, 5);
     let err = fails(&["plan", s(&empty), "-o", s(&out)]);
     // Every unreadable image is named in the one error, with the way on.
     assert!(
-        err.contains("2 of 4 images could not be read")
+        err.contains("3 of 5 images could not be read")
             && err.contains("broken.png")
             && err.contains("cut.png")
+            && err.contains("tiny.png is 1x1: too small")
             && err.contains("--skip-unreadable"),
         "{err}"
     );
@@ -179,7 +182,7 @@ fn bad_input_is_one_clear_error() {
     // terminal is touched.
     let err = fails(&["label", s(&empty), "-n", "ann"]);
     assert!(
-        err.contains("2 of 4 images")
+        err.contains("3 of 5 images")
             && err.contains("cut.png")
             && err.contains("--skip-unreadable"),
         "{err}"
@@ -196,9 +199,10 @@ fn bad_input_is_one_clear_error() {
     );
     write_png(&empty.join("broken.png"), 8, 8, 9);
     write_png(&empty.join("cut.png"), 8, 8, 3);
+    write_png(&empty.join("tiny.png"), 8, 8, 4);
     ok(&["plan", s(&empty), "-o", s(&out)]);
     let plan = Plan::load(&out).unwrap();
-    assert_eq!(plan.images.len(), 4);
+    assert_eq!(plan.images.len(), 5);
     assert!(plan.pairs.iter().any(|p| p.a.image == "cut.png"));
     std::fs::remove_file(&out).unwrap();
     std::fs::remove_file(empty.join("cut.png")).unwrap();

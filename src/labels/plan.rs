@@ -190,13 +190,17 @@ pub fn scan_images_with(
         .map(|rel| {
             let info = crate::images::image_info(&crate::images::resolve(root, &rel));
             tick();
-            info.map(|info| PlanImage {
-                path: rel,
-                w: info.width,
-                h: info.height,
-                fp: info.fingerprint,
-            })
-            .map_err(|e| format!("{e:#}"))
+            let image = info
+                .map(|info| PlanImage {
+                    path: rel,
+                    w: info.width,
+                    h: info.height,
+                    fp: info.fingerprint,
+                })
+                .map_err(|e| format!("{e:#}"))?;
+            // Like an unreadable file: it is named, and --skip-unreadable plans the others.
+            check_image_size(&image).map_err(|e| format!("{e:#}"))?;
+            Ok(image)
         })
         .collect();
     let (images, unreadable): (Vec<_>, Vec<_>) = read.into_iter().partition(Result::is_ok);

@@ -60,7 +60,10 @@ pub fn load_picture(expected: &Expected, rects: &[Rect]) -> Result<Picture, Stri
             expected.fp
         ));
     }
-    let img = image::load_from_memory(&bytes)
+    let reader = image::ImageReader::new(std::io::Cursor::new(&bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read {}: {e}", expected.path.display()))?;
+    let img = crate::images::decode_upright(reader)
         .map_err(|e| {
             format!(
                 "{}: corrupt or unsupported image: {e}",
@@ -167,6 +170,24 @@ impl Prefetcher {
 mod tests {
     use super::*;
     use image::{Rgb, RgbImage};
+
+    #[test]
+    fn pictures_are_shown_upright_at_the_planned_size() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sideways.jpg");
+        crate::images::write_sideways(&path, "jpg");
+        let info = crate::images::image_info(&path).unwrap();
+        let expected = Expected {
+            path,
+            w: info.width,
+            h: info.height,
+            fp: info.fingerprint,
+        };
+        let pic = load_picture(&expected, &[]).unwrap();
+        assert_eq!(pic.src.dimensions(), (16, 32));
+        let top = pic.src.get_pixel(8, 4).0;
+        assert!(top[0] > 150 && top[2] < 100, "top {top:?}");
+    }
 
     #[test]
     fn loads_checks_and_reports_bad_images() {

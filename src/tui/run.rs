@@ -51,8 +51,10 @@ pub struct Session {
 /// What happened, printed after the terminal is restored.
 #[derive(Debug)]
 pub struct Summary {
-    /// Effective labels this session.
+    /// Effective labels this session (pairs answered; repeat answers apart).
     pub labels: usize,
+    /// Second answers to repeat pairs this session, for self-agreement: not new labels.
+    pub repeats: usize,
     /// Records appended (labels, re-labels, retractions).
     pub records: usize,
     pub shard: Option<PathBuf>,
@@ -76,9 +78,15 @@ impl Summary {
         let _ = match &self.shard {
             Some(p) => writeln!(
                 out,
-                "{} label{} this session ({} record{}) in {}; {}/{} pairs done",
-                self.labels,
-                if self.labels == 1 { "" } else { "s" },
+                "{}{} this session ({} record{}) in {}; {}/{} pairs done",
+                crate::train::count(self.labels, "label", "labels"),
+                match self.repeats {
+                    0 => String::new(),
+                    n => format!(
+                        " and {}",
+                        crate::train::count(n, "repeat answer", "repeat answers")
+                    ),
+                },
                 self.records,
                 if self.records == 1 { "" } else { "s" },
                 p.display(),
@@ -250,6 +258,7 @@ pub fn run(session: Session) -> Result<Summary> {
     if start.pending.is_empty() && start.repeats.is_empty() {
         return Ok(Summary {
             labels: 0,
+            repeats: 0,
             records: 0,
             shard: None,
             done: start.done,
@@ -510,7 +519,8 @@ pub fn run(session: Session) -> Result<Summary> {
         )));
     }
     Ok(Summary {
-        labels: state.history().len(),
+        labels: state.history().iter().filter(|d| !d.repeat).count(),
+        repeats: state.history().iter().filter(|d| d.repeat).count(),
         records: state.records_written,
         shard: writer.as_ref().map(|w| w.path().to_path_buf()),
         done: state.done(),
@@ -528,6 +538,7 @@ mod tests {
     fn printed(done: usize, total: usize, shard: Option<&str>) -> String {
         let summary = Summary {
             labels: usize::from(shard.is_some()),
+            repeats: 0,
             records: usize::from(shard.is_some()),
             shard: shard.map(PathBuf::from),
             done,
@@ -553,5 +564,25 @@ mod tests {
         );
         assert!(printed(2, 18, Some("labels/me.jsonl"))
             .starts_with("1 label this session (1 record) in labels/me.jsonl; 2/18"));
+    }
+
+    #[test]
+    fn repeat_answers_are_counted_apart_from_labels() {
+        let mut out = Vec::new();
+        Summary {
+            labels: 12,
+            repeats: 8,
+            records: 20,
+            shard: Some("labels/me.jsonl".into()),
+            done: 12,
+            total: 12,
+            bad_images: vec![],
+            warnings: vec![],
+            signal: None,
+        }
+        .print(&mut out);
+        assert!(String::from_utf8(out).unwrap().starts_with(
+            "12 labels and 8 repeat answers this session (20 records) in labels/me.jsonl; 12/12"
+        ));
     }
 }
