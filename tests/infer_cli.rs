@@ -264,6 +264,42 @@ fn untrained(dir: &Path) -> std::path::PathBuf {
 }
 
 #[test]
+fn predict_again_into_its_input_folder_skips_its_own_maps() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    let photos = dir.path().join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    common::write_png(&photos.join("x.png"), 48, 32, 1);
+    common::write_png(&photos.join("y.png"), 48, 32, 2);
+    // -o inside the input folder, and -o the input folder itself, each run twice.
+    for out in [photos.join("pred"), photos.clone()] {
+        for _ in 0..2 {
+            ok(&["predict", "--model", s(&model), s(&photos), "-o", s(&out)]);
+        }
+        assert!(out.join("x.heatmap.png").is_file());
+        let mut maps: Vec<String> = walkdir::WalkDir::new(&photos)
+            .into_iter()
+            .map(|e| {
+                e.unwrap()
+                    .path()
+                    .strip_prefix(&photos)
+                    .unwrap()
+                    .display()
+                    .to_string()
+            })
+            .filter(|p| p.ends_with(".png"))
+            .collect();
+        maps.sort();
+        assert!(
+            !maps
+                .iter()
+                .any(|m| m.contains(".heatmap.heatmap") || m.contains("pred/pred")),
+            "maps of maps: {maps:?}"
+        );
+    }
+}
+
+#[test]
 fn predict_keeps_subfolders_and_refuses_clashing_names() {
     let dir = tempfile::tempdir().unwrap();
     let model = untrained(dir.path());

@@ -113,7 +113,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let device = args.device.resolve()?;
-    let files = crate::train::predict::inputs(&args.images)?;
+    let files = crate::train::predict::inputs(&args.images, &args.out)?;
     let model = crate::train::checkpoint::load(&args.model, device)?;
     let bar = crate::cli::progress::bar("predicting");
     bar.set_length(files.len() as u64);

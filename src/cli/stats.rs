@@ -172,6 +172,21 @@ fn render_pace(
     let secs = |s: Option<f64>| s.map_or("n/a".to_string(), |s| format!("{s:.1}"));
     let rate = |r: Option<f64>| r.map_or("n/a".to_string(), |r| format!("{r:.0}"));
     let t = &pace.team;
+    if t.answers == 0 {
+        let _ = writeln!(
+            out,
+            "seconds per label n/a (no timed answers{})",
+            if pace.untimed > 0 {
+                format!(
+                    "; {} without time",
+                    crate::train::count(pace.untimed, "answer", "answers")
+                )
+            } else {
+                String::new()
+            }
+        );
+        return;
+    }
     let _ = writeln!(
         out,
         "seconds per label median {} s, p90 {} s over {} timed answers, team {} labels/hour{}",

@@ -62,10 +62,14 @@ pub struct LabelSource {
 /// the arguments in order, a directory's shards sorted by path.
 pub fn load_label_files<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<LabelSource>> {
     let mut files = Vec::new();
+    let mut empty_dirs = Vec::new();
     for p in paths {
         let p = p.as_ref();
         if p.is_dir() {
             let shards = shard::list_shards(p)?;
+            if shards.is_empty() {
+                empty_dirs.push(p.to_path_buf());
+            }
             files.extend(shards);
         } else if p.exists() {
             files.push(p.to_path_buf());
@@ -73,7 +77,24 @@ pub fn load_label_files<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<LabelSource>>
             bail!("{}: no such file or directory", p.display());
         }
     }
-    files.par_iter().map(|p| load_one(p)).collect()
+    let mut sources: Vec<LabelSource> = files
+        .par_iter()
+        .map(|p| load_one(p))
+        .collect::<Result<_>>()?;
+    // Said, not refused: a script merging a team's folder before anyone has labeled is fine, but
+    // a wrong folder (the images, say) should not pass as "0 labels" without a word.
+    sources.extend(empty_dirs.into_iter().map(|dir| LabelSource {
+        warnings: vec![format!(
+            "{}: no shards (*.jsonl) in this directory, so nothing was read from it",
+            dir.display()
+        )],
+        path: dir,
+        kind: SourceKind::Shard,
+        labels: Vec::new(),
+        set_aside: Vec::new(),
+        withdrawn: Vec::new(),
+    }));
+    Ok(sources)
 }
 
 /// All effective labels of `load_label_files` to train on, concatenated (no dedup: see `merge`

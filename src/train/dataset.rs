@@ -78,6 +78,9 @@ impl Dataset {
         };
         data::check_sizes(&cache, &train)?;
         data::check_sizes(&cache, &val)?;
+        if let Some(line) = transposed_size_warning(cfg.size, &cache.source_sizes, &cache.names) {
+            say(line);
+        }
         let mut train_pairs: Vec<Pair> = train.iter().map(|t| t.0).collect();
         let mut val_pairs: Vec<Pair> = val.iter().map(|t| t.0).collect();
         if cfg.val_labels.is_empty() && cfg.val_fraction > 0.0 {
@@ -222,6 +225,49 @@ fn decode_validation(
         cache.images[i] = image;
     }
     Ok(wanted.len())
+}
+
+/// A warning when `--size` (height x width) has the images' shape turned sideways: `synth
+/// --size` and most image tools say width x height, so `--size 424x240` for 424-wide frames is
+/// an easy slip that squashes every image into portrait without an error.
+pub fn transposed_size_warning(
+    size: super::config::Size,
+    sources: &[(u32, u32)],
+    names: &[String],
+) -> Option<String> {
+    // Landscape or portrait by more than this ratio counts; near-square shapes never warn.
+    const CLEARLY: f64 = 1.2;
+    let mut aspects: Vec<f64> = sources.iter().map(|&(w, h)| w as f64 / h as f64).collect();
+    if aspects.is_empty() {
+        return None;
+    }
+    aspects.sort_by(f64::total_cmp);
+    let images = aspects[aspects.len() / 2];
+    let net = size.width as f64 / size.height as f64;
+    let sideways =
+        (images > CLEARLY && net < 1.0 / CLEARLY) || (images < 1.0 / CLEARLY && net > CLEARLY);
+    if !sideways {
+        return None;
+    }
+    let shape = |a: f64| if a > 1.0 { "landscape" } else { "portrait" };
+    let at = (0..sources.len())
+        .min_by(|&i, &j| {
+            let d = |k: usize| ((sources[k].0 as f64 / sources[k].1 as f64) - images).abs();
+            d(i).total_cmp(&d(j))
+        })
+        .expect("not empty");
+    Some(format!(
+        "warning: --size {size} is height x width ({} high, {} wide: {}), but the images are {} (e.g. {} is {} wide, {} high), so each is squashed sideways. Did you mean --size {}x{}?",
+        size.height,
+        size.width,
+        shape(net),
+        shape(images),
+        names[at],
+        sources[at].0,
+        sources[at].1,
+        size.width,
+        size.height
+    ))
 }
 
 /// The start-up line of a run told to validate on nothing (`--val-fraction 0` without
@@ -408,6 +454,30 @@ mod tests {
             w[0].starts_with("warning: all 2 training labels are \"equal\": a constant map"),
             "{w:?}"
         );
+    }
+
+    #[test]
+    fn a_size_with_the_images_turned_sideways_is_warned_about() {
+        let size = |height, width| super::super::config::Size { height, width };
+        let names = vec!["a.png".to_string(), "b.png".to_string()];
+        let wide = [(424, 240), (640, 360)];
+        let said = transposed_size_warning(size(424, 240), &wide, &names).unwrap();
+        assert!(
+            said.contains("--size 424x240 is height x width")
+                && said.contains("the images are landscape (e.g. b.png is 640 wide, 360 high)")
+                && said.contains("Did you mean --size 240x424?"),
+            "{said}"
+        );
+        assert_eq!(transposed_size_warning(size(240, 424), &wide, &names), None);
+        // Near-square images or sizes: either way is plausible, so no warning.
+        assert_eq!(transposed_size_warning(size(100, 90), &wide, &names), None);
+        assert_eq!(
+            transposed_size_warning(size(424, 240), &[(100, 95), (100, 95)], &names),
+            None
+        );
+        // Portrait images trained at a landscape size.
+        let tall = [(240, 424), (240, 424)];
+        assert!(transposed_size_warning(size(240, 424), &tall, &names).is_some());
     }
 
     #[test]

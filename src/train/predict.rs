@@ -110,12 +110,21 @@ impl Input {
 /// The images of `paths` (files, and folders searched for images), each named for its outputs
 /// (`Input`); an error for a path that is neither, for no images at all, or when two images
 /// would write the same outputs (`x.png` and `x.PNG`, or `x.png` in two folders given apart),
-/// naming them, before anything is written. A file listed twice counts once.
-pub fn inputs(paths: &[PathBuf]) -> Result<Vec<Input>> {
+/// naming them, before anything is written. A file listed twice counts once. An earlier run's
+/// maps in `out_dir` are left out where a searched folder holds it (`-o` inside the input
+/// folder, or the folder itself): predicting on them would nest maps of maps run after run.
+pub fn inputs(paths: &[PathBuf], out_dir: &Path) -> Result<Vec<Input>> {
     let mut found = Vec::new();
     for p in paths {
         if p.is_dir() {
+            let outputs_below = folder_below(p, out_dir);
             for rel in crate::images::find_images(p)? {
+                if outputs_below
+                    .as_deref()
+                    .is_some_and(|o| is_output_in(&rel, o))
+                {
+                    continue;
+                }
                 let name = match rel.rsplit_once('.') {
                     Some((name, _)) if !name.ends_with('/') && !name.is_empty() => name,
                     _ => rel.as_str(),
@@ -140,6 +149,24 @@ pub fn inputs(paths: &[PathBuf]) -> Result<Vec<Input>> {
     found.retain(|i| seen.insert(i.source.clone()));
     check_distinct(&found)?;
     Ok(found)
+}
+
+/// The image suffixes `predict` writes.
+const MAP_SUFFIXES: [&str; 3] = [".heatmap.png", ".overlay.png", ".trav.png"];
+
+/// Whether `rel` (below a searched folder) is one of the maps `predict` writes into the output
+/// folder at `out_rel` below that folder ("" when it is the folder itself).
+fn is_output_in(rel: &str, out_rel: &str) -> bool {
+    let inside = out_rel.is_empty() || rel.starts_with(&format!("{out_rel}/"));
+    inside && MAP_SUFFIXES.iter().any(|s| rel.ends_with(s))
+}
+
+/// `inner`'s path below `outer` ("a/b", with slashes) when `inner` is a folder inside it (or is
+/// it: ""), comparing real paths; None when it is elsewhere or does not exist yet.
+fn folder_below(outer: &Path, inner: &Path) -> Option<String> {
+    let (outer, inner) = (outer.canonicalize().ok()?, inner.canonicalize().ok()?);
+    let rel = inner.strip_prefix(&outer).ok()?;
+    Some(crate::images::relative_slash_path(rel))
 }
 
 /// An error naming every two images whose outputs would have the same names. Names that differ
@@ -314,9 +341,9 @@ fn write_pngs(
     });
     let out = Written {
         source: input.source.clone(),
-        heatmap: input.output(out_dir, ".heatmap.png"),
-        overlay: input.output(out_dir, ".overlay.png"),
-        map: input.output(out_dir, ".trav.png"),
+        heatmap: input.output(out_dir, MAP_SUFFIXES[0]),
+        overlay: input.output(out_dir, MAP_SUFFIXES[1]),
+        map: input.output(out_dir, MAP_SUFFIXES[2]),
     };
     save_atomic(&out.heatmap, &image::DynamicImage::ImageRgb8(heat.clone()))?;
     save_atomic(
