@@ -73,12 +73,28 @@ if [ "$dry_run" = 1 ]; then
   exit 0
 fi
 
-if [ -f "$dest/torch/build-version" ] && [ "$(cat "$dest/torch/build-version")" = "$want" ] \
-   && [ -f "$dest/torch/lib/libtorch_cpu.so" ] && [ -f "$dest/$marker" ]; then
-  exit 0
-fi
-echo "setup-libtorch: fetching libtorch $want from PyPI wheels into $name/ ($size, once)"
+installed() {
+  [ -f "$dest/torch/build-version" ] && [ "$(cat "$dest/torch/build-version")" = "$want" ] \
+    && [ -f "$dest/torch/lib/libtorch_cpu.so" ] && [ -f "$dest/$marker" ]
+}
+if installed; then exit 0; fi
 mkdir -p "$dest/wheels"
+# One run at a time: a second one waits here, then finds the install done. The lock is on the open
+# file, so a child still unpacking after its shell was killed holds it too.
+exec 9>"$dest/.lock"
+if ! flock -n 9; then
+  echo "setup-libtorch: another setup-libtorch run holds $name/.lock; waiting for it"
+  flock 9
+  if installed; then echo "setup-libtorch: ready in $name/torch (set up by the other run)"; exit 0; fi
+fi
+# Left by a run killed mid-way (the EXIT trap does not run on kill -9); under the lock, none is live.
+for stale in "$dest"/extract.* "$dest"/old.*; do
+  if [ -e "$stale" ]; then
+    echo "setup-libtorch: removing $name/$(basename "$stale"), left by an interrupted run"
+    rm -rf "$stale"
+  fi
+done
+echo "setup-libtorch: fetching libtorch $want from PyPI wheels into $name/ ($size, once)"
 req="$dest/wheels/requirements.txt"
 printf '%s\n' "$reqs" > "$req"
 platforms=(--platform manylinux_2_28_x86_64 --platform manylinux_2_25_x86_64
@@ -89,14 +105,22 @@ if [ "$cuda" = 1 ]; then
               --platform manylinux_2_12_x86_64 --platform manylinux2010_x86_64
               --platform manylinux_2_5_x86_64 --platform manylinux1_x86_64)
 fi
-python3 -m pip download --quiet --no-deps --only-binary=:all: --require-hashes \
+# pip's last word on an unreachable index is "from versions: none", which reads like a bad pin.
+if ! python3 -m pip download --quiet --no-deps --only-binary=:all: --require-hashes \
   --python-version 3.11 "${platforms[@]}" \
-  -d "$dest/wheels" -r "$req"
+  -d "$dest/wheels" -r "$req"; then
+  echo "setup-libtorch: the download from PyPI failed; check the network or proxy (PIP_INDEX_URL," \
+       "HTTPS_PROXY) and run again; the install in $name/ was not changed" >&2
+  exit 1
+fi
 tmp="$(mktemp -d "$dest/extract.XXXXXX")"
 trap 'rm -rf "$tmp"' EXIT
-python3 - "$dest/wheels" "$tmp" "$cuda" <<'PY'
-import sys, zipfile, glob, os
-wheels, out, cuda = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
+# The pinned hashes name the wheels to unpack: any other *.whl in the cache (a stale pin's, one kept
+# by WRIZZ_KEEP_WHEELS=1, a stray or truncated file) is removed, not unpacked.
+hashes="$(printf '%s\n' "$reqs" | sed 's/.*--hash=sha256://')"
+python3 - "$dest/wheels" "$tmp" "$cuda" "$hashes" <<'PY'
+import sys, zipfile, glob, os, hashlib
+wheels, out, cuda, pinned = sys.argv[1], sys.argv[2], sys.argv[3] == "1", set(sys.argv[4].split())
 cpu_libs = {"torch/lib/libtorch_cpu.so", "torch/lib/libc10.so", "torch/lib/libtorch.so", "torch/lib/libgomp.so.1",
             "nvidia/cu13/lib/libcudart.so.13", "nvidia/cu13/lib/libcupti.so.13"}
 def keep(name):
@@ -109,7 +133,24 @@ def keep(name):
         return not name.endswith("libtorch_python.so")
     # Shared libraries only: the wheels' static archives are of no use to a link against libtorch.
     return len(parts) == 4 and parts[0] == "nvidia" and parts[2] == "lib" and ".so" in parts[3]
+def sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+found = {}
 for whl in sorted(glob.glob(os.path.join(wheels, "*.whl"))):
+    digest = sha256(whl)
+    if digest in pinned:
+        found[digest] = whl
+    else:
+        print("setup-libtorch: removing " + os.path.basename(whl) + " from the wheel cache (not a pinned wheel)")
+        os.remove(whl)
+lost = pinned - set(found)
+if lost:
+    sys.exit("setup-libtorch: pip left no wheel with sha256 " + ", ".join(sorted(lost)))
+for whl in sorted(found.values()):
     with zipfile.ZipFile(whl) as z:
         for name in z.namelist():
             if keep(name):
@@ -120,9 +161,14 @@ missing = [p for p in sorted(must) if not os.path.exists(os.path.join(out, p))]
 if missing:
     sys.exit("setup-libtorch: wheels lack " + ", ".join(missing))
 PY
-rm -rf "$dest/torch" "$dest/nvidia"
-mv "$tmp/torch" "$dest/torch"
-mv "$tmp/nvidia" "$dest/nvidia"
+# Swap by renames, never deleting in place: the old tree is moved aside only to be replaced at once,
+# and deleted after. build-version, written last, is what says the install is complete.
+old="$(mktemp -d "$dest/old.XXXXXX")"
+for part in torch nvidia; do
+  if [ -e "$dest/$part" ]; then mv "$dest/$part" "$old/$part"; fi
+  mv "$tmp/$part" "$dest/$part"
+done
 echo "$want" > "$dest/torch/build-version"
+rm -rf "$old"
 if [ "${WRIZZ_KEEP_WHEELS:-0}" != "1" ]; then rm -f "$dest"/wheels/*.whl; fi
 echo "setup-libtorch: ready in $name/torch"
