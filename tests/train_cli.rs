@@ -186,6 +186,40 @@ fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
     assert!(run.join("last.resume.safetensors").is_file());
 }
 
+#[test]
+fn a_run_folder_removed_while_training_stops_the_run_without_making_it_again() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(train_args(&images, &labels, &run, "500"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    for l in lines.by_ref() {
+        if l.unwrap().starts_with("epoch 1/500") {
+            break;
+        }
+    }
+    std::fs::remove_dir_all(&run).unwrap();
+    let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{rest:?}");
+    assert!(err.contains("was removed or moved while training"), "{err}");
+    assert!(
+        !rest.iter().any(|l| l.contains("best checkpoint")),
+        "{rest:?}"
+    );
+    assert!(
+        !run.join("last.json").exists(),
+        "the run folder was made again"
+    );
+}
+
 /// Sends SIGINT to a training run once a stdout line starts with `line`; its exit status and
 /// the lines after that one.
 fn interrupt_after(

@@ -114,6 +114,22 @@ impl RunDir {
         Ok(removed)
     }
 
+    /// Before a checkpoint is written: the directory still holds this run's claim. A run folder
+    /// deleted or moved during training would otherwise be made again by the next write, holding
+    /// only the later files and no claim, so another trainer could start in it, and the run
+    /// would end naming a `best` that is not there.
+    pub fn check_claimed(&self) -> Result<()> {
+        let lock = self.root.join(crate::fsio::LOCK_FILE);
+        if lock.is_file() {
+            return Ok(());
+        }
+        anyhow::bail!(
+            "{} was removed or moved while training (its lock file {} is gone), so this run's checkpoints have nowhere to go; nothing more was written. Train again with --out, or --resume the run where it was moved to",
+            self.root.display(),
+            crate::fsio::LOCK_FILE
+        )
+    }
+
     /// The names of the run files (`RUN_FILES`) already in the directory.
     pub fn existing_run_files(&self) -> Vec<&'static str> {
         RUN_FILES
@@ -196,6 +212,7 @@ impl<'a> RunWriter<'a> {
         metrics: Option<HdrReport>,
         why: BestChoice,
     ) -> Result<()> {
+        self.dir.check_claimed()?;
         let (vs, _) = nets.evaluated(self.cfg.mean_teacher);
         let side = Sidecar {
             best: Some(why),
@@ -216,6 +233,7 @@ impl<'a> RunWriter<'a> {
         metrics: Option<HdrReport>,
         interrupted: bool,
     ) -> Result<()> {
+        self.dir.check_claimed()?;
         let cfg = self.cfg;
         let teacher = cfg.mean_teacher.then_some(&nets.teacher_vs);
         checkpoint::save_resume(

@@ -538,6 +538,7 @@ impl SegmentRun<'_> {
             if now <= best || score.miou.is_none() {
                 best = now;
                 let side = self.sidecar(epoch + 1, mean_loss, Some(score), false, None);
+                self.dir.check_claimed()?;
                 checkpoint::save(&self.vs, &self.dir.best(), &side)?;
             }
             let pos = Position {
@@ -620,6 +621,7 @@ impl SegmentRun<'_> {
         score: Option<ValScore>,
         interrupted: bool,
     ) -> Result<()> {
+        self.dir.check_claimed()?;
         let cfg = self.cfg;
         checkpoint::save_resume(&self.dir.resume_file(), &self.vs, None, adam, &pos)?;
         let info = ResumeInfo {

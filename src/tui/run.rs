@@ -352,7 +352,10 @@ pub fn run(session: Session) -> Result<Summary> {
     let mut refresh: Option<mpsc::Receiver<Vec<Vec<Record>>>> = None;
     let mut last_refresh = Instant::now();
     let mut signal = None;
+    // What stopped the session, if anything failed: a label that could not be appended, or
+    // the claim of the next pair (after every label so far was saved).
     let mut failure: Option<anyhow::Error> = None;
+    let mut claim_failed = false;
     // A resize changes no state but needs a frame; so does the first one.
     let mut resized = true;
     let mut drawn = state.revision();
@@ -367,9 +370,8 @@ pub fn run(session: Session) -> Result<Summary> {
         }
         // Nothing is shown before it is claimed: claim the next pair now, before the draw.
         if let Err(e) = settle_claims(&mut state, &mut lock_claims(), &clock()) {
-            failure = Some(e.context(
-                "cannot claim the next pair; every acknowledged label is saved".to_string(),
-            ));
+            failure = Some(e.context("cannot claim the next pair"));
+            claim_failed = true;
             break;
         }
         let news = lock_claims().take_warnings();
@@ -510,12 +512,10 @@ pub fn run(session: Session) -> Result<Summary> {
     // Claims with no label go back to the team, on every way out.
     lock_claims().close();
     if let Some(e) = failure {
-        let saved = match writer.as_ref() {
-            Some(w) => format!("every label before it is in {}", w.path().display()),
-            None => "no label was written this session".to_string(),
-        };
-        return Err(e.context(format!(
-            "the session stopped: the last label could not be saved; {saved} ({appended} records this session)"
+        return Err(e.context(stop_message(
+            claim_failed,
+            writer.as_ref().map(|w| w.path()),
+            appended,
         )));
     }
     Ok(Summary {
@@ -531,9 +531,42 @@ pub fn run(session: Session) -> Result<Summary> {
     })
 }
 
+/// The first words of a session's error: what failed, and where the labels made are.
+fn stop_message(claim_failed: bool, shard: Option<&std::path::Path>, appended: usize) -> String {
+    let records = crate::train::count(appended, "record", "records");
+    match (claim_failed, shard) {
+        (true, Some(p)) => format!(
+            "the session stopped before the next pair: every label of this session is saved, in {} ({records})",
+            p.display()
+        ),
+        (true, None) => "the session stopped before the first pair; no label was written".into(),
+        (false, Some(p)) => format!(
+            "the session stopped: the last label could not be saved; every label before it is in {} ({records} this session)",
+            p.display()
+        ),
+        (false, None) => "the session stopped: the first label could not be saved; no label was written this session".into(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_failed_claim_is_not_reported_as_a_lost_label() {
+        let shard = std::path::Path::new("labels/me.jsonl");
+        let claim = stop_message(true, Some(shard), 4);
+        assert!(
+            claim.contains("every label of this session is saved, in labels/me.jsonl (4 records)")
+                && !claim.contains("could not be saved"),
+            "{claim}"
+        );
+        let append = stop_message(false, Some(shard), 4);
+        assert!(
+            append.contains("the last label could not be saved"),
+            "{append}"
+        );
+    }
 
     fn printed(done: usize, total: usize, shard: Option<&str>) -> String {
         let summary = Summary {
