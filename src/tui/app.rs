@@ -368,6 +368,36 @@ impl State {
         out
     }
 
+    /// What an answer key says when no pair is on screen.
+    fn nothing_to_answer_note(&self) -> String {
+        match self.held_elsewhere.len() {
+            0 => "all pairs are labeled: q quits".into(),
+            1 => "1 pair is held by another session: wait, or q quits".into(),
+            n => format!("{n} pairs are held by other sessions: wait, or q quits"),
+        }
+    }
+
+    /// Keeps that note true as held pairs are labeled elsewhere or come back: a count of held
+    /// pairs left on the status line after they are gone would have the annotator wait for
+    /// nothing.
+    pub(super) fn refresh_held_note(&mut self) {
+        let said = [
+            "all pairs are labeled",
+            "1 pair is held by another session",
+            "pairs are held by other sessions",
+        ];
+        if self
+            .message
+            .as_deref()
+            .is_some_and(|m| said.iter().any(|s| m.contains(s)))
+        {
+            // Pending but not yet claimed is neither held nor done: the next claim shows it.
+            let waiting = self.held_elsewhere.is_empty() && !self.pending.is_empty();
+            self.message =
+                (self.front().is_none() && !waiting).then(|| self.nothing_to_answer_note());
+        }
+    }
+
     /// Drops pending pairs that `done_elsewhere` says need not be shown any more (another
     /// annotator labeled them meanwhile in the same shard directory). The pair on screen and
     /// pairs brought back by undo stay, and so do repeats (this annotator's own second
@@ -387,6 +417,7 @@ impl State {
             .retain(|p| p.repeat || !done_elsewhere(&p.pair));
         let dropped = before - self.pending.len() - self.held_elsewhere.len();
         self.done_before += dropped;
+        self.refresh_held_note();
         dropped
     }
 
@@ -571,10 +602,7 @@ impl State {
         match self.view {
             View::Next => {
                 let Some(front) = self.front() else {
-                    self.message = Some(match self.held_elsewhere.len() {
-                        0 => "all pairs are labeled: q quits".into(),
-                        n => format!("{n} pairs are held by other sessions: wait, or q quits"),
-                    });
+                    self.message = Some(self.nothing_to_answer_note());
                     return vec![];
                 };
                 let record = self.label_record(&front.pair, answer, front.repeat, clock);

@@ -386,6 +386,21 @@ fn background_results_shard_refreshes_and_ticks_arrive_as_events() {
     assert!(s.picture("img0.png").is_none());
 }
 
+#[test]
+fn the_held_note_goes_once_the_held_pair_is_labeled_elsewhere() {
+    let mut s = state(1).claiming();
+    let (id, _) = s.to_claim().unwrap();
+    s.update(Event::Claimed(id, ClaimOutcome::Held), &at(2));
+    s.update(A, &at(1000));
+    assert_eq!(
+        s.message.as_deref(),
+        Some("1 pair is held by another session: wait, or q quits")
+    );
+    // The other session labels it; the next re-read of the shards drops it here.
+    assert_eq!(s.drop_pending(|_| true), 1);
+    assert_eq!(s.message.as_deref(), Some("all pairs are labeled: q quits"));
+}
+
 fn claimed_ids(fx: &[Effect]) -> Vec<String> {
     fx.iter()
         .filter_map(|e| match e {
@@ -430,12 +445,12 @@ fn with_claims_only_a_claimed_pair_is_shown_and_held_ones_wait_their_turn() {
     assert!(s.shown().is_none());
     assert_eq!(s.held_elsewhere(), 1);
     s.update(A, &at(1700));
-    assert!(s
-        .message
-        .as_deref()
-        .unwrap()
-        .contains("held by other sessions"));
+    assert_eq!(
+        s.message.as_deref(),
+        Some("1 pair is held by another session: wait, or q quits")
+    );
     assert!(s.retry_held());
+    assert_eq!(s.message, None, "the held note outlived the hold");
     let (id, _) = s.to_claim().unwrap();
     assert_eq!(id, ids[0]);
     s.update(Event::Claimed(id, ClaimOutcome::Done), &at(1800));

@@ -48,6 +48,7 @@ impl State {
             return false;
         }
         self.pending.extend(self.held_elsewhere.drain(..));
+        self.refresh_held_note();
         true
     }
 
@@ -77,6 +78,7 @@ impl State {
                 }
             }
         }
+        self.refresh_held_note();
         true
     }
 
