@@ -218,7 +218,7 @@ impl<'a> RunWriter<'a> {
             best: Some(why),
             ..self.sidecar(epoch, loss, metrics, false, None)
         };
-        checkpoint::save(vs, &self.dir.best(), &side)
+        checkpoint::save(vs, &self.dir.best(), &side).with_context(|| self.not_written())
     }
 
     /// `last` at `pos`, with the resume file. The resume file goes first, then the evaluated
@@ -234,6 +234,27 @@ impl<'a> RunWriter<'a> {
         interrupted: bool,
     ) -> Result<()> {
         self.dir.check_claimed()?;
+        self.write_last(nets, adam, pos, loss, metrics, interrupted)
+            .with_context(|| self.not_written())
+    }
+
+    /// What a failed checkpoint write leaves, for its error (a full disk, say).
+    fn not_written(&self) -> String {
+        format!(
+            "the checkpoint was not written to {dir}; the files already there are whole (each is replaced only once its new copy is complete), so once the cause is fixed `--resume {dir}` continues from the last one",
+            dir = self.dir.root().display()
+        )
+    }
+
+    fn write_last(
+        &self,
+        nets: &Networks,
+        adam: &Adam,
+        pos: Position,
+        loss: Option<f64>,
+        metrics: Option<HdrReport>,
+        interrupted: bool,
+    ) -> Result<()> {
         let cfg = self.cfg;
         let teacher = cfg.mean_teacher.then_some(&nets.teacher_vs);
         checkpoint::save_resume(
