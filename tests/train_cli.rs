@@ -223,8 +223,45 @@ fn a_run_folder_removed_while_training_stops_the_run_without_making_it_again() {
 /// Sends SIGINT to a training run once a stdout line starts with `line`; its exit status and
 /// the lines after that one.
 fn interrupt_after(
+    child: std::process::Child,
+    line: &str,
+) -> (std::process::ExitStatus, Vec<String>) {
+    signal_after(child, line, "-INT")
+}
+
+#[test]
+fn a_hangup_checkpoints_like_ctrl_c_even_with_stdout_gone() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let run = dir.path().join("run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(train_args(&images, &labels, &run, "500"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    {
+        // As an SSH drop does: the hangup, and nobody reading the output any more.
+        use std::io::{BufRead, BufReader};
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        while !lines.next().unwrap().unwrap().starts_with("epoch 1/500") {}
+        let hup = Command::new("kill")
+            .args(["-HUP", &child.id().to_string()])
+            .status();
+        assert!(hup.unwrap().success());
+    }
+    let status = child.wait().unwrap();
+    assert!(status.success(), "exit {status}");
+    let side = sidecar(&run.join("last.json"));
+    assert_eq!(side["interrupted"], true);
+}
+
+/// Sends `signal` (as kill(1) spells it) to a training run once a stdout line starts with
+/// `line`; its exit status and the lines after that one.
+fn signal_after(
     mut child: std::process::Child,
     line: &str,
+    signal: &str,
 ) -> (std::process::ExitStatus, Vec<String>) {
     use std::io::{BufRead, BufReader};
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
@@ -234,7 +271,7 @@ fn interrupt_after(
         }
     }
     let kill = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
+        .args([signal, &child.id().to_string()])
         .status()
         .unwrap();
     assert!(kill.success());

@@ -41,7 +41,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.mean_teacher = !args.no_mean_teacher;
     cfg.seed = args.seed;
     let stop = super::train::stop_flag()?;
-    let r = run(&cfg, stop, &|m| println!("{m}"))?;
+    let r = run(&cfg, stop, &super::progress::say)?;
     println!();
     print!("{}", r.table);
     println!();

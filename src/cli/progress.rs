@@ -11,3 +11,16 @@ pub fn bar(message: &'static str) -> ProgressBar {
     bar.set_message(message);
     bar
 }
+
+/// A line of a long run (train, demo, study): warnings and notes to stderr, where they are not
+/// lost among the progress lines (and a script piping stdout still sees them), the rest to
+/// stdout. Unlike `println!`, a standard output that has gone (the pipe's reader quit, the SSH
+/// session dropped) does not panic: the run goes on to its checkpoint, unheard.
+pub fn say(line: String) {
+    use std::io::Write;
+    let _ = if line.starts_with("warning:") || line.starts_with("note:") {
+        writeln!(std::io::stderr(), "{line}")
+    } else {
+        writeln!(std::io::stdout(), "{line}")
+    };
+}

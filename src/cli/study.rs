@@ -131,7 +131,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.equal_band = a.equal_band;
     cfg.random_mix = a.random_mix;
     let stop = super::train::stop_flag()?;
-    let r = study::run(&cfg, stop, &|m| println!("{m}"))?;
+    let r = study::run(&cfg, stop, &super::progress::say)?;
     println!();
     print!("{}", r.scaling.table());
     if let Some(ratio) = &r.ratio {

@@ -325,12 +325,13 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
     anyhow::bail!(NO_TRAIN_FEATURE)
 }
 
-/// Raises the returned flag on the first Ctrl-C (or SIGTERM); a second one exits at once.
+/// Raises the returned flag on the first Ctrl-C, SIGTERM or SIGHUP (the terminal closed or the
+/// SSH session dropped: the run checkpoints as after Ctrl-C); a second one exits at once.
 #[cfg(feature = "train")]
 pub fn stop_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
-    use signal_hook::consts::{SIGINT, SIGTERM};
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    for sig in [SIGINT, SIGTERM] {
+    for sig in [SIGINT, SIGTERM, SIGHUP] {
         // Order matters: the conditional shutdown fires only once `stop` is already set.
         signal_hook::flag::register_conditional_shutdown(sig, 130, stop.clone())?;
         signal_hook::flag::register(sig, stop.clone())?;
@@ -370,25 +371,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let summary = crate::train::trainer::train(&cfg, stop, &say)?;
     if !summary.interrupted && !summary.nothing_to_do {
-        println!(
+        say(format!(
             "done: {}; best checkpoint {}",
             crate::train::count(summary.epochs_done, "epoch", "epochs"),
             summary.best_path.display()
-        );
+        ));
     }
     Ok(())
 }
 
-/// A line of a run: warnings and notes go to stderr, where they are not lost among the progress
-/// lines (and a script piping stdout still sees them), the rest to stdout.
 #[cfg(feature = "train")]
-fn say(line: String) {
-    if line.starts_with("warning:") || line.starts_with("note:") {
-        eprintln!("{line}");
-    } else {
-        println!("{line}");
-    }
-}
+use super::progress::say;
 
 /// Where fp32 trains by default on a CPU with AMX-BF16, bf16 would be about 2.4x faster: say so.
 /// Not when `--precision` was given: then the choice was made.
