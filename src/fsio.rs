@@ -45,6 +45,9 @@ pub fn sync_dir(dir: &Path) {
 
 /// Reads a whole file; the error names it.
 pub fn read_named(path: &Path) -> Result<Vec<u8>> {
+    if path.is_dir() {
+        anyhow::bail!("{} is a folder, not a file", path.display());
+    }
     std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))
 }
 

@@ -454,3 +454,46 @@ fn a_setgid_shard_directory_under_umask_002_is_shared_by_the_group() {
         );
     }
 }
+
+#[test]
+fn wrong_inputs_are_named_not_passed_off_as_no_labels() {
+    let t = tempfile::tempdir().unwrap();
+    let (plan, _, _) = setup(t.path());
+    let images = t.path().join("images");
+    // A folder holding no shards (the images, given by mistake): said, for each command.
+    for cmd in ["stats", "merge", "export"] {
+        let mut args = vec![cmd, s(&images)];
+        let out = t.path().join(format!("out-{cmd}"));
+        if cmd != "stats" {
+            args.extend(["-o", s(&out)]);
+        }
+        let o = wrizz(&args);
+        assert!(o.status.success(), "{cmd}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("no shards (*.jsonl) in this directory"),
+            "{cmd}: {}",
+            stderr(&o)
+        );
+    }
+    // No timed answers: no "median n/a s".
+    let text = stdout(&wrizz(&["stats", s(&images)]));
+    assert!(
+        text.contains("seconds per label n/a (no timed answers)"),
+        "{text}"
+    );
+    // A folder where a plan is wanted.
+    let err = fails(&["stats", s(&images), "--plan", s(&images)]);
+    assert!(err.contains("is a folder, not a file"), "{err}");
+    // --interval 0 is a usage error, before anything is read.
+    let o = wrizz(&[
+        "stats",
+        s(&images),
+        "--plan",
+        s(&plan),
+        "--watch",
+        "--interval",
+        "0",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("must be above 0"), "{}", stderr(&o));
+}

@@ -1,7 +1,7 @@
 //! `wrizz stats`: label counts, conflicts, agreement and self-agreement of label files, each
 //! annotator's pace and, with `--plan`, progress against the plan; `--watch` redraws it.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -54,7 +54,8 @@ pub struct Args {
     #[arg(long, conflicts_with = "json")]
     pub watch: bool,
     /// Seconds between redraws with --watch.
-    #[arg(long, value_name = "SECONDS", default_value_t = 5.0)]
+    #[arg(long, value_name = "SECONDS", default_value_t = 5.0,
+          value_parser = crate::train::config::ranges::positive)]
     pub interval: f64,
 }
 
@@ -301,12 +302,6 @@ fn frame(args: &Args) -> String {
 /// Redraws the report in place until SIGINT, SIGTERM or SIGHUP, then prints the last frame on
 /// the normal screen. No raw mode: Ctrl-C is a signal, and it works over SSH with no X.
 fn watch(args: &Args) -> Result<()> {
-    if !(args.interval.is_finite() && args.interval > 0.0) {
-        bail!(
-            "--interval must be a positive number of seconds, got {}",
-            args.interval
-        );
-    }
     use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [SIGINT, SIGTERM, SIGHUP] {
