@@ -21,7 +21,7 @@ pub struct Args {
     #[arg(required = true, value_name = "FILE.csv")]
     pub inputs: Vec<PathBuf>,
     /// Labels file to write.
-    #[arg(short, long, value_name = "labels.json")]
+    #[arg(short, long, value_name = "LABELS.json")]
     pub output: PathBuf,
     /// Annotator name given to the imported labels.
     #[arg(long, default_value = "import")]
