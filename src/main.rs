@@ -1,6 +1,7 @@
 //! CLI glue only: parse arguments, dispatch to `wrizz::cli::*`, map errors to exit codes.
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+use std::ffi::OsString;
 use std::process::ExitCode;
 use wrizz::cli;
 
@@ -57,8 +58,63 @@ enum Command {
     TtyWatchdog,
 }
 
+/// Whether this binary links libtorch (the default `train` feature).
+const HAS_TRAIN: bool = cfg!(feature = "train");
+
+/// The subcommands that run libtorch; a build without the `train` feature marks them in its help
+/// and refuses them at once.
+const TRAIN_COMMANDS: &[&str] = &["train", "eval", "predict", "study", "demo", "bench-train"];
+
+/// What a build without libtorch appends to those commands' one-line help.
+const NOT_IN_THIS_BUILD: &str = "(not in this build: needs libtorch; `make build`)";
+
+/// The libtorch subcommand `argv` runs when this build has none, so it fails before clap asks
+/// for its required flags (which could not be used anyway). None parses as usual: any other
+/// command, a build with libtorch, or the command's --help (which shows it is not in this build).
+fn unavailable_command(argv: &[OsString], has_train: bool) -> Option<&'static str> {
+    if has_train {
+        return None;
+    }
+    // The top level takes no options besides --help and --version, so the command comes first.
+    let name = argv.get(1)?.to_str()?;
+    let known = TRAIN_COMMANDS.iter().find(|c| **c == name)?;
+    let asks_help = argv[2..]
+        .iter()
+        .take_while(|a| *a != "--")
+        .any(|a| a == "--help" || a == "-h");
+    (!asks_help).then_some(*known)
+}
+
+/// The CLI, with the libtorch commands' help marked as missing when this build has no libtorch.
+fn command(has_train: bool) -> clap::Command {
+    let mut cmd = Cli::command();
+    if !has_train {
+        for name in TRAIN_COMMANDS {
+            cmd = cmd.mut_subcommand(*name, |sub| {
+                let about = sub.get_about().map(|a| a.to_string()).unwrap_or_default();
+                sub.about(format!("{about} {NOT_IN_THIS_BUILD}"))
+            });
+        }
+    }
+    cmd
+}
+
+fn parse(argv: Vec<OsString>) -> Result<Cli, clap::Error> {
+    let mut cmd = command(HAS_TRAIN);
+    let mut matches = cmd.try_get_matches_from_mut(argv)?;
+    Cli::from_arg_matches_mut(&mut matches).map_err(|e| e.format(&mut cmd))
+}
+
 fn main() -> ExitCode {
-    let cli = Cli::try_parse().unwrap_or_else(|e| exit_usage(e));
+    let argv: Vec<OsString> = std::env::args_os().collect();
+    if let Some(name) = unavailable_command(&argv, HAS_TRAIN) {
+        eprintln!(
+            "error: wrizz {name} needs libtorch: {}",
+            cli::train::NO_TRAIN_FEATURE
+        );
+        return ExitCode::FAILURE;
+    }
+    let cli = parse(argv).unwrap_or_else(|e| exit_usage(e));
     // Before any tensor exists: large libtorch tensors reuse freed heap memory instead of fresh
     // zeroed pages (src/train/malloc.rs). The labeler and its watchdog make no tensors.
     #[cfg(feature = "train")]
@@ -140,8 +196,76 @@ fn error_chain(e: &anyhow::Error) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::error_chain;
+    use super::*;
     use anyhow::Context;
+
+    fn argv(words: &[&str]) -> Vec<OsString> {
+        std::iter::once("wrizz")
+            .chain(words.iter().copied())
+            .map(OsString::from)
+            .collect()
+    }
+
+    #[test]
+    fn libtorch_commands_fail_at_once_in_a_build_without_it() {
+        for words in [
+            &["train"][..],
+            &["train", "--labels", "l", "--out", "r"],
+            &["eval", "runs/r1"],
+            &["predict"],
+            &["study", "--", "--help"],
+            &["demo"],
+            &["bench-train", "--steps", "3"],
+        ] {
+            let name = unavailable_command(&argv(words), false);
+            assert_eq!(name, Some(words[0]), "{words:?}");
+            assert_eq!(unavailable_command(&argv(words), true), None, "{words:?}");
+        }
+        for words in [
+            &[][..],
+            &["--help"],
+            &["--version"],
+            &["label", "plan.json", "-n", "a"],
+            &["plan", "train"],
+            &["help", "train"],
+            &["train", "--help"],
+            &["eval", "-h"],
+        ] {
+            assert_eq!(unavailable_command(&argv(words), false), None, "{words:?}");
+        }
+    }
+
+    #[test]
+    fn the_help_of_a_build_without_libtorch_marks_its_commands() {
+        let help = |has_train| {
+            command(has_train)
+                .term_width(1000)
+                .render_help()
+                .to_string()
+        };
+        let without = help(false);
+        for line in without.lines().filter(|l| {
+            let name = l.split_whitespace().next().unwrap_or("");
+            TRAIN_COMMANDS.contains(&name)
+        }) {
+            assert!(line.contains("not in this build"), "{without}");
+        }
+        assert_eq!(without.matches("not in this build").count(), 5, "{without}");
+        assert!(!help(true).contains("not in this build"));
+        let train = command(false)
+            .find_subcommand_mut("train")
+            .unwrap()
+            .render_help()
+            .to_string();
+        assert!(train.contains(NOT_IN_THIS_BUILD), "{train}");
+        // The mark is added to what each command says, not put in its place.
+        let bench = command(false);
+        let about = bench.find_subcommand("bench-train").unwrap().get_about();
+        assert!(
+            about.unwrap().to_string().starts_with("Measure trainer"),
+            "{about:?}"
+        );
+    }
 
     #[test]
     fn a_cause_already_in_its_message_is_not_repeated() {

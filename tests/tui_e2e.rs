@@ -480,3 +480,39 @@ fn a_missing_plan_or_folder_is_named_as_missing() {
         "{err}"
     );
 }
+
+#[test]
+fn finishing_the_plan_with_model_says_the_next_session_adds_the_round() {
+    let tmux = Tmux::new();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    common::write_pngs(&dir.join("images"), 2, 48, 32);
+    let plan = Plan::new(scan_images(dir).unwrap(), PlanSettings::default()).unwrap();
+    plan.save(&dir.join("plan.json")).unwrap();
+    let total = plan.pairs.len();
+    // Not loaded while pairs are left: any existing path will do.
+    std::fs::create_dir(dir.join("run")).unwrap();
+    let script = format!(
+        "env TERM=xterm-256color '{BIN}' label plan.json -n e2e --shard-dir labels --model run --budget 7; echo WRIZZ-EXIT=$?; sleep 120"
+    );
+    tmux.0.start("model", (160, 48), dir, &script);
+    for i in 0..total {
+        tmux.wait_text("model", &format!(" {i}/{total} done"));
+        tmux.keys("model", "a");
+    }
+    tmux.wait_text("model", &format!("All {total} pairs are done"));
+    tmux.keys("model", "q");
+    let screen = tmux.wait_text("model", "WRIZZ-EXIT=0");
+    let flat = screen.split_whitespace().collect::<Vec<_>>().join(" ");
+    assert!(
+        flat.contains(
+            "the plan is done: run the same command again to add the next active round of 7 pairs"
+        ),
+        "{screen}"
+    );
+    assert_eq!(
+        Plan::load(&dir.join("plan.json")).unwrap(),
+        plan,
+        "no round added yet"
+    );
+}

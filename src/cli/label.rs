@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 
+use crate::labels::format::PlannedPair;
 use crate::labels::plan::{Plan, PlanSettings};
 use crate::tui::graphics::Graphics;
 use crate::tui::run::{run as run_session, Session};
@@ -28,8 +29,9 @@ pub struct Args {
     #[arg(long, default_value = "labels")]
     pub shard_dir: PathBuf,
 
-    /// Where the plan's image paths are relative to [default: the plan file's directory, or
-    /// INPUT itself when it is a directory].
+    /// Where the plan's image paths are relative to [default: the images folder the plan
+    /// records (its images_dir, relative to the plan file), or the plan file's folder for older
+    /// plans without one; INPUT itself when it is a directory].
     #[arg(long)]
     pub images: Option<PathBuf>,
 
@@ -41,9 +43,10 @@ pub struct Args {
     #[arg(long, value_enum, env = "WRIZZ_GRAPHICS", default_value = "auto")]
     pub graphics: Graphics,
 
-    /// A run trained on the labels so far (`wrizz train`): when you have labeled every pair of
-    /// the plan, the plan file first gets the next active round (`wrizz plan --select active`),
-    /// fitted on the labels in --shard-dir. Needs a plan file.
+    /// A run trained on the labels so far (`wrizz train`): a session that starts on a plan
+    /// whose every pair you have labeled first appends the next active round to the plan file
+    /// (`wrizz plan --select active`), fitted on the labels in --shard-dir. Needs a plan file and
+    /// a build with libtorch.
     #[arg(long, value_name = "RUN")]
     pub model: Option<PathBuf>,
 
@@ -69,10 +72,65 @@ fn plan_on_the_fly(dir: &Path) -> Result<Plan> {
     Plan::new(scan.images, PlanSettings::default())
 }
 
+/// `--model` needs libtorch to score pairs; a build without it says so before any labeling,
+/// with what this build can do instead.
+fn check_model_buildable(args: &Args, has_train: bool) -> Result<()> {
+    if args.model.is_none() || has_train {
+        return Ok(());
+    }
+    bail!(
+        "this wrizz cannot score pairs with a model (--model): it was built without the `train` \
+         feature, so without libtorch. Drop --model to label the plan as it is, add a random \
+         round to it with `wrizz plan IMAGES -o {} --select random --budget N`, or rebuild with \
+         default features (make build) for active rounds",
+        args.input.display()
+    )
+}
+
+/// Whether `path` is an image rather than a plan: by its name, or by its first bytes.
+fn looks_like_image(path: &Path) -> bool {
+    if crate::images::is_image_path(path) {
+        return true;
+    }
+    let mut head = [0u8; 16];
+    let n = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+        .unwrap_or(0);
+    image::guess_format(&head[..n]).is_ok()
+}
+
+/// The folder `path` is in, `.` for a bare file name.
+fn folder_of(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// What `--model` promises when a session ends with the whole plan labeled: the round is
+/// appended when the next session starts, not now.
+fn next_round_note(plan: &Path, budget: usize) -> String {
+    format!(
+        "the plan is done: run the same command again to add the next active round of {} \
+         chosen by the model to {} (--budget sets how many)",
+        crate::train::count(budget, "pair", "pairs"),
+        plan.display()
+    )
+}
+
+/// Pairs of `pairs` this annotator has still to label, repeats included, by the shards so far.
+fn pairs_left(pairs: &[PlannedPair], shard_dir: &Path, annotator: &str) -> Result<usize> {
+    let shards = crate::labels::shard::read_shard_dir(shard_dir)?;
+    let records: Vec<_> = shards.into_iter().map(|s| s.records).collect();
+    let left = crate::tui::resume::resume(pairs, &records, annotator);
+    Ok(left.pending.len() + left.repeats.len())
+}
+
 pub fn run(args: Args) -> Result<()> {
     if args.annotator.trim().is_empty() {
         bail!("--annotator is empty; pass your name, e.g. --annotator alice");
     }
+    check_model_buildable(&args, cfg!(feature = "train"))?;
     if args.model.is_some() && !args.input.is_file() {
         bail!(
             "--model extends a plan file, but {} is not one; make one with `wrizz plan {} -o plan.json --select random --budget N`",
@@ -82,18 +140,15 @@ pub fn run(args: Args) -> Result<()> {
     }
     let (plan, default_root) = if args.input.is_dir() {
         (plan_on_the_fly(&args.input)?, args.input.clone())
+    } else if args.input.is_file() && looks_like_image(&args.input) {
+        bail!(
+            "{} is an image, not a plan: give its folder to label the images there \
+             (`wrizz label {} -n NAME`), or a plan file from `wrizz plan`",
+            args.input.display(),
+            folder_of(&args.input).display()
+        );
     } else if args.input.is_file() {
-        let parent = args
-            .input
-            .parent()
-            .map(|p| {
-                if p.as_os_str().is_empty() {
-                    PathBuf::from(".")
-                } else {
-                    p.to_path_buf()
-                }
-            })
-            .unwrap_or_else(|| PathBuf::from("."));
+        let parent = folder_of(&args.input);
         let plan = Plan::load(&args.input)?;
         // The folder the plan remembers; older plans fall back to the plan's own folder.
         let root = plan.images_dir_from(&args.input).unwrap_or(parent);
@@ -129,14 +184,23 @@ pub fn run(args: Args) -> Result<()> {
         Some(model) => next_round_if_done(plan, &args, model, &images_root)?,
         None => plan,
     };
+    // Kept to tell, after the session, whether it finished the plan (--model only).
+    let pairs = args.model.as_ref().map(|_| plan.pairs.clone());
     let summary = run_session(Session {
         pairs: plan.pairs,
         images_root,
-        shard_dir: args.shard_dir,
-        annotator: args.annotator,
+        shard_dir: args.shard_dir.clone(),
+        annotator: args.annotator.clone(),
         graphics: args.graphics,
     })?;
     summary.print(&mut std::io::stderr());
+    if let Some(pairs) = pairs {
+        // Counted as the next session will count it, so the note promises only what it does;
+        // the labels are saved already, so a shard unreadable now just leaves the note out.
+        if pairs_left(&pairs, &args.shard_dir, &args.annotator).ok() == Some(0) {
+            eprintln!("{}", next_round_note(&args.input, args.budget));
+        }
+    }
     Ok(())
 }
 
@@ -153,13 +217,10 @@ fn next_round_if_done(
             model.display()
         );
     }
-    let shards = crate::labels::shard::read_shard_dir(&args.shard_dir)?;
-    let records: Vec<_> = shards.into_iter().map(|s| s.records).collect();
-    let left = crate::tui::resume::resume(&plan.pairs, &records, &args.annotator);
-    if !left.pending.is_empty() || !left.repeats.is_empty() {
+    let left = pairs_left(&plan.pairs, &args.shard_dir, &args.annotator)?;
+    if left > 0 {
         eprintln!(
-            "{} pairs of the plan are still to label; the next active round comes after them",
-            left.pending.len() + left.repeats.len()
+            "{left} pairs of the plan are still to label; the next active round comes after them"
         );
         return Ok(plan);
     }
@@ -261,6 +322,67 @@ mod tests {
         assert!(
             e.contains("nothing-here") && e.contains("no such run"),
             "{e}"
+        );
+    }
+}
+
+#[cfg(test)]
+mod checks {
+    use super::*;
+
+    fn args(model: Option<&str>) -> Args {
+        Args {
+            input: PathBuf::from("work/plan.json"),
+            annotator: "ann".into(),
+            shard_dir: PathBuf::from("labels"),
+            images: None,
+            graphics: Graphics::Halfblocks,
+            model: model.map(PathBuf::from),
+            budget: DEFAULT_ROUND,
+        }
+    }
+
+    #[test]
+    fn a_build_without_libtorch_refuses_model_and_says_what_works() {
+        let e = check_model_buildable(&args(Some("runs/r1")), false)
+            .unwrap_err()
+            .to_string();
+        for part in [
+            "--model",
+            "without the `train` feature",
+            "Drop --model",
+            "wrizz plan IMAGES -o work/plan.json --select random --budget N",
+        ] {
+            assert!(e.contains(part), "{part:?} in {e}");
+        }
+        assert!(check_model_buildable(&args(Some("runs/r1")), true).is_ok());
+        assert!(check_model_buildable(&args(None), false).is_ok());
+    }
+
+    #[test]
+    fn images_are_told_from_plans_by_name_or_content() {
+        let t = tempfile::tempdir().unwrap();
+        let png = t.path().join("frame.PNG");
+        std::fs::write(&png, b"not even an image").unwrap();
+        assert!(looks_like_image(&png));
+        let renamed = t.path().join("frame.data");
+        image::RgbImage::new(2, 2)
+            .save_with_format(&renamed, image::ImageFormat::Png)
+            .unwrap();
+        assert!(looks_like_image(&renamed));
+        let plan = t.path().join("plan.json");
+        std::fs::write(&plan, b"{\"schema\": 1}").unwrap();
+        assert!(!looks_like_image(&plan));
+        assert_eq!(folder_of(Path::new("a.png")), PathBuf::from("."));
+        assert_eq!(folder_of(Path::new("set/a.png")), PathBuf::from("set"));
+    }
+
+    #[test]
+    fn the_end_note_says_the_round_comes_with_the_next_session() {
+        assert_eq!(
+            next_round_note(Path::new("work/plan.json"), 200),
+            "the plan is done: run the same command again to add the next active round of \
+             200 pairs chosen by the model to work/plan.json (--budget sets how many)"
         );
     }
 }
