@@ -35,7 +35,9 @@ demo: libtorch
 	$(CARGO) run --release -- demo
 
 test: libtorch tmux
+	@# The annotator's build first: it must link and answer without libtorch.
 	$(CARGO) build --no-default-features --bins
+	$(CARGO) test --no-default-features --test cli_build
 	$(CARGO) test --all-targets
 	@# Tests on the real frames beside the checkout are #[ignore]d so they never pass silently
 	@# without them; where the data is there they run here.
