@@ -56,6 +56,33 @@ pub fn parent_dir(path: &Path) -> PathBuf {
     }
 }
 
+/// Refuses an output folder `dir` (given as `flag`) that exists as a file, or under a file, at
+/// once: a command would otherwise do its slow work first and then fail creating the folder
+/// with a raw OS error. `wanted` is what to give instead ("a new folder for the scenes"). A
+/// folder, or a path not there yet, passes; what the folder may hold is each command's rule.
+pub fn check_out_folder(dir: &Path, flag: &str, wanted: &str) -> Result<()> {
+    // The nearest part of the path that exists decides: `plan.json/run` fails at plan.json.
+    let Some((at, meta)) = dir
+        .ancestors()
+        .filter(|a| !a.as_os_str().is_empty())
+        .find_map(|a| std::fs::metadata(a).ok().map(|m| (a, m)))
+    else {
+        return Ok(());
+    };
+    if meta.is_dir() {
+        return Ok(());
+    }
+    let kind = if meta.is_file() {
+        "a file"
+    } else {
+        special_kind(&meta.file_type())
+    };
+    anyhow::bail!(
+        "{} is {kind}, not a folder; give {flag} {wanted}",
+        at.display()
+    )
+}
+
 /// An exclusive claim on a directory, held while the value lives and released by the kernel
 /// when the process ends, however it ends (kill -9 and SSH drops included), so there is never
 /// a stale lock to clear by hand.
@@ -213,6 +240,29 @@ mod tests {
         write_atomic(&file, b"1").unwrap();
         write_atomic(&file, b"2").unwrap();
         assert_eq!(std::fs::read(&file).unwrap(), b"2");
+    }
+
+    #[test]
+    fn an_output_folder_that_is_a_file_is_refused_naming_the_flag() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("plan.json");
+        std::fs::write(&file, "{}").unwrap();
+        for path in [file.clone(), file.join("run")] {
+            let e = check_out_folder(&path, "--out", "a folder for the run")
+                .unwrap_err()
+                .to_string();
+            assert_eq!(
+                e,
+                format!(
+                    "{} is a file, not a folder; give --out a folder for the run",
+                    file.display()
+                )
+            );
+        }
+        // A folder, or a path not made yet (bare names included), is for the command to judge.
+        check_out_folder(dir.path(), "-o", "x").unwrap();
+        check_out_folder(&dir.path().join("new/run"), "-o", "x").unwrap();
+        check_out_folder(Path::new("no-such-folder-here"), "-o", "x").unwrap();
     }
 
     #[test]

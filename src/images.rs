@@ -23,12 +23,27 @@ pub fn is_image_path(path: &Path) -> bool {
         .unwrap_or(false)
 }
 
+/// Refuses an images folder that is missing or not a folder, saying which: a missing one would
+/// otherwise fail once per image, or read as "not a directory" (a typo looks like a file).
+pub fn check_images_dir(root: &Path) -> Result<()> {
+    match std::fs::metadata(root) {
+        Ok(m) if m.is_dir() => Ok(()),
+        Ok(_) => anyhow::bail!(
+            "{} is a file, not a folder of images; give the folder the images are in",
+            root.display()
+        ),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => anyhow::bail!(
+            "{} does not exist; give the folder the images are in",
+            root.display()
+        ),
+        Err(e) => Err(e).with_context(|| format!("cannot read {}", root.display())),
+    }
+}
+
 /// All images under `root`, recursively, as paths relative to `root` with `/` separators, sorted
 /// bytewise so every machine lists them in the same order.
 pub fn find_images(root: &Path) -> Result<Vec<String>> {
-    if !root.is_dir() {
-        anyhow::bail!("{} is not a directory of images", root.display());
-    }
+    check_images_dir(root)?;
     let mut found = Vec::new();
     for entry in walkdir::WalkDir::new(root).follow_links(true) {
         let entry = entry.with_context(|| format!("listing {}", root.display()))?;

@@ -356,13 +356,10 @@ pub fn write_dataset(
 /// replace the tier map. (`write_dataset` itself overwrites, and removes scenes past its count; the demo and tests
 /// rely on that.)
 pub fn check_out_dir(dir: &Path) -> Result<()> {
+    crate::fsio::check_out_folder(dir, "-o", "a new folder for the scenes")?;
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(_) if dir.exists() && !dir.is_dir() => anyhow::bail!(
-            "{} is a file, not a folder; give -o a new folder for the scenes",
-            dir.display()
-        ),
         Err(e) => return Err(e).with_context(|| format!("cannot list {}", dir.display())),
     };
     let mut names: Vec<String> = entries

@@ -151,9 +151,17 @@ fn replanning_after_adding_images_keeps_existing_pairs() {
 fn bad_input_is_one_clear_error() {
     let t = tempfile::tempdir().unwrap();
     let out = t.path().join("plan.json");
+    // A missing folder is said to be missing (a typo), a file to be a file.
     let err = fails(&["plan", s(&t.path().join("nope")), "-o", s(&out)]);
     assert!(
-        err.contains("nope") && err.contains("not a directory"),
+        err.contains("nope does not exist") && !err.contains("not a directory"),
+        "{err}"
+    );
+    let file = t.path().join("notes.txt");
+    std::fs::write(&file, "x").unwrap();
+    let err = fails(&["plan", s(&file), "-o", s(&out)]);
+    assert!(
+        err.contains("notes.txt is a file, not a folder of images"),
         "{err}"
     );
     let empty = t.path().join("empty");
@@ -163,6 +171,22 @@ fn bad_input_is_one_clear_error() {
     write_pngs(&empty, 2, 8, 8);
     let err = fails(&["plan", s(&empty), "-o", s(&out), "--bottom-bias", "2"]);
     assert!(err.contains("--bottom-bias"), "{err}");
+    // Settings that sample no pair would write an empty plan.
+    let err = fails(&[
+        "plan",
+        s(&empty),
+        "-o",
+        s(&out),
+        "--intra-per-image",
+        "0",
+        "--cross-per-image-pair",
+        "0",
+    ]);
+    assert!(err.contains("plans no pairs"), "{err}");
+    assert!(!out.exists(), "an empty plan was written");
+    // One of them is enough.
+    ok(&["plan", s(&empty), "-o", s(&out), "--intra-per-image", "0"]);
+    std::fs::remove_file(&out).unwrap();
     std::fs::write(empty.join("broken.png"), b"not a png").unwrap();
     std::fs::write(empty.join("cut.png"), b"\x89PNG\r\n").unwrap();
     // One pixel holds no two points: named like an unreadable file, and skipped the same way.
@@ -559,6 +583,9 @@ fn select_random_adds_a_round_within_the_limits() {
     assert!(e.contains("--select"), "{e}");
     let e = fails_owned(&with(&["--budget", "5"]));
     assert!(e.contains("--select"), "{e}");
+    // Without a round, --model would be ignored: refused as in a random round.
+    let e = fails_owned(&with(&["--model", s(&missing)]));
+    assert!(e.contains("--model is only used by --select active"), "{e}");
     assert_eq!(std::fs::read(&plan_path).unwrap(), before);
 }
 

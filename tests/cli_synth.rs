@@ -67,13 +67,32 @@ fn synth_rejects_a_bad_size() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("WxH"));
-    // No scenes is a usage error, not "wrote 0 scenes".
+    // A bad size is a usage error (exit 2), as for `train --size`, naming the format.
+    for bad in ["96", "4x4", "96x64x3"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+            .args(["synth", "-o", dir.path().to_str().unwrap(), "--size", bad])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{bad}: {err}");
+        assert!(
+            err.contains("--size") && err.contains("size must be WxH") && err.contains("424x240"),
+            "{err}"
+        );
+    }
+    // No scenes is a usage error, not "wrote 0 scenes", saying the minimum in words.
     let out = Command::new(env!("CARGO_BIN_EXE_wrizz"))
         .args(["synth", "-o", dir.path().to_str().unwrap(), "--count", "0"])
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--count"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--count")
+            && err.contains("at least 1")
+            && !err.contains("18446744073709551615"),
+        "{err}"
+    );
 }
 
 #[test]

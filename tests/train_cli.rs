@@ -437,6 +437,94 @@ fn a_directory_holding_a_run_is_refused_unless_overwritten() {
 }
 
 #[test]
+fn a_file_for_an_output_folder_or_a_missing_images_folder_is_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = dataset(dir.path());
+    let file = dir.path().join("plan.json");
+    std::fs::write(&file, "{}").unwrap();
+    let refused = |args: &[&str], flag: &str| {
+        let o = wrizz(args);
+        let text = format!("{}{}", common::stderr(&o), common::stdout(&o));
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {text}");
+        assert!(
+            text.contains(&format!(
+                "plan.json is a file, not a folder; give {flag} a folder"
+            )),
+            "{args:?}: {text}"
+        );
+        // Before any slow work: nothing loaded, cached, synthesised or trained.
+        assert!(
+            !text.contains("cached") && !text.contains("[1/4]") && !text.contains("os error"),
+            "{args:?}: {text}"
+        );
+    };
+    let train = train_args(&images, &labels, &file, "1");
+    refused(&train, "--out");
+    let mut dry = train.clone();
+    dry.push("--dry-run");
+    refused(&dry, "--out");
+    let under = file.join("run");
+    refused(&train_args(&images, &labels, &under, "1"), "--out");
+    refused(&["demo", "--out", s(&file)], "--out");
+    refused(&["study", "scaling", "--quick", "-o", s(&file)], "-o");
+    assert_eq!(std::fs::read(&file).unwrap(), b"{}");
+
+    // The demo's counts are usage errors, before any scene is made.
+    for bad in [["--epochs", "0"], ["--scenes", "0"]] {
+        let out = dir.path().join("demo");
+        let o = wrizz(&["demo", "--out", s(&out), bad[0], bad[1]]);
+        let err = common::stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {err}");
+        assert!(err.contains(bad[0]) && err.contains("at least 1"), "{err}");
+        assert!(!out.exists());
+    }
+    // A malformed --size names the format.
+    let o = wrizz(&[
+        "train",
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--dry-run",
+        "--size",
+        "64x96x3",
+    ]);
+    let err = common::stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("size must be HxW") && err.contains("240x424"),
+        "{err}"
+    );
+
+    // A missing images folder is one error naming it, not one per image.
+    let missing = dir.path().join("no-such-images");
+    let run = dir.path().join("run");
+    for args in [
+        train_args(&missing, &labels, &run, "1"),
+        vec![
+            "eval",
+            "--model",
+            s(&run),
+            "--images",
+            s(&missing),
+            "--labels",
+            s(&labels),
+        ],
+    ] {
+        let o = wrizz(&args);
+        let err = common::stderr(&o);
+        assert!(!o.status.success());
+        assert!(
+            err.contains("no-such-images does not exist") && err.contains("--images"),
+            "{err}"
+        );
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(!err.contains("scene_0000"), "{err}");
+    }
+    assert!(!run.exists());
+}
+
+#[test]
 fn weights_gone_infinite_stop_the_run_unsaved() {
     let dir = tempfile::tempdir().unwrap();
     let (images, labels) = dataset(dir.path());

@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use crate::train::config::ranges;
+
 /// Arguments of `wrizz demo`.
 #[derive(clap::Args, Debug)]
 #[command(
@@ -11,11 +13,11 @@ pub struct Args {
     /// Output directory (scenes, labels, run, heatmaps).
     #[arg(long, default_value = "demo-out", value_name = "DIR")]
     pub out: PathBuf,
-    /// Training epochs.
-    #[arg(long, default_value_t = 12)]
+    /// Training epochs (at least 1).
+    #[arg(long, default_value_t = 12, value_parser = ranges::at_least_one)]
     pub epochs: usize,
-    /// Training scenes (test scenes are a third of this).
-    #[arg(long, default_value_t = 48)]
+    /// Training scenes, at least 1 (test scenes are a third of this, at least 2).
+    #[arg(long, default_value_t = 48, value_parser = ranges::at_least(1u64))]
     pub scenes: u64,
     /// Train the student alone (the paper's INIT variant) instead of with the mean teacher.
     #[arg(long)]
@@ -33,6 +35,8 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
     use crate::train::demo::{run, DemoConfig};
+    // Before the scenes are made: a file at --out would fail only once they are.
+    crate::fsio::check_out_folder(&args.out, "--out", "a folder for the demo's outputs")?;
     let started = std::time::Instant::now();
     let mut cfg = DemoConfig::new(args.out.clone());
     cfg.epochs = args.epochs;

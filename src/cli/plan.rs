@@ -212,9 +212,18 @@ pub fn run(args: Args) -> Result<()> {
         }
     } else {
         args.settings().check()?;
+        // A round takes its pairs from --budget; planning images takes them from these.
+        if args.select.is_none() {
+            args.settings().check_gives_pairs()?;
+        }
     }
-    if let Some(select) = args.select {
-        check_round_flags(&args, select)?;
+    match args.select {
+        Some(select) => check_round_flags(&args, select)?,
+        // Without a round nothing runs the model: refused rather than silently ignored.
+        None if args.model.is_some() => bail!(
+            "--model is only used by --select active (with --budget N); add those, or drop --model"
+        ),
+        None => {}
     }
 
     let bar = crate::cli::progress::bar("reading images");

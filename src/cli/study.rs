@@ -89,6 +89,8 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     use crate::train::study::{self, Arm, Scenes, StudyConfig};
     let Study::Scaling(a) = args.study;
+    // Before any scene is made or model trained: a file at -o would fail only then.
+    crate::fsio::check_out_folder(&a.out, "-o", "a folder for the study")?;
     let started = std::time::Instant::now();
     let mut cfg = if a.quick {
         StudyConfig::quick(a.out.clone())

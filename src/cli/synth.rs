@@ -12,20 +12,20 @@ pub struct Args {
     #[arg(short = 'o', long = "out", value_name = "DIR")]
     pub out: PathBuf,
     /// Number of scenes (at least 1).
-    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 32, value_parser = crate::train::config::ranges::at_least(1u64))]
     pub count: u64,
-    /// Scene size, WxH (width first).
-    #[arg(long, default_value = "424x240", value_name = "WxH")]
-    pub size: String,
+    /// Scene size, WxH (width first), sides of at least 8.
+    #[arg(long, default_value = "424x240", value_name = "WxH", value_parser = parse_wxh)]
+    pub size: (u32, u32),
     /// Seed of the scenes: the same seed, count and size give the same files.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
 
-/// Parses "WxH".
-pub fn parse_wxh(s: &str) -> anyhow::Result<(u32, u32)> {
+/// Parses "WxH" (a flag value parser: a bad size is a usage error, as for `train --size`).
+pub fn parse_wxh(s: &str) -> Result<(u32, u32), String> {
     let bad = || {
-        anyhow::anyhow!("--size must be WxH with sides of at least 8, e.g. 424x240; got \"{s}\"")
+        format!("size must be WxH, width and height of at least 8 each (e.g. 424x240), got \"{s}\"")
     };
     let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
     let w: u32 = w.trim().parse().map_err(|_| bad())?;
@@ -37,7 +37,7 @@ pub fn parse_wxh(s: &str) -> anyhow::Result<(u32, u32)> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (w, h) = parse_wxh(&args.size)?;
+    let (w, h) = args.size;
     crate::synth::check_out_dir(&args.out)?;
     let images = crate::synth::write_dataset(&args.out, args.count, w, h, args.seed)?;
     println!(

@@ -22,9 +22,22 @@ pub struct ImagesArgs {
 }
 
 impl ImagesArgs {
-    /// The images folder: --images, else the one the plan records.
+    /// The images folder: --images, else the one the plan records. It must be a folder: a
+    /// missing one would fail once per labeled image.
     pub fn dir(&self) -> anyhow::Result<PathBuf> {
-        crate::labels::plan::resolve_images_dir(self.images.as_deref(), self.plan.as_deref())
+        use anyhow::Context;
+        let dir =
+            crate::labels::plan::resolve_images_dir(self.images.as_deref(), self.plan.as_deref())?;
+        match (&self.images, &self.plan) {
+            (None, Some(plan)) => crate::images::check_images_dir(&dir).with_context(|| {
+                format!(
+                    "the images folder recorded in {} is not there (moved?); pass --images DIR",
+                    plan.display()
+                )
+            })?,
+            _ => crate::images::check_images_dir(&dir).context("--images")?,
+        }
+        Ok(dir)
     }
 }
 
@@ -277,6 +290,14 @@ pub struct Flags {
 impl Flags {
     /// The run these flags ask for (the only place flags become a `TrainConfig`).
     pub fn config(&self) -> anyhow::Result<TrainConfig> {
+        // Before any label or image is loaded: a file at --out would fail only when the run
+        // starts (a dry run would pass).
+        if let Some(out) = &self.out {
+            crate::fsio::check_out_folder(out, "--out", "a folder for the run")?;
+        }
+        if let Some(run) = &self.resume {
+            crate::fsio::check_out_folder(run, "--resume", "the run folder to continue")?;
+        }
         let (out, resume) = match (&self.out, &self.resume) {
             (_, Some(r)) => (r.clone(), true),
             (Some(o), None) => (o.clone(), false),

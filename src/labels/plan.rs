@@ -96,6 +96,19 @@ impl PlanSettings {
         }
         Ok(())
     }
+
+    /// For planning pairs on images (`wrizz plan` without --select, autolabel): settings that
+    /// sample no pair would write an empty plan. Not part of `check`: a plan made for rounds
+    /// keeps its pairs from --select, whatever these say.
+    pub fn check_gives_pairs(&self) -> Result<()> {
+        if self.intra_per_image == 0 && self.cross_per_image_pair == 0 {
+            bail!(
+                "--intra-per-image 0 with --cross-per-image-pair 0 plans no pairs; give one of \
+                 them at least 1 (or add pairs in rounds with --select random --budget N)"
+            );
+        }
+        Ok(())
+    }
 }
 
 /// One image of a plan: its path relative to the images root, size and fingerprint.
@@ -233,6 +246,7 @@ impl Plan {
         allowed: PointFilter,
     ) -> Result<Plan> {
         settings.check()?;
+        settings.check_gives_pairs()?;
         let mut images = images;
         images.sort_by(|a, b| a.path.cmp(&b.path));
         if let Some(w) = images.windows(2).find(|w| w[0].path == w[1].path) {
@@ -528,6 +542,22 @@ mod tests {
             seed: 7,
             ..PlanSettings::default()
         }
+    }
+
+    #[test]
+    fn settings_that_sample_no_pair_are_refused_for_a_new_plan_only() {
+        let none = PlanSettings {
+            intra_per_image: 0,
+            cross_per_image_pair: 0,
+            ..settings()
+        };
+        let e = Plan::new(images(4, 64, 48), none.clone())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("plans no pairs"), "{e}");
+        // A plan for rounds takes its pairs from --select, so these settings do not matter.
+        none.check().unwrap();
+        Plan::without_pairs(images(4, 64, 48), none).unwrap();
     }
 
     #[test]

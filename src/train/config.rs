@@ -19,15 +19,17 @@ impl std::str::FromStr for Size {
     type Err = String;
     /// "HxW", e.g. "240x424".
     fn from_str(s: &str) -> Result<Size, String> {
-        let (h, w) = s
-            .split_once(['x', 'X'])
-            .ok_or_else(|| format!("size must be HxW (e.g. 240x424), got \"{s}\""))?;
+        // One message for every way it can be wrong ("64", "64x96x3", "8x8"): the format.
+        let bad = || {
+            format!("size must be HxW, height and width of at least 16 each (e.g. 240x424), got \"{s}\"")
+        };
+        let (h, w) = s.split_once(['x', 'X']).ok_or_else(bad)?;
         let parse = |v: &str| {
             v.trim()
                 .parse::<u32>()
                 .ok()
                 .filter(|&n| n >= 16)
-                .ok_or_else(|| format!("size sides must be integers >= 16, got \"{s}\""))
+                .ok_or_else(bad)
         };
         Ok(Size {
             height: parse(h)?,
@@ -82,9 +84,18 @@ pub mod ranges {
 
     /// A whole number of at least 1 (`--epochs`, `--batch`, `--lr-step`).
     pub fn at_least_one(s: &str) -> Result<usize, String> {
-        match s.trim().parse::<usize>() {
-            Ok(n) if n >= 1 => Ok(n),
-            _ => Err(format!("must be a whole number of at least 1, got {s}")),
+        at_least(1usize)(s)
+    }
+
+    /// A whole number of at least `min` (`synth --count`, `demo --scenes`). clap's own
+    /// `.range(1..)` would say "0 is not in 1..18446744073709551615".
+    pub fn at_least<T>(min: T) -> impl Fn(&str) -> Result<T, String> + Clone + Send + Sync + 'static
+    where
+        T: std::str::FromStr + PartialOrd + std::fmt::Display + Copy + Send + Sync + 'static,
+    {
+        move |s: &str| match s.trim().parse::<T>() {
+            Ok(n) if n >= min => Ok(n),
+            _ => Err(format!("must be a whole number of at least {min}, got {s}")),
         }
     }
 }
@@ -504,9 +515,32 @@ mod tests {
                 width: 424
             }
         );
-        assert!("240".parse::<Size>().is_err());
-        assert!("8x8".parse::<Size>().is_err());
+        // Every malformed value names the format, not only the side that failed.
+        for bad in ["240", "8x8", "64x96x3", "64xabc"] {
+            let e = bad.parse::<Size>().unwrap_err();
+            assert!(
+                e.starts_with("size must be HxW") && e.contains("e.g. 240x424"),
+                "{e}"
+            );
+            assert!(e.contains(&format!("\"{bad}\"")), "{e}");
+        }
         assert_eq!(TrainConfig::default().size.to_string(), "240x424");
+    }
+
+    #[test]
+    fn an_open_range_says_at_least_its_minimum() {
+        assert_eq!(ranges::at_least(1u64)("3"), Ok(3));
+        assert_eq!(
+            ranges::at_least(1u64)("0"),
+            Err("must be a whole number of at least 1, got 0".to_string())
+        );
+        assert!(ranges::at_least(2u64)("-1")
+            .unwrap_err()
+            .contains("at least 2"));
+        assert_eq!(
+            ranges::at_least_one("0").unwrap_err(),
+            "must be a whole number of at least 1, got 0"
+        );
     }
 
     #[test]
