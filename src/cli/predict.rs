@@ -112,6 +112,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None
         }
     };
+    crate::fsio::check_out_folder(&args.out, "-o", "a folder for the maps")?;
     let device = args.device.resolve()?;
     let files = crate::train::predict::inputs(&args.images, &args.out)?;
     let model = crate::train::checkpoint::load(&args.model, device)?;
