@@ -115,6 +115,7 @@ fn main() -> ExitCode {
         return ExitCode::FAILURE;
     }
     let cli = parse(argv).unwrap_or_else(|e| exit_usage(e));
+    end_quietly_when_output_fails();
     // Before any tensor exists: large libtorch tensors reuse freed heap memory instead of fresh
     // zeroed pages (src/train/malloc.rs). The labeler and its watchdog make no tensors.
     #[cfg(feature = "train")]
@@ -178,12 +179,56 @@ fn exit_usage(e: clap::Error) -> ! {
     e.exit()
 }
 
+/// `println!` panics when standard output fails. A closed pipe (`wrizz stats | head -1`) then
+/// ends the command quietly with status 141, as SIGPIPE ends other Unix tools; any other failure
+/// (a full disk behind `>`) is one line on stderr and status 1, not a panic and a backtrace.
+/// Commands write their files before their summaries, and long runs (train, demo, study) print
+/// their progress without panicking (`cli::progress::say`), so nothing is lost here.
+fn end_quietly_when_output_fails() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let payload = info.payload();
+        let text = payload
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| payload.downcast_ref::<&str>().copied())
+            .unwrap_or_default();
+        match output_failure(text) {
+            Some(OutputFailure::ClosedPipe) => std::process::exit(141),
+            Some(OutputFailure::Other(why)) => {
+                use std::io::Write;
+                let _ = writeln!(std::io::stderr(), "error: cannot write the output: {why}");
+                std::process::exit(1);
+            }
+            None => default(info),
+        }
+    }));
+}
+
+#[derive(Debug, PartialEq)]
+enum OutputFailure<'a> {
+    ClosedPipe,
+    Other(&'a str),
+}
+
+/// What a panic message of `println!`/`eprintln!` says failed, if it is one.
+fn output_failure(panic: &str) -> Option<OutputFailure<'_>> {
+    let why = panic
+        .strip_prefix("failed printing to stdout: ")
+        .or_else(|| panic.strip_prefix("failed printing to stderr: "))?;
+    Some(if why.starts_with("Broken pipe") {
+        OutputFailure::ClosedPipe
+    } else {
+        OutputFailure::Other(why)
+    })
+}
+
 /// The error and its causes joined with ": ", like anyhow's `{:#}`, but without a cause whose
 /// text the message before it already ends with: some library errors (the image crate's
 /// decoding errors) print their source inside their own message.
 fn error_chain(e: &anyhow::Error) -> String {
     let mut out = String::new();
-    for cause in e.chain().map(|c| c.to_string()) {
+    for cause in e.chain().map(|c| tidy_io_debug(&c.to_string())) {
         if out.is_empty() {
             out = cause;
         } else if !out.ends_with(&cause) {
@@ -194,9 +239,67 @@ fn error_chain(e: &anyhow::Error) -> String {
     out
 }
 
+/// An OS error that a library printed in Rust's debug form (safetensors 0.3, under tch, shows
+/// `IoError(Os { code: 28, kind: StorageFull, message: "No space left on device" })`) as it
+/// reads elsewhere: `No space left on device (os error 28)`.
+fn tidy_io_debug(text: &str) -> String {
+    let mut out = text.to_string();
+    while let Some(at) = out.find("Os { code: ") {
+        let rest = &out[at..];
+        let (Some(code_end), Some(msg_at)) = (rest.find(','), rest.find("message: \"")) else {
+            break;
+        };
+        let code = &rest["Os { code: ".len()..code_end];
+        let msg_start = msg_at + "message: \"".len();
+        let Some(msg_len) = rest[msg_start..].find("\" }") else {
+            break;
+        };
+        let message = &rest[msg_start..msg_start + msg_len];
+        let mut start = at;
+        let mut end = at + msg_start + msg_len + "\" }".len();
+        // The wrapper around it, if any: `IoError(...)`.
+        if out[..start].ends_with("IoError(") && out[end..].starts_with(')') {
+            start -= "IoError(".len();
+            end += 1;
+        }
+        out = format!(
+            "{}{message} (os error {code}){}",
+            &out[..start],
+            &out[end..]
+        );
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn os_errors_in_debug_form_read_as_os_errors() {
+        assert_eq!(
+            tidy_io_debug(
+                "writing x: IoError(Os { code: 28, kind: StorageFull, message: \"No space left on device\" })"
+            ),
+            "writing x: No space left on device (os error 28)"
+        );
+        assert_eq!(tidy_io_debug("plain text"), "plain text");
+    }
+
+    #[test]
+    fn print_failures_are_told_apart_from_other_panics() {
+        assert_eq!(
+            output_failure("failed printing to stdout: Broken pipe (os error 32)"),
+            Some(OutputFailure::ClosedPipe)
+        );
+        assert_eq!(
+            output_failure("failed printing to stdout: No space left on device (os error 28)"),
+            Some(OutputFailure::Other(
+                "No space left on device (os error 28)"
+            ))
+        );
+        assert_eq!(output_failure("index out of bounds"), None);
+    }
     use anyhow::Context;
 
     fn argv(words: &[&str]) -> Vec<OsString> {

@@ -497,3 +497,33 @@ fn wrong_inputs_are_named_not_passed_off_as_no_labels() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("must be above 0"), "{}", stderr(&o));
 }
+
+#[test]
+fn output_that_cannot_be_written_ends_the_command_without_a_panic() {
+    let t = tempfile::tempdir().unwrap();
+    let (_, shards, _) = setup(t.path());
+    // A reader that has quit: a quiet end, status 141 as after SIGPIPE.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(["stats", s(&shards)])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(141), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+    // A full disk behind the redirect: one line saying so.
+    let full = std::fs::File::create("/dev/full").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(["stats", s(&shards)])
+        .stdout(full)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).starts_with("error: cannot write the output: No space left on device"),
+        "{}",
+        stderr(&o)
+    );
+}

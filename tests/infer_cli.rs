@@ -340,7 +340,10 @@ fn predict_keeps_subfolders_and_refuses_clashing_names() {
     );
     // A file where the output folder goes: refused before the model is loaded.
     let err = common::fails(&["predict", "--model", s(&model), "-o", s(&model), s(&flat)]);
-    assert!(err.contains("is a file, not a folder; give -o a folder"), "{err}");
+    assert!(
+        err.contains("is a file, not a folder; give -o a folder"),
+        "{err}"
+    );
     // X.png and x.png write X.* and x.*: one file where the file system ignores case.
     let cased = dir.path().join("cased");
     std::fs::create_dir_all(&cased).unwrap();
