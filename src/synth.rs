@@ -381,11 +381,19 @@ pub fn check_out_dir(dir: &Path) -> Result<()> {
         0 => String::new(),
         n => format!(" and {n} more"),
     };
+    // The tier map is written last: scene folders without it are a run that was cut off (a
+    // full disk, a kill), which the user may not know is there.
+    let cut_off = names.iter().any(|n| n == "images/") && !names.iter().any(|n| n == TIER_MAP_FILE);
     anyhow::bail!(
-        "{} already holds files ({}{more}); new scenes would mix with them. Give -o a new or \
+        "{} already holds files ({}{more}){}; new scenes would mix with them. Give -o a new or \
          empty folder, or remove {} first",
         dir.display(),
         names[..shown].join(", "),
+        if cut_off {
+            format!(", but no {TIER_MAP_FILE}: a synth run there was cut off before it finished")
+        } else {
+            String::new()
+        },
         dir.display()
     )
 }
@@ -521,12 +529,20 @@ mod tests {
         let e = check_out_dir(dir.path()).unwrap_err().to_string();
         assert!(
             e.contains("already holds files (images/, masks/, tiers.json, traversability/)")
-                && e.contains("new or empty folder"),
+                && e.contains("new or empty folder")
+                && !e.contains("cut off"),
             "{e}"
         );
         let file = dir.path().join("tiers.json");
         let e = check_out_dir(&file).unwrap_err().to_string();
         assert!(e.contains("is a file, not a folder"), "{e}");
+        // Scenes without the tier map, which is written last: a run cut off.
+        std::fs::remove_file(&file).unwrap();
+        let e = check_out_dir(dir.path()).unwrap_err().to_string();
+        assert!(
+            e.contains("but no tiers.json: a synth run there was cut off"),
+            "{e}"
+        );
     }
 
     #[test]
