@@ -171,6 +171,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None => vec![Precision::Fp32, Precision::Bf16],
         },
         device,
+        gemm_side: bench::gemm_side(device),
     };
     let report = bench::measure(&opts, &say)?;
     if json {

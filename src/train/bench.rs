@@ -29,7 +29,7 @@ fn sync(device: Device) {
 
 /// The side of the square GEMM behind the ceiling: 2048 saturates the CPU's 2 cores, while a GPU
 /// needs a larger product to reach its peak.
-fn gemm_side(device: Device) -> i64 {
+pub fn gemm_side(device: Device) -> i64 {
     if device.is_cuda() {
         8192
     } else {
@@ -418,6 +418,15 @@ pub fn cache_vs_stream(
     Ok((run(u64::MAX, "cached")?, run(0, "streamed")?))
 }
 
+/// Whether oneDNN has bf16 instructions to multiply with on this CPU (AVX512-BF16; AMX CPUs
+/// have it too).
+pub fn cpu_multiplies_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx512bf16");
+    #[cfg(not(target_arch = "x86_64"))]
+    return false;
+}
+
 /// GFLOP/s of `runs` n x n x n bf16 matrix products through libtorch (oneDNN, AMX where the CPU
 /// has it), one per sample after a warm-up: the machine's practical ceiling for the convolutions,
 /// which are GEMMs underneath.
@@ -452,6 +461,9 @@ pub struct Options {
     pub precisions: Vec<Precision>,
     /// Where everything runs, the GEMM ceiling included.
     pub device: Device,
+    /// The side of the ceiling's square GEMM (`gemm_side`; tests take a small one, since a CPU
+    /// without bf16 instructions multiplies bf16 on a slow fallback).
+    pub gemm_side: i64,
 }
 
 /// Batch-1 inference medians of one precision.
@@ -535,7 +547,10 @@ fn layout(p: Precision, device: Device) -> &'static str {
 /// Runs the measurements of `opts`, telling `say` each figure as it comes.
 pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     let (size, device) = (opts.size, opts.device);
-    let side = gemm_side(device);
+    let side = opts.gemm_side;
+    if !device.is_cuda() && !cpu_multiplies_bf16() {
+        say("note: this CPU has no AVX512-BF16 or AMX: bf16 matrix products (the GEMM ceiling, bf16 inference and training) run on a slow fallback here, so the bf16 figures and the shares of the ceiling say little about the code; time fp32 on this machine".into());
+    }
     let net_gflop = {
         let vs = nn::VarStore::new(Device::Cpu);
         TravNet::new(&vs.root()).forward_gflop(size.height as i64, size.width as i64)
@@ -667,6 +682,7 @@ mod tests {
             scenes: 2,
             precisions: vec![Precision::Fp32],
             device: Device::Cpu,
+            gemm_side: 128,
         };
         let report = measure(&opts, &|_| {}).unwrap();
         let json = serde_json::to_value(&report).unwrap();

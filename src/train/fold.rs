@@ -488,16 +488,28 @@ mod tests {
         }
     }
 
-    /// Both kernel sets; the fused one must be what `FoldedNet::new` picks here, or its tests
-    /// would quietly cover the ATen path twice.
-    fn both_kernels(precision: Precision) -> [Kernels; 2] {
+    /// The kernel sets to test: ATen's, and the fused one, which must be what `FoldedNet::new`
+    /// picks wherever the CPU has the instructions oneDNN needs for it (or its tests would
+    /// quietly cover the ATen path twice). bf16 needs AVX512-BF16 or AMX; on a CPU without them
+    /// (an AVX2-only AMD EPYC, say) the fallback is tested alone, and the test says so.
+    fn both_kernels(precision: Precision) -> Vec<Kernels> {
+        let fused_expected =
+            precision == Precision::Fp32 || crate::train::bench::cpu_multiplies_bf16();
+        let picked = Kernels::best(precision, Device::Cpu);
+        if !fused_expected && picked == Kernels::Aten {
+            eprintln!(
+                "note: this CPU has no AVX512-BF16 or AMX, so only ATen's {} kernels are tested here",
+                precision.name()
+            );
+            return vec![Kernels::Aten];
+        }
         assert_eq!(
-            Kernels::best(precision, Device::Cpu),
+            picked,
             Kernels::Fused,
-            "oneDNN's fused convolution should work for {} on this CPU (bf16 needs AVX512-BF16 or AMX)",
+            "oneDNN's fused convolution should work for {} on this CPU",
             precision.name()
         );
-        [Kernels::Aten, Kernels::Fused]
+        vec![Kernels::Aten, Kernels::Fused]
     }
 
     #[test]
