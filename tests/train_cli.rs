@@ -4,7 +4,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
 
 use common::{ok, s, wrizz};
 
@@ -171,12 +171,7 @@ fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let (images, labels) = dataset(dir.path());
     let run = dir.path().join("run");
-    let child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args(train_args(&images, &labels, &run, "500"))
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let child = spawn(&train_args(&images, &labels, &run, "500"), Stdio::null());
     let (status, rest) = interrupt_after(child, "epoch 1/500");
     assert!(status.success(), "exit {status}; output {rest:?}");
     assert!(rest.iter().any(|l| l.contains("interrupted")), "{rest:?}");
@@ -188,22 +183,11 @@ fn ctrl_c_writes_a_checkpoint_and_exits_cleanly() {
 
 #[test]
 fn a_run_folder_removed_while_training_stops_the_run_without_making_it_again() {
-    use std::io::{BufRead, BufReader};
     let dir = tempfile::tempdir().unwrap();
     let (images, labels) = dataset(dir.path());
     let run = dir.path().join("run");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args(train_args(&images, &labels, &run, "500"))
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    for l in lines.by_ref() {
-        if l.unwrap().starts_with("epoch 1/500") {
-            break;
-        }
-    }
+    let mut child = spawn(&train_args(&images, &labels, &run, "500"), Stdio::piped());
+    let lines = lines_after(&mut child, "epoch 1/500");
     std::fs::remove_dir_all(&run).unwrap();
     let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
     let o = child.wait_with_output().unwrap();
@@ -220,6 +204,31 @@ fn a_run_folder_removed_while_training_stops_the_run_without_making_it_again() {
     );
 }
 
+/// `wrizz ARGS` with its stdout piped to the test.
+fn spawn(args: &[&str], stderr: Stdio) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_wrizz"))
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(stderr)
+        .spawn()
+        .unwrap()
+}
+
+/// Reads `child`'s stdout up to the first line starting with `line`; the lines after it.
+fn lines_after(
+    child: &mut std::process::Child,
+    line: &str,
+) -> std::io::Lines<std::io::BufReader<std::process::ChildStdout>> {
+    use std::io::BufRead;
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    for l in lines.by_ref() {
+        if l.unwrap().starts_with(line) {
+            break;
+        }
+    }
+    lines
+}
+
 /// Sends SIGINT to a training run once a stdout line starts with `line`; its exit status and
 /// the lines after that one.
 fn interrupt_after(
@@ -234,22 +243,13 @@ fn a_hangup_checkpoints_like_ctrl_c_even_with_stdout_gone() {
     let dir = tempfile::tempdir().unwrap();
     let (images, labels) = dataset(dir.path());
     let run = dir.path().join("run");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_wrizz"))
-        .args(train_args(&images, &labels, &run, "500"))
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    {
-        // As an SSH drop does: the hangup, and nobody reading the output any more.
-        use std::io::{BufRead, BufReader};
-        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-        while !lines.next().unwrap().unwrap().starts_with("epoch 1/500") {}
-        let hup = Command::new("kill")
-            .args(["-HUP", &child.id().to_string()])
-            .status();
-        assert!(hup.unwrap().success());
-    }
+    let mut child = spawn(&train_args(&images, &labels, &run, "500"), Stdio::null());
+    // As an SSH drop does: the hangup, and nobody reading the output any more.
+    drop(lines_after(&mut child, "epoch 1/500"));
+    let hup = Command::new("kill")
+        .args(["-HUP", &child.id().to_string()])
+        .status();
+    assert!(hup.unwrap().success());
     let status = child.wait().unwrap();
     assert!(status.success(), "exit {status}");
     let side = sidecar(&run.join("last.json"));
@@ -263,13 +263,7 @@ fn signal_after(
     line: &str,
     signal: &str,
 ) -> (std::process::ExitStatus, Vec<String>) {
-    use std::io::{BufRead, BufReader};
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    for l in lines.by_ref() {
-        if l.unwrap().starts_with(line) {
-            break;
-        }
-    }
+    let lines = lines_after(&mut child, line);
     let kill = Command::new("kill")
         .args([signal, &child.id().to_string()])
         .status()
