@@ -118,6 +118,21 @@ fn train_then_eval_then_predict() {
     assert_eq!(v["models"][0]["hdr"]["table_i"]["pairs"], n_labels);
     let hdr = v["models"][0]["hdr"]["table_i"]["all"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&hdr));
+    // The mean teacher's student, written without a sidecar of its own, scores too.
+    let student = run.join("last.student.safetensors");
+    assert!(student.is_file() && !run.join("last.student.json").exists());
+    let json = ok(&[
+        "eval",
+        "--model",
+        s(&student),
+        "--images",
+        s(&images),
+        "--labels",
+        s(&labels),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["models"][0]["hdr"]["table_i"]["pairs"], n_labels);
     let text = ok(&[
         "eval",
         "--model",

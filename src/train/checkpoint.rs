@@ -384,7 +384,13 @@ pub fn save(vs: &nn::VarStore, path: &Path, sidecar: &Sidecar) -> Result<()> {
 }
 
 pub fn read_sidecar(weights: &Path) -> Result<Sidecar> {
-    let p = sidecar_path(weights);
+    let mut p = sidecar_path(weights);
+    // A mean-teacher run's student weights have no sidecar of their own: they share the run's
+    // size and normalisation, which `last.json` beside them records.
+    let student = weights.file_name() == Some(std::ffi::OsStr::new(super::run_dir::LAST_STUDENT));
+    if student && !p.exists() {
+        p = weights.with_file_name("last.json");
+    }
     let bytes = std::fs::read(&p).with_context(|| {
         format!(
             "cannot read the checkpoint's sidecar {} (every wrizz checkpoint has one beside it)",
