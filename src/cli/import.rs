@@ -51,12 +51,15 @@ pub fn run(args: Args) -> Result<()> {
     };
     let mut labels = Vec::new();
     let (mut clamped, mut first_clamped) = (0, None);
+    let (mut merged_points, mut first_merged) = (0, None);
     for path in &args.inputs {
         let bytes = crate::fsio::read_named(path)?;
         let read = import_csv_counted(path, &bytes, &opts, table.as_ref())?;
         labels.extend(read.labels);
         clamped += read.clamped;
         first_clamped = first_clamped.or(read.first_clamped);
+        merged_points += read.merged_by_clamp;
+        first_merged = first_merged.or(read.first_merged);
     }
     // Sorted and deduplicated like a merge; conflicts in the CSV are kept as they are.
     let merged = merge(labels, ConflictPolicy::KeepAll);
@@ -66,6 +69,11 @@ pub fn run(args: Args) -> Result<()> {
         // A note, like merge's and export's: on stderr, so stdout stays the summary.
         eprintln!(
             "note: clamped {clamped} point(s) on or past the border into their images, as the reference's loader does (first at {first}; --strict rejects them)"
+        );
+    }
+    if let Some(first) = first_merged {
+        eprintln!(
+            "note: left out {merged_points} intra pair(s) whose two points clamping put on one pixel, which no label can hold (first at {first})"
         );
     }
     println!(

@@ -71,6 +71,11 @@ pub struct Imported {
     pub clamped: usize,
     /// `file:line` of the first row with a clamped point.
     pub first_clamped: Option<String>,
+    /// Intra pairs left out because clamping moved their two points onto one pixel (a pair the
+    /// CSV gave as two points on the border row, say), which no label can hold.
+    pub merged_by_clamp: usize,
+    /// `file:line` of the first such pair.
+    pub first_merged: Option<String>,
 }
 
 /// Where each column is: positions of imageA_name, imageB_name, width, height and labels, and
@@ -262,7 +267,8 @@ pub fn import_csv_counted(
         let (width, height) = (num(field(2), "width")?, num(field(3), "height")?);
         let tuples = parse_tuples(&labels_field).map_err(|e| anyhow::anyhow!("{}: {e}", at()))?;
         let mut clamped_here = 0;
-        let mut endpoint = |k: usize, idx: u8, x: i64, y: i64| -> Result<Endpoint> {
+        // The endpoint, and whether clamping moved it.
+        let endpoint = |k: usize, idx: u8, x: i64, y: i64| -> Result<(Endpoint, bool)> {
             let image = if idx == 0 { a_name } else { b_name };
             let fp = match images {
                 None => String::new(),
@@ -277,8 +283,8 @@ pub fn import_csv_counted(
             };
             let inside = |v: i64, size: u32| v.clamp(0, size as i64 - 1);
             let (cx, cy) = (inside(x, width), inside(y, height));
+            let moved = opts.clamp && (cx, cy) != (x, y);
             let (x, y) = if opts.clamp {
-                clamped_here += ((cx, cy) != (x, y)) as usize;
                 (cx, cy)
             } else if x < 0 || y < 0 {
                 bail!("{}: label {k}: pixel ({x}, {y}) is negative", at());
@@ -287,23 +293,32 @@ pub fn import_csv_counted(
             };
             // Past u32 only when not clamping; validation below names it as outside.
             let px = |v: i64| u32::try_from(v).unwrap_or(u32::MAX);
-            Ok(Endpoint {
-                image: image.to_string(),
-                x: px(x),
-                y: px(y),
-                w: width,
-                h: height,
-                fp,
-            })
+            Ok((
+                Endpoint {
+                    image: image.to_string(),
+                    x: px(x),
+                    y: px(y),
+                    w: width,
+                    h: height,
+                    fp,
+                },
+                moved,
+            ))
         };
         for (k, t) in tuples.iter().enumerate() {
-            let a = endpoint(k + 1, t.i, t.x1, t.y1)?;
-            let b = endpoint(k + 1, t.j, t.x2, t.y2)?;
+            let (a, a_moved) = endpoint(k + 1, t.i, t.x1, t.y1)?;
+            let (b, b_moved) = endpoint(k + 1, t.j, t.x2, t.y2)?;
+            clamped_here += a_moved as usize + b_moved as usize;
             let kind = if a.image == b.image {
                 PairKind::Intra
             } else {
                 PairKind::Cross
             };
+            if kind == PairKind::Intra && a.point() == b.point() && (a_moved || b_moved) {
+                out.merged_by_clamp += 1;
+                out.first_merged.get_or_insert_with(at);
+                continue;
+            }
             let label = PairLabel {
                 pair: PairId::of(&a.image, a.point(), &b.image, b.point()),
                 kind,

@@ -236,6 +236,13 @@ fn check_file(path: &Path) -> Checked {
                         read.clamped
                     ));
                 }
+                if let Some(first) = &read.first_merged {
+                    out.warnings.push(format!(
+                        "{}: {} intra pair(s) whose two points clamping puts on one pixel, which `wrizz import` leaves out (first at {first})",
+                        path.display(),
+                        read.merged_by_clamp
+                    ));
+                }
             }
             add_labels(&mut out, parsed.map(|read| read.labels));
         }

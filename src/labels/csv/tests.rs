@@ -173,6 +173,23 @@ fn import_errors_name_file_line_and_reason() {
 }
 
 #[test]
+fn an_intra_pair_that_clamping_puts_on_one_pixel_is_left_out_and_counted() {
+    // (687, 549) and (688, 549) on a 688-wide image: both are (687, 549) once clamped.
+    let text = "c.png,c.png,688,550,\"[(0,687,549,0,688,549,-1);(0,1,1,0,2,2,1)]\"\n";
+    let clamp = ImportOptions {
+        clamp: true,
+        ..Default::default()
+    };
+    let got = import_csv_counted(Path::new("x.csv"), text.as_bytes(), &clamp, None).unwrap();
+    assert_eq!(got.labels.len(), 1);
+    assert_eq!((got.merged_by_clamp, got.clamped), (1, 1));
+    assert_eq!(got.first_merged.as_deref(), Some("x.csv:1"));
+    // The same points given as one pixel in the CSV stay an error: nothing was clamped.
+    let same = "c.png,c.png,688,550,\"[(0,5,5,0,5,5,1)]\"\n";
+    assert!(import_csv_counted(Path::new("x.csv"), same.as_bytes(), &clamp, None).is_err());
+}
+
+#[test]
 fn clamping_moves_border_points_inside_and_counts_them() {
     // The reference's loader clamps to [0, size - 1]: x = 10 on a 10-wide image is 9, -2 is 0.
     let text = "a.png,a.png,10,8,\"(0,10,8,0,3,4,1);(0,-2,3,0,12,-1,0);(0,1,1,0,2,2,1)\"\n";
@@ -199,6 +216,7 @@ fn clamping_moves_border_points_inside_and_counts_them() {
         "one point in the first label, two in the second"
     );
     assert_eq!(got.first_clamped.as_deref(), Some("x.csv:1"));
+    assert_eq!(got.merged_by_clamp, 0);
     // Without clamping (`--strict`) the same row is rejected, naming the line.
     let strict = ImportOptions::default();
     let e = import_csv(Path::new("x.csv"), text.as_bytes(), &strict, None)
