@@ -45,7 +45,8 @@ pub struct TeamPace {
     /// Over all timed answers; `labels_per_hour` is the sum of the annotators' rates.
     pub team: Pace,
     pub annotators: BTreeMap<String, Pace>,
-    /// Answers with no parseable time (not timed).
+    /// Answers not timed: no parseable time (a CSV import), or no time on screen (automatic
+    /// labels, written with `shown_ms` 0, which no person answers in).
     pub untimed: usize,
 }
 
@@ -150,7 +151,7 @@ pub fn team_pace(labels: &[&PairLabel]) -> TeamPace {
     let mut per: BTreeMap<&str, AnswerTimes> = BTreeMap::new();
     let mut untimed = 0;
     for l in distinct(labels) {
-        let Some(answered) = epoch_ms(&l.time) else {
+        let Some(answered) = epoch_ms(&l.time).filter(|_| l.shown_ms > 0) else {
             untimed += 1;
             continue;
         };
@@ -315,6 +316,7 @@ mod tests {
             answer(&p, "ann", Some(0), "2026-01-01T11:02:00Z", 2000),
             answer(&p, "bob", Some(0), "2026-01-01T10:00:00Z", 4000),
             answer(&p, "imp", Some(0), "", 0),
+            answer(&p, "auto:ycor", Some(0), "1970-01-01T00:00:00Z", 0),
         ];
         let refs: Vec<&PairLabel> = labels.iter().chain(&labels[..1]).collect();
         let team = team_pace(&refs);
@@ -330,8 +332,9 @@ mod tests {
         assert_eq!(ann.seconds_per_label.median, Some(2.0));
         let bob = &team.annotators["bob"];
         assert!((bob.labels_per_hour.unwrap() - 900.0).abs() < 1e-6);
-        assert_eq!(team.untimed, 1);
+        assert_eq!(team.untimed, 2, "the import and the automatic label");
         assert!(!team.annotators.contains_key("imp"));
+        assert!(!team.annotators.contains_key("auto:ycor"));
         let sum = ann.labels_per_hour.unwrap() + 900.0;
         assert!((team.team.labels_per_hour.unwrap() - sum).abs() < 1e-6);
         assert_eq!(team.team.answers, 5);
