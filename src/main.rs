@@ -143,6 +143,9 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        // A command that writes its output with `?` (`stats --watch`) ends as `println!` does
+        // on a closed pipe: quietly (see `end_quietly_when_output_fails`).
+        Err(e) if is_closed_pipe(&e) => ExitCode::from(141),
         Err(e) => {
             eprintln!("error: {}", error_chain(&e));
             ExitCode::FAILURE
@@ -203,6 +206,13 @@ fn end_quietly_when_output_fails() {
             None => default(info),
         }
     }));
+}
+
+fn is_closed_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }
 
 #[derive(Debug, PartialEq)]
@@ -284,6 +294,15 @@ mod tests {
             "writing x: No space left on device (os error 28)"
         );
         assert_eq!(tidy_io_debug("plain text"), "plain text");
+    }
+
+    #[test]
+    fn an_error_from_a_closed_pipe_is_told_apart() {
+        let pipe = anyhow::Error::new(std::io::Error::from(std::io::ErrorKind::BrokenPipe))
+            .context("drawing the report");
+        assert!(is_closed_pipe(&pipe));
+        let full = anyhow::Error::new(std::io::Error::from(std::io::ErrorKind::StorageFull));
+        assert!(!is_closed_pipe(&full));
     }
 
     #[test]

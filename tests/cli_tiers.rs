@@ -365,6 +365,17 @@ fn a_segment_dry_run_prints_its_plan_and_writes_nothing() {
     let mut bare = segment_args(&synth, &["--dry-run"]);
     bare.push("--json".into());
     ok(&strs(&bare));
+    // The 80x48 scenes at --size 80x48 (height 80, width 48): turned sideways, and warned of.
+    let mut sideways = segment_args(&synth, &["--dry-run", "--size", "80x48"]);
+    let at = sideways.iter().position(|a| a == "48x80").unwrap();
+    sideways.drain(at - 1..=at);
+    let o = common::wrizz(&strs(&sideways));
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert!(
+        common::stderr(&o).contains("Did you mean --size 48x80?"),
+        "{}",
+        common::stderr(&o)
+    );
 }
 
 #[test]

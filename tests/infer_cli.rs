@@ -276,6 +276,15 @@ fn predict_again_into_its_input_folder_skips_its_own_maps() {
         for _ in 0..2 {
             ok(&["predict", "--model", s(&model), s(&photos), "-o", s(&out)]);
         }
+        // Said, with their count: 2 images x 3 maps in the output folder (and, once it is
+        // the input folder itself, the first loop's in pred/ too).
+        let o = common::wrizz(&["predict", "--model", s(&model), s(&photos), "-o", s(&out)]);
+        let err = common::stderr(&o);
+        let maps = if out == photos { 12 } else { 6 };
+        assert!(
+            err.contains(&format!("note: left out {maps} earlier map(s)")),
+            "{err}"
+        );
         assert!(out.join("x.heatmap.png").is_file());
         let mut maps: Vec<String> = walkdir::WalkDir::new(&photos)
             .into_iter()

@@ -219,6 +219,37 @@ fn a_run_folder_removed_while_training_stops_the_run_without_making_it_again() {
     );
 }
 
+#[test]
+fn an_interrupted_demo_offers_no_resume_it_cannot_take() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let args = ["demo", "--out", s(&out), "--scenes", "3", "--epochs", "500"];
+    let mut child = spawn(&args, Stdio::piped());
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    for l in lines.by_ref() {
+        if l.unwrap().trim_start().starts_with("epoch 1/500") {
+            break;
+        }
+    }
+    let hup = Command::new("kill")
+        .args(["-HUP", &child.id().to_string()])
+        .status();
+    assert!(hup.unwrap().success());
+    let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("`wrizz demo` starts over when run again"),
+        "{err}"
+    );
+    assert!(
+        rest.iter().any(|l| l.contains("interrupted in epoch")),
+        "{rest:?}"
+    );
+    assert!(!rest.iter().any(|l| l.contains("--resume")), "{rest:?}");
+}
+
 /// `wrizz ARGS` with its stdout piped to the test.
 fn spawn(args: &[&str], stderr: Stdio) -> std::process::Child {
     Command::new(env!("CARGO_BIN_EXE_wrizz"))

@@ -114,7 +114,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     crate::fsio::check_out_folder(&args.out, "-o", "a folder for the maps")?;
     let device = args.device.resolve()?;
-    let files = crate::train::predict::inputs(&args.images, &args.out)?;
+    let (files, earlier_maps) = crate::train::predict::inputs(&args.images, &args.out)?;
+    if earlier_maps > 0 {
+        eprintln!(
+            "note: left out {earlier_maps} earlier map(s) in {} (files named *.heatmap.png, *.overlay.png or *.trav.png there)",
+            args.out.display()
+        );
+    }
     let model = crate::train::checkpoint::load(&args.model, device)?;
     let bar = crate::cli::progress::bar("predicting");
     bar.set_length(files.len() as u64);

@@ -104,7 +104,7 @@ impl PlanSettings {
         if self.intra_per_image == 0 && self.cross_per_image_pair == 0 {
             bail!(
                 "--intra-per-image 0 with --cross-per-image-pair 0 plans no pairs; give one of \
-                 them at least 1 (or add pairs in rounds with --select random --budget N)"
+                 them at least 1"
             );
         }
         Ok(())

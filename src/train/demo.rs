@@ -201,10 +201,18 @@ pub fn run(cfg: &DemoConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> Res
     tc.best_by = super::config::BestBy::Hdr025;
     // Every demo run starts over in its folder: a second `wrizz demo` replaces the first's run.
     tc.overwrite = true;
-    let summary = trainer::train(&tc, stop, &|m| say(format!("      {m}")))?;
+    // The trainer's stop line offers `--resume`, which `wrizz demo` does not take: the demo
+    // starts over when run again (above), so that offer is left out here.
+    let without_resume_offer = |m: String| match m.split_once(" (continue with --resume") {
+        Some((before, _)) => before.to_string(),
+        None => m,
+    };
+    let summary = trainer::train(&tc, stop, &|m| {
+        say(format!("      {}", without_resume_offer(m)))
+    })?;
     if summary.interrupted {
         anyhow::bail!(
-            "demo interrupted during training; partial run in {}",
+            "demo interrupted during training; the partial run is in {}. `wrizz demo` starts over when run again",
             run_dir.display()
         );
     }

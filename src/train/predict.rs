@@ -113,8 +113,10 @@ impl Input {
 /// naming them, before anything is written. A file listed twice counts once. An earlier run's
 /// maps in `out_dir` are left out where a searched folder holds it (`-o` inside the input
 /// folder, or the folder itself): predicting on them would nest maps of maps run after run.
-pub fn inputs(paths: &[PathBuf], out_dir: &Path) -> Result<Vec<Input>> {
+/// Returns the images, and how many earlier maps were left out.
+pub fn inputs(paths: &[PathBuf], out_dir: &Path) -> Result<(Vec<Input>, usize)> {
     let mut found = Vec::new();
+    let mut earlier_maps = 0;
     for p in paths {
         if p.is_dir() {
             let outputs_below = folder_below(p, out_dir);
@@ -123,6 +125,7 @@ pub fn inputs(paths: &[PathBuf], out_dir: &Path) -> Result<Vec<Input>> {
                     .as_deref()
                     .is_some_and(|o| is_output_in(&rel, o))
                 {
+                    earlier_maps += 1;
                     continue;
                 }
                 let name = match rel.rsplit_once('.') {
@@ -142,13 +145,20 @@ pub fn inputs(paths: &[PathBuf], out_dir: &Path) -> Result<Vec<Input>> {
             anyhow::bail!("{}: no such image or directory", p.display());
         }
     }
+    if found.is_empty() && earlier_maps > 0 {
+        anyhow::bail!(
+            "no images found in the given paths, only {earlier_maps} file(s) named as predict's maps (*{}) in the output folder {}, which are left out as earlier maps; rename them, or give -o another folder",
+            MAP_SUFFIXES.join(", *"),
+            out_dir.display()
+        );
+    }
     if found.is_empty() {
         anyhow::bail!("no images found in the given paths");
     }
     let mut seen = std::collections::HashSet::new();
     found.retain(|i| seen.insert(i.source.clone()));
     check_distinct(&found)?;
-    Ok(found)
+    Ok((found, earlier_maps))
 }
 
 /// The image suffixes `predict` writes.

@@ -257,6 +257,8 @@ impl<'a> RunWriter<'a> {
     ) -> Result<()> {
         let cfg = self.cfg;
         let teacher = cfg.mean_teacher.then_some(&nets.teacher_vs);
+        // The claim is checked before each file, not only once: the writes take seconds, and
+        // each would make a folder moved meanwhile again (`fsio` creates missing parents).
         checkpoint::save_resume(
             &self.dir.resume_file(),
             &nets.student_vs,
@@ -265,6 +267,7 @@ impl<'a> RunWriter<'a> {
             &pos,
         )?;
         if cfg.mean_teacher {
+            self.dir.check_claimed()?;
             checkpoint::save_weights(&nets.student_vs, &self.dir.last_student())?;
         }
         let info = ResumeInfo {
@@ -281,6 +284,7 @@ impl<'a> RunWriter<'a> {
         };
         let side = self.sidecar(epoch, loss, metrics, interrupted, Some(info));
         let (vs, _) = nets.evaluated(cfg.mean_teacher);
+        self.dir.check_claimed()?;
         checkpoint::save(vs, &self.dir.last(), &side)
     }
 

@@ -136,6 +136,10 @@ pub(super) fn prepare(
         None
     };
     let data = SegmentData::load(&cfg.images, &task.masks, &map, cfg.size, cfg.val_fraction)?;
+    let sizes = (&data.cache.source_sizes, &data.cache.names);
+    if let Some(line) = super::dataset::transposed_size_warning(cfg.size, sizes.0, sizes.1) {
+        say(line);
+    }
     say(format!(
         "loaded {} images with masks at {} ({} classes of tier map {}); held out the last {} for validation",
         data.cache.names.len(),
