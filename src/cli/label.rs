@@ -99,14 +99,6 @@ fn looks_like_image(path: &Path) -> bool {
     image::guess_format(&head[..n]).is_ok()
 }
 
-/// The folder `path` is in, `.` for a bare file name.
-fn folder_of(path: &Path) -> PathBuf {
-    match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    }
-}
-
 /// What `--model` promises when a session ends with the whole plan labeled: the round is
 /// appended when the next session starts, not now.
 fn next_round_note(plan: &Path, budget: usize) -> String {
@@ -145,10 +137,10 @@ pub fn run(args: Args) -> Result<()> {
             "{} is an image, not a plan: give its folder to label the images there \
              (`wrizz label {} -n NAME`), or a plan file from `wrizz plan`",
             args.input.display(),
-            folder_of(&args.input).display()
+            crate::fsio::parent_dir(&args.input).display()
         );
     } else if args.input.is_file() {
-        let parent = folder_of(&args.input);
+        let parent = crate::fsio::parent_dir(&args.input);
         let plan = Plan::load(&args.input)?;
         // The folder the plan remembers; older plans fall back to the plan's own folder.
         let root = plan.images_dir_from(&args.input).unwrap_or(parent);
@@ -373,8 +365,6 @@ mod checks {
         let plan = t.path().join("plan.json");
         std::fs::write(&plan, b"{\"schema\": 1}").unwrap();
         assert!(!looks_like_image(&plan));
-        assert_eq!(folder_of(Path::new("a.png")), PathBuf::from("."));
-        assert_eq!(folder_of(Path::new("set/a.png")), PathBuf::from("set"));
     }
 
     #[test]
