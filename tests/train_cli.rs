@@ -102,18 +102,13 @@ fn train_then_eval_then_predict() {
 
     // Eval: JSON with every non-skipped label scored, and the text tables.
     let n_labels = wrizz::labels::files::load_labels(&[&labels]).unwrap().len() as u64;
-    let json = ok(&[
-        "eval",
-        "--model",
-        s(&run),
-        s(&run.join("last.safetensors")),
-        "--images",
-        s(&images),
-        "--labels",
-        s(&labels),
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let eval_json = |models: &[&Path]| -> serde_json::Value {
+        let mut args = vec!["eval", "--model"];
+        args.extend(models.iter().map(|m| s(m)));
+        args.extend(["--images", s(&images), "--labels", s(&labels), "--json"]);
+        serde_json::from_str(&ok(&args)).unwrap()
+    };
+    let v = eval_json(&[&run, &run.join("last.safetensors")]);
     assert_eq!(v["models"].as_array().unwrap().len(), 2);
     assert_eq!(v["models"][0]["hdr"]["table_i"]["pairs"], n_labels);
     let hdr = v["models"][0]["hdr"]["table_i"]["all"].as_f64().unwrap();
@@ -121,17 +116,7 @@ fn train_then_eval_then_predict() {
     // The mean teacher's student, written without a sidecar of its own, scores too.
     let student = run.join("last.student.safetensors");
     assert!(student.is_file() && !run.join("last.student.json").exists());
-    let json = ok(&[
-        "eval",
-        "--model",
-        s(&student),
-        "--images",
-        s(&images),
-        "--labels",
-        s(&labels),
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let v = eval_json(&[&student]);
     assert_eq!(v["models"][0]["hdr"]["table_i"]["pairs"], n_labels);
     let text = ok(&[
         "eval",

@@ -233,9 +233,46 @@ impl<'a> RunWriter<'a> {
         metrics: Option<HdrReport>,
         interrupted: bool,
     ) -> Result<()> {
-        self.dir.check_claimed()?;
-        self.write_last(nets, adam, pos, loss, metrics, interrupted)
-            .with_context(|| self.not_written())
+        let cfg = self.cfg;
+        let teacher = cfg.mean_teacher.then_some(&nets.teacher_vs);
+        // The claim is checked before each file, not only once: the writes take seconds, and
+        // each would make a folder moved meanwhile again (`fsio` creates missing parents).
+        let write = || -> Result<()> {
+            self.dir.check_claimed()?;
+            checkpoint::save_resume(
+                &self.dir.resume_file(),
+                &nets.student_vs,
+                teacher,
+                adam,
+                &pos,
+            )?;
+            if cfg.mean_teacher {
+                self.dir.check_claimed()?;
+                checkpoint::save_weights(&nets.student_vs, &self.dir.last_student())?;
+            }
+            let info = ResumeInfo {
+                file: RESUME.into(),
+                optimizer: adam_info(cfg, adam),
+                steps_done: pos.steps_done,
+                settings: run_settings(cfg),
+            };
+            // The sidecar counts epochs begun: an interrupted epoch is reported as the current
+            // one.
+            let epoch = if interrupted {
+                pos.epoch + 1
+            } else {
+                pos.epoch
+            };
+            let side = self.sidecar(epoch, loss, metrics, interrupted, Some(info));
+            let (vs, _) = nets.evaluated(cfg.mean_teacher);
+            self.dir.check_claimed()?;
+            checkpoint::save(vs, &self.dir.last(), &side)
+        };
+        // Where the folder itself has gone, its own error says all: no files there to resume.
+        write().map_err(|e| match self.dir.check_claimed() {
+            Ok(()) => e.context(self.not_written()),
+            Err(_) => e,
+        })
     }
 
     /// What a failed checkpoint write leaves, for its error (a full disk, say).
@@ -244,48 +281,6 @@ impl<'a> RunWriter<'a> {
             "the checkpoint was not written to {dir}; the files already there are whole (each is replaced only once its new copy is complete), so once the cause is fixed `--resume {dir}` continues from the last one",
             dir = self.dir.root().display()
         )
-    }
-
-    fn write_last(
-        &self,
-        nets: &Networks,
-        adam: &Adam,
-        pos: Position,
-        loss: Option<f64>,
-        metrics: Option<HdrReport>,
-        interrupted: bool,
-    ) -> Result<()> {
-        let cfg = self.cfg;
-        let teacher = cfg.mean_teacher.then_some(&nets.teacher_vs);
-        // The claim is checked before each file, not only once: the writes take seconds, and
-        // each would make a folder moved meanwhile again (`fsio` creates missing parents).
-        checkpoint::save_resume(
-            &self.dir.resume_file(),
-            &nets.student_vs,
-            teacher,
-            adam,
-            &pos,
-        )?;
-        if cfg.mean_teacher {
-            self.dir.check_claimed()?;
-            checkpoint::save_weights(&nets.student_vs, &self.dir.last_student())?;
-        }
-        let info = ResumeInfo {
-            file: RESUME.into(),
-            optimizer: adam_info(cfg, adam),
-            steps_done: pos.steps_done,
-            settings: run_settings(cfg),
-        };
-        // The sidecar counts epochs begun: an interrupted epoch is reported as the current one.
-        let epoch = if interrupted {
-            pos.epoch + 1
-        } else {
-            pos.epoch
-        };
-        let side = self.sidecar(epoch, loss, metrics, interrupted, Some(info));
-        let (vs, _) = nets.evaluated(cfg.mean_teacher);
-        self.dir.check_claimed()?;
-        checkpoint::save(vs, &self.dir.last(), &side)
     }
 
     fn sidecar(
