@@ -544,7 +544,7 @@ pub fn read_tensors(file: &Path) -> Result<Vec<(String, Tensor)>> {
             format!("reading {f} (it starts like a .safetensors file but does not read as one; is it truncated?)")
         }),
         FileFormat::Pickle => bail!(
-            "{f} is a torch.save file from before PyTorch 1.6 (a bare pickle, not the zip format), which wrizz does not read: re-save it with PyTorch 1.6 or later, e.g. python -c \"import torch; torch.save(torch.load('{f}'), 'resaved.pth')\", or as .safetensors"
+            "{f} is a torch.save file from before PyTorch 1.6 (a bare pickle, not the zip format), which wrizz does not read: re-save it with PyTorch 1.6 or later, e.g. python -c \"import torch; torch.save(torch.load('{f}', map_location='cpu'), 'resaved.pth')\" (map_location='cpu' lets a CPU-only PyTorch read a file saved on a GPU), or as .safetensors"
         ),
         FileFormat::Json => {
             let is_sidecar = std::fs::read(file)

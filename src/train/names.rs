@@ -10,7 +10,8 @@
 //!   conv before (A) or after (B) the upsampling, `.0` the conv and `.1` its BatchNorm, and
 //!   `final` = head.
 //!
-//! A `module.` prefix (nn.DataParallel) is dropped in every layout. `copy_by_name` loads a
+//! The prefixes of wrapped models, `module.` (nn.DataParallel) and `_orig_mod.` (torch.compile),
+//! are dropped in every layout. `copy_by_name` loads a
 //! file's tensors into a model and insists that every tensor the layout should provide is there.
 
 use anyhow::{bail, Result};
@@ -44,15 +45,24 @@ pub fn is_encoder(ours: &str) -> bool {
         .any(|p| ours.starts_with(p))
 }
 
-fn strip_parallel(name: &str) -> &str {
-    name.strip_prefix("module.").unwrap_or(name)
+/// A name without the prefixes that wrapping a model adds to its state_dict: `module.`
+/// (nn.DataParallel, DistributedDataParallel) and `_orig_mod.` (torch.compile), in any order.
+fn strip_wrappers(name: &str) -> &str {
+    let mut name = name;
+    while let Some(inner) = name
+        .strip_prefix("module.")
+        .or_else(|| name.strip_prefix("_orig_mod."))
+    {
+        name = inner;
+    }
+    name
 }
 
 /// The layout of a file with these tensor names.
 pub fn detect<'a>(names: impl IntoIterator<Item = &'a str>) -> Layout {
     let mut layout = Layout::Torchvision;
     for n in names {
-        let n = strip_parallel(n);
+        let n = strip_wrappers(n);
         if n.starts_with("block1.") || n.starts_with("convUp") || n.starts_with("final.") {
             return Layout::Reference;
         }
@@ -65,7 +75,7 @@ pub fn detect<'a>(names: impl IntoIterator<Item = &'a str>) -> Layout {
 
 /// The model's name for a file's tensor name, or None when the layout has no such tensor.
 pub fn to_wrizz(layout: Layout, name: &str) -> Option<String> {
-    let name = strip_parallel(name);
+    let name = strip_wrappers(name);
     match layout {
         Layout::Wrizz => Some(name.to_owned()),
         Layout::Torchvision => is_encoder(name).then(|| name.to_owned()),
@@ -193,7 +203,7 @@ pub fn copy_by_name(
         (_, Purpose::Model) => true,
     };
     let names: Vec<&str> = tensors.iter().map(|(n, _)| n.as_str()).collect();
-    if layout == Layout::Torchvision && !names.iter().any(|n| is_encoder(strip_parallel(n))) {
+    if layout == Layout::Torchvision && !names.iter().any(|n| is_encoder(strip_wrappers(n))) {
         bail!("{}: {}", file.display(), describe_unknown(&names));
     }
     if layout == Layout::Torchvision && purpose == Purpose::Model {
@@ -209,7 +219,7 @@ pub fn copy_by_name(
         let ours = to_wrizz(layout, &name);
         let Some(ours) = ours.filter(|o| vars.contains_key(o) && expected(o)) else {
             let known_extra = match layout {
-                Layout::Torchvision => name.starts_with("fc.") || name.starts_with("module.fc."),
+                Layout::Torchvision => strip_wrappers(&name).starts_with("fc."),
                 _ => {
                     purpose == Purpose::Init
                         && to_wrizz(layout, &name)
@@ -382,6 +392,76 @@ mod tests {
         unique.dedup();
         assert_eq!(unique.len(), names.len());
         assert_eq!(detect(names.iter().map(String::as_str)), Layout::Wrizz);
+    }
+
+    #[test]
+    fn wrapped_models_names_lose_their_wrappers_prefixes() {
+        // nn.DataParallel(torch.compile(net)) and torch.compile(nn.DataParallel(net)), as
+        // torch 2.13 names their state_dicts.
+        for theirs in [
+            "module.convUp2A.0.weight",
+            "_orig_mod.convUp2A.0.weight",
+            "module._orig_mod.convUp2A.0.weight",
+            "_orig_mod.module.convUp2A.0.weight",
+        ] {
+            assert_eq!(detect([theirs]), Layout::Reference, "{theirs}");
+            assert_eq!(
+                to_wrizz(Layout::Reference, theirs).as_deref(),
+                Some("decoder.1.0.conv.weight"),
+                "{theirs}"
+            );
+        }
+        assert_eq!(detect(["_orig_mod.head.bias"]), Layout::Wrizz);
+        assert_eq!(
+            to_wrizz(Layout::Torchvision, "_orig_mod.layer1.0.conv1.weight").as_deref(),
+            Some("layer1.0.conv1.weight")
+        );
+        // Only leading prefixes go.
+        assert_eq!(
+            to_wrizz(Layout::Wrizz, "head.module.x").as_deref(),
+            Some("head.module.x")
+        );
+    }
+
+    #[test]
+    fn a_compiled_torchvision_resnet_initialises_the_encoder_and_ignores_fc() {
+        use crate::train::checkpoint;
+        use crate::train::pth::tests::write_torch_save;
+        let dir = tempfile::tempdir().unwrap();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _net = TravNet::new(&vs.root());
+        let mut theirs: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(n, _)| is_encoder(n))
+            .map(|(n, t)| {
+                // Moved off the model's own values, so that a tensor left out shows.
+                let t = match t.kind() {
+                    tch::Kind::Float => t.detach() + 1.0,
+                    _ => t.detach().copy(),
+                };
+                (format!("_orig_mod.{n}"), t)
+            })
+            .collect();
+        theirs.sort_by(|a, b| a.0.cmp(&b.0));
+        theirs.push((
+            "_orig_mod.fc.weight".into(),
+            Tensor::zeros([1000, 512], (tch::Kind::Float, Device::Cpu)),
+        ));
+        let pth = dir.path().join("resnet18-compiled.pth");
+        write_torch_save(&pth, &theirs);
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let _net = TravNet::new(&vs.root());
+        let report = checkpoint::init_encoder(&mut vs, &pth).unwrap();
+        assert_eq!(report.layout, Layout::Torchvision);
+        assert_eq!(report.loaded, 120);
+        assert_eq!(report.ignored, vec!["_orig_mod.fc.weight"]);
+        let v = vs.variables();
+        let (_, conv1) = theirs
+            .iter()
+            .find(|(n, _)| n == "_orig_mod.conv1.weight")
+            .unwrap();
+        assert!(v["conv1.weight"].equal(conv1));
     }
 
     #[test]

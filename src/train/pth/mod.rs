@@ -49,9 +49,9 @@ fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
         bail!("not a zip archive: only the zip format of torch.save (PyTorch 1.6 and later, the default) is read; re-save the state_dict with a recent PyTorch, or as .safetensors");
     }
     let file = std::fs::File::open(path)?;
-    let mut zip = zip::ZipArchive::new(file).context("not a readable zip archive")?;
+    let mut zip = Archive::open(file)?;
     let pickles: Vec<String> = zip
-        .file_names()
+        .names()
         .filter(|n| *n == "data.pkl" || n.ends_with("/data.pkl"))
         .map(str::to_owned)
         .collect();
@@ -64,7 +64,7 @@ fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
         ),
     };
     let prefix = &pkl[..pkl.len() - "data.pkl".len()];
-    if let Ok(mut f) = zip.by_name(&format!("{prefix}byteorder")) {
+    if let Some(mut f) = zip.entry(&format!("{prefix}byteorder"))? {
         let mut order = String::new();
         f.by_ref().take(16).read_to_string(&mut order)?;
         if order.trim() != "little" {
@@ -75,9 +75,11 @@ fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
         }
     }
     let mut bytes = Vec::new();
-    zip.by_name(&pkl)?
+    zip.entry(&pkl)?
+        .expect("listed above")
         .take(MAX_PICKLE_BYTES + 1)
-        .read_to_end(&mut bytes)?;
+        .read_to_end(&mut bytes)
+        .with_context(|| damaged(&pkl))?;
     if bytes.len() as u64 > MAX_PICKLE_BYTES {
         bail!("{pkl} is over {MAX_PICKLE_BYTES} bytes: not a state_dict");
     }
@@ -143,19 +145,15 @@ fn state_dict_entries(top: &Value, depth: usize) -> Result<Vec<(String, Rc<Tenso
     Ok(out)
 }
 
-fn read_storage<R: std::io::Read + std::io::Seek>(
-    zip: &mut zip::ZipArchive<R>,
-    prefix: &str,
-    s: &StorageRef,
-) -> Result<Tensor> {
+fn read_storage(zip: &mut Archive, prefix: &str, s: &StorageRef) -> Result<Tensor> {
     let name = format!("{prefix}data/{}", s.key);
     let want = s
         .numel
         .checked_mul(s.dtype.elt_size())
         .ok_or_else(|| anyhow!("storage {}: {} elements is too many", s.key, s.numel))?;
     let mut f = zip
-        .by_name(&name)
-        .with_context(|| format!("storage {name} is missing"))?;
+        .entry(&name)?
+        .ok_or_else(|| anyhow!("storage {name} is missing"))?;
     if f.size() != want as u64 {
         bail!(
             "storage {name} holds {} bytes, {} {:?} elements need {want}",
@@ -165,7 +163,7 @@ fn read_storage<R: std::io::Read + std::io::Seek>(
         );
     }
     let mut bytes = Vec::with_capacity(want);
-    f.read_to_end(&mut bytes)?;
+    f.read_to_end(&mut bytes).with_context(|| damaged(&name))?;
     if bytes.len() != want {
         bail!("storage {name}: read {} of {want} bytes", bytes.len());
     }
@@ -174,6 +172,49 @@ fn read_storage<R: std::io::Read + std::io::Seek>(
         &[s.numel as i64],
         s.dtype.kind(),
     )?)
+}
+
+/// The entries of a torch.save archive by name, each read with its CRC-32 checked where one is
+/// recorded. torch.save with `torch.utils.serialization.config.save.compute_crc32 = False`
+/// records 0 for every entry and torch.load accepts that, so a stored (uncompressed) entry whose
+/// CRC-32 is 0 is read unchecked, as its raw bytes.
+struct Archive {
+    zip: zip::ZipArchive<std::fs::File>,
+    /// name -> (index, read unchecked)
+    entries: HashMap<String, (usize, bool)>,
+}
+
+impl Archive {
+    fn open(file: std::fs::File) -> Result<Archive> {
+        let mut zip = zip::ZipArchive::new(file).context("not a readable zip archive")?;
+        let mut entries = HashMap::with_capacity(zip.len());
+        for i in 0..zip.len() {
+            let e = zip.by_index_raw(i).context("not a readable zip archive")?;
+            let unchecked = e.crc32() == 0 && e.compression() == zip::CompressionMethod::Stored;
+            entries.insert(e.name().to_owned(), (i, unchecked));
+        }
+        Ok(Archive { zip, entries })
+    }
+
+    fn names(&self) -> impl Iterator<Item = &str> {
+        self.entries.keys().map(String::as_str)
+    }
+
+    fn entry(&mut self, name: &str) -> Result<Option<zip::read::ZipFile<'_>>> {
+        let Some(&(i, unchecked)) = self.entries.get(name) else {
+            return Ok(None);
+        };
+        let e = match unchecked {
+            true => self.zip.by_index_raw(i),
+            false => self.zip.by_index(i),
+        };
+        Ok(Some(e.with_context(|| format!("reading {name}"))?))
+    }
+}
+
+/// The error context of an entry that does not read back whole (a CRC-32 mismatch, mostly).
+fn damaged(entry: &str) -> String {
+    format!("reading {entry}: the file is damaged (a cut-off download or copy?); copy it again")
 }
 
 /// Element types of `torch.<Name>Storage`.

@@ -312,7 +312,9 @@ impl Machine {
                 b'c' => {
                     let module = input.line()?;
                     let name = input.line()?;
-                    self.stack.push(Value::Callable(global(module, name, at)?));
+                    let outermost = self.stack.is_empty();
+                    let callable = global(module, name, at, outermost)?;
+                    self.stack.push(Value::Callable(callable));
                 }
                 0x93 => {
                     let name = self.pop()?;
@@ -320,7 +322,9 @@ impl Machine {
                     let (Value::Str(module), Value::Str(name)) = (&module, &name) else {
                         bail!("STACK_GLOBAL without two names at byte {at}");
                     };
-                    self.stack.push(Value::Callable(global(module, name, at)?));
+                    let outermost = self.stack.is_empty();
+                    let callable = global(module, name, at, outermost)?;
+                    self.stack.push(Value::Callable(callable));
                 }
                 b'q' => {
                     let k = input.u8()? as u32;
@@ -404,10 +408,16 @@ impl Machine {
     }
 }
 
-fn global(module: &str, name: &str, at: usize) -> Result<Callable> {
+/// `outermost`: nothing is on the stack yet, so the file's top object is built by it: with an
+/// unknown global, that is `torch.save(model)`'s whole pickled module.
+fn global(module: &str, name: &str, at: usize, outermost: bool) -> Result<Callable> {
     Callable::resolve(module, name).ok_or_else(|| {
+        let what = match outermost {
+            true => "the file's top object is made by it, so it is not a state_dict (that is how torch.save(model) stores a whole model)",
+            false => "only state_dicts are read",
+        };
         anyhow!(
-            "refusing `{module}.{name}` (GLOBAL at byte {at}): only {ACCEPTED} may appear in a state_dict. A .pth pickle can run any code it names, so wrizz calls nothing else; if the file is trusted, convert it to .safetensors with PyTorch"
+            "refusing `{module}.{name}` (GLOBAL at byte {at}): {what}. A .pth pickle can run any code it names, so wrizz calls nothing but {ACCEPTED}. If the file is trusted, re-save its weights with PyTorch (where `{module}` can be imported): torch.save(torch.load('IN.pth', map_location='cpu', weights_only=False).state_dict(), 'OUT.pth') for a whole model, or save them as .safetensors"
         )
     })
 }
