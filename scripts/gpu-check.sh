@@ -118,7 +118,7 @@ bench_step() {
   python3 - "$out/bench-$dev.json" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))
-print(f"gpu-check:    GEMM {r['gemm_bf16_gflops']:.0f} GFLOP/s; batch-1 {r['infer_ms']:.2f} ms ({r['infer_path']}); "
+print(f"gpu-check:    GEMM bf16 {r['gemm_bf16_gflops']:.0f}, fp32 {r.get('gemm_fp32_gflops', float('nan')):.0f} GFLOP/s; batch-1 {r['infer_ms']:.2f} ms ({r['infer_path']}); "
       f"training {r['train_img_s']:.1f} img/s end to end")
 for row in r["inference"]:
     print(f"gpu-check:    {row['precision']}: unfolded {row['unfolded_ms']:.2f} ms, folded {row['folded_ms']:.2f} ms")

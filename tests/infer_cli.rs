@@ -7,6 +7,7 @@ mod common;
 use common::{ok, s, stderr, wrizz};
 use std::path::Path;
 use wrizz::labels::plan::PlanSettings;
+use wrizz::train::config::Precision;
 
 #[test]
 fn eval_and_predict_agree_across_precisions() {
@@ -80,7 +81,7 @@ fn eval_and_predict_agree_across_precisions() {
     let img = images.join("scene_0001.png");
     let map = |precision: &str| -> image::GrayImage {
         let out = dir.path().join(format!("pred-{precision}"));
-        ok(&[
+        let args = [
             "predict",
             "--model",
             s(&run),
@@ -89,7 +90,13 @@ fn eval_and_predict_agree_across_precisions() {
             s(&out),
             "--precision",
             precision,
-        ]);
+        ];
+        let o = wrizz(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        // bf16 is warned of exactly where this CPU multiplies it on the slow fallback.
+        let slow = precision == "bf16" && !Precision::cpu_multiplies_bf16();
+        let warned = stderr(&o).contains("Drop --precision bf16");
+        assert_eq!(warned, slow, "{precision}: {}", stderr(&o));
         image::open(out.join("scene_0001.trav.png"))
             .unwrap()
             .to_luma8()

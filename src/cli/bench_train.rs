@@ -73,8 +73,8 @@ pub struct Args {
     /// against a CUDA libtorch (`make build-cuda`).
     #[arg(long, value_enum, default_value_t = crate::train::config::DeviceChoice::Cpu)]
     pub device: crate::train::config::DeviceChoice,
-    /// Print the figures as one JSON object on stdout (gemm_bf16_gflops, net_gflop, infer_ms,
-    /// train_img_s, ...); the progress lines go to stderr.
+    /// Print the figures as one JSON object on stdout (gemm_bf16_gflops, gemm_fp32_gflops,
+    /// ceiling_gflops, net_gflop, infer_ms, train_img_s, ...); the progress lines go to stderr.
     #[arg(long)]
     pub json: bool,
     /// Instead of the figures: repeat one batch-1 inference (folded) or one training step

@@ -42,6 +42,7 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
 
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> anyhow::Result<()> {
+    super::warn_of_bf16_fallback(args.precision, args.device);
     if let Some(tiers) = &args.tiers.tiers {
         return super::eval_tiers::run(&args, tiers);
     }

@@ -19,3 +19,15 @@ pub mod study;
 pub mod synth;
 pub mod train;
 pub mod validate;
+
+/// Says at the start when bf16 was asked of a CPU that runs it on the slow fallback.
+#[cfg(feature = "train")]
+fn warn_of_bf16_fallback(
+    precision: crate::train::config::Precision,
+    device: crate::train::config::DeviceChoice,
+) {
+    use crate::train::config::Precision;
+    if let Some(warning) = precision.fallback_warning(device, Precision::cpu_multiplies_bf16()) {
+        eprintln!("{warning}");
+    }
+}

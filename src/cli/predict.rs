@@ -114,6 +114,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     crate::fsio::check_out_folder(&args.out, "-o", "a folder for the maps")?;
     let device = args.device.resolve()?;
+    crate::cli::warn_of_bf16_fallback(args.precision, args.device);
     let (files, earlier_maps) = crate::train::predict::inputs(&args.images, &args.out)?;
     if earlier_maps > 0 {
         eprintln!(

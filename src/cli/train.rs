@@ -386,6 +386,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(tip) = bf16_tip(args.precision, cfg.device, Precision::cpu_has_amx()) {
         eprintln!("{tip}");
     }
+    super::warn_of_bf16_fallback(cfg.precision, cfg.device);
     let stop = stop_flag()?;
     if args.task == Task::Segment {
         return run_segment(&args, &cfg, stop);

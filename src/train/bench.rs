@@ -418,20 +418,15 @@ pub fn cache_vs_stream(
     Ok((run(u64::MAX, "cached")?, run(0, "streamed")?))
 }
 
-/// Whether oneDNN has bf16 instructions to multiply with on this CPU (AVX512-BF16; AMX CPUs
-/// have it too).
-pub fn cpu_multiplies_bf16() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx512bf16");
-    #[cfg(not(target_arch = "x86_64"))]
-    return false;
-}
+/// The bf16 GEMM's side on a CPU without bf16 instructions: its generic fallback loop took over
+/// 12 minutes of CPU for one 2048^3 product, and 256^3 is 512x less work.
+const BF16_FALLBACK_GEMM_SIDE: i64 = 256;
 
-/// GFLOP/s of `runs` n x n x n bf16 matrix products through libtorch (oneDNN, AMX where the CPU
-/// has it), one per sample after a warm-up: the machine's practical ceiling for the convolutions,
-/// which are GEMMs underneath.
-pub fn gemm_bf16_samples(n: i64, runs: usize, device: Device) -> Vec<f64> {
-    let opts = (Kind::BFloat16, device);
+/// GFLOP/s of `runs` n x n x n matrix products in `kind` through libtorch (oneDNN, AMX where
+/// the CPU has it for bf16), one per sample after a warm-up: the machine's practical ceiling for
+/// the convolutions, which are GEMMs underneath.
+pub fn gemm_samples(kind: Kind, n: i64, runs: usize, device: Device) -> Vec<f64> {
+    let opts = (kind, device);
     let (a, b) = (Tensor::randn([n, n], opts), Tensor::randn([n, n], opts));
     let flop = 2.0 * (n as f64).powi(3);
     let _ = a.matmul(&b);
@@ -446,6 +441,58 @@ pub fn gemm_bf16_samples(n: i64, runs: usize, device: Device) -> Vec<f64> {
             flop / seconds / 1e9
         })
         .collect()
+}
+
+/// GEMM samples in both precisions, taken before, between and after the other measurements, so
+/// that the ceiling reflects the machine over the whole run (a shared host's load changes).
+struct Ceilings {
+    device: Device,
+    fp32_side: i64,
+    bf16_side: i64,
+    fp32: Vec<f64>,
+    bf16: Vec<f64>,
+}
+
+impl Ceilings {
+    fn new(side: i64, device: Device) -> Ceilings {
+        let bf16_fast = device.is_cuda() || Precision::cpu_multiplies_bf16();
+        Ceilings {
+            device,
+            fp32_side: side,
+            bf16_side: if bf16_fast {
+                side
+            } else {
+                side.min(BF16_FALLBACK_GEMM_SIDE)
+            },
+            fp32: Vec::new(),
+            bf16: Vec::new(),
+        }
+    }
+
+    fn sample(&mut self, runs: usize) {
+        let (device, f, b) = (self.device, self.fp32_side, self.bf16_side);
+        self.fp32.extend(gemm_samples(Kind::Float, f, runs, device));
+        self.bf16
+            .extend(gemm_samples(Kind::BFloat16, b, runs, device));
+    }
+
+    fn fp32(&self) -> f64 {
+        median(self.fp32.clone())
+    }
+
+    fn bf16(&self) -> f64 {
+        median(self.bf16.clone())
+    }
+
+    /// The machine's ceiling: its fastest GEMM, in whichever precision that is (bf16 with AMX,
+    /// fp32 on a CPU without bf16 instructions), and which precision it was.
+    fn best(&self) -> (f64, Precision) {
+        if self.bf16() >= self.fp32() {
+            (self.bf16(), Precision::Bf16)
+        } else {
+            (self.fp32(), Precision::Fp32)
+        }
+    }
 }
 
 /// What `measure` runs.
@@ -505,20 +552,28 @@ pub struct Report {
     pub threads: i64,
     /// Whether glibc kept freed memory for reuse (`train::malloc`; off with WRIZZ_MALLOC=default).
     pub malloc_kept: bool,
-    /// Median of every GEMM sample taken through the run (before, between and after the rest).
+    /// Median of every bf16 GEMM sample taken through the run (before, between and after the
+    /// rest); a 256^3 product on a CPU without bf16 instructions (`gemm_bf16_side`).
     pub gemm_bf16_gflops: f64,
+    pub gemm_bf16_side: i64,
+    /// The same for fp32 products, at the full side.
+    pub gemm_fp32_gflops: f64,
+    pub gemm_fp32_side: i64,
+    /// The larger of the two, which every share below is of, and its precision.
+    pub ceiling_gflops: f64,
+    pub ceiling_precision: String,
     /// Convolution GFLOP of one forward pass of one image at `size`.
     pub net_gflop: f64,
     /// The fastest batch-1 path whose map stays within `MAP_TOLERANCE` of the fp32 net's in this
     /// run, and which it was.
     pub infer_ms: f64,
     pub infer_path: String,
-    /// net_gflop / infer_ms as a fraction of gemm_bf16_gflops.
+    /// net_gflop / infer_ms as a fraction of ceiling_gflops.
     pub infer_of_ceiling: f64,
     /// End-to-end mean-teacher trainer images/s, the fastest precision (none if not run).
     pub train_img_s: Option<f64>,
     /// train_img_s x 4 forward passes' work per image (student forward and backward, teacher
-    /// forward) as a fraction of gemm_bf16_gflops.
+    /// forward) as a fraction of ceiling_gflops.
     pub train_of_ceiling: Option<f64>,
     pub inference: Vec<InferenceRow>,
     pub training: Vec<TrainingRow>,
@@ -547,26 +602,29 @@ fn layout(p: Precision, device: Device) -> &'static str {
 /// Runs the measurements of `opts`, telling `say` each figure as it comes.
 pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
     let (size, device) = (opts.size, opts.device);
-    let side = opts.gemm_side;
-    if !device.is_cuda() && !cpu_multiplies_bf16() {
-        say("note: this CPU has no AVX512-BF16 or AMX: bf16 matrix products (the GEMM ceiling, bf16 inference and training) run on a slow fallback here, so the bf16 figures and the shares of the ceiling say little about the code; time fp32 on this machine".into());
+    if !device.is_cuda() && !Precision::cpu_multiplies_bf16() {
+        say(format!("note: this CPU has no AVX512-BF16 or AMX: bf16 matrix products (bf16 inference and training) run on a slow fallback here, so the bf16 figures say little about the code; the ceiling is the fp32 GEMM, and the bf16 GEMM is timed at {BF16_FALLBACK_GEMM_SIDE}^3 only"));
     }
     let net_gflop = {
         let vs = nn::VarStore::new(Device::Cpu);
         TravNet::new(&vs.root()).forward_gflop(size.height as i64, size.width as i64)
     };
-    let mut gemm = gemm_bf16_samples(side, 5, device);
+    let mut gemm = Ceilings::new(opts.gemm_side, device);
+    gemm.sample(5);
     say(format!(
-        "bf16 GEMM ceiling ({side}^3 matmul on {}): {:.0} GFLOP/s; TravNet forward at {size}: {net_gflop:.2} GFLOP",
+        "GEMM ceiling on {}: fp32 {:.0} GFLOP/s ({}^3 matmul), bf16 {:.0} GFLOP/s ({}^3); TravNet forward at {size}: {net_gflop:.2} GFLOP",
         DeviceChoice::of(device).name(),
-        median(gemm.clone())
+        gemm.fp32(),
+        gemm.fp32_side,
+        gemm.bf16(),
+        gemm.bf16_side,
     ));
     let mut inference = Vec::new();
     let mut training = Vec::new();
     for &p in &opts.precisions {
         let t = inference_ms(size, opts.runs, p, device);
-        gemm.extend(gemm_bf16_samples(side, 3, device));
-        let ceiling = median(gemm.clone());
+        gemm.sample(3);
+        let ceiling = gemm.best().0;
         let share = |ms: f64| 100.0 * net_gflop / (ms / 1000.0) / ceiling;
         let fused = match (t.folded_fused_ms, t.folded_fused_max_diff, t.folded_fused_full_res_tail_ms) {
             (Some(ms), Some(d), Some(full)) => format!(
@@ -596,9 +654,9 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
             full_res_tail_img_s: pure_full,
             page_faults,
         } = pure_step(size, 16, opts.steps, p, device)?;
-        gemm.extend(gemm_bf16_samples(side, 3, device));
-        let of_ceiling = |img_s: f64, gemm: &[f64]| {
-            img_s * TRAIN_PASSES_PER_IMAGE * net_gflop / median(gemm.to_vec())
+        gemm.sample(3);
+        let of_ceiling = |img_s: f64, gemm: &Ceilings| {
+            img_s * TRAIN_PASSES_PER_IMAGE * net_gflop / gemm.best().0
         };
         say(format!(
             "pure training step {} {size}, 16 images: {pure:.2} img/s (median of {}; {:.0}% of the GEMM ceiling; {page_faults:.0} page faults a step; {:.2}x the same with the last stage at full resolution, {pure_full:.2} img/s, alternating)",
@@ -610,7 +668,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         let mut e2e = None;
         if opts.scenes > 0 {
             let rate = end_to_end(size, opts.scenes, END_TO_END_EPOCHS, p, device)?;
-            gemm.extend(gemm_bf16_samples(side, 3, device));
+            gemm.sample(3);
             say(format!(
                 "end-to-end trainer {}, mean teacher, {size}: {rate:.2} img/s (median of {END_TO_END_EPOCHS} epochs; {:.0}% of pure, {:.0}% of the GEMM ceiling)",
                 layout(p, device),
@@ -627,7 +685,7 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
             end_to_end_img_s: e2e,
         });
     }
-    let ceiling = median(gemm);
+    let (ceiling, ceiling_precision) = gemm.best();
     let fastest = inference
         .iter()
         .flat_map(|r| {
@@ -647,14 +705,22 @@ pub fn measure(opts: &Options, say: &dyn Fn(String)) -> Result<Report> {
         .filter_map(|r| r.end_to_end_img_s)
         .max_by(f64::total_cmp);
     say(format!(
-        "GEMM ceiling over the whole run: {ceiling:.0} GFLOP/s (median of all samples)"
+        "GEMM ceiling over the whole run: {ceiling:.0} GFLOP/s, {} (medians of all samples: fp32 {:.0}, bf16 {:.0})",
+        ceiling_precision.name(),
+        gemm.fp32(),
+        gemm.bf16()
     ));
     Ok(Report {
         size: size.to_string(),
         device: DeviceChoice::of(device).name().into(),
         threads: tch::get_num_threads() as i64,
         malloc_kept: super::malloc::is_kept(),
-        gemm_bf16_gflops: ceiling,
+        gemm_bf16_gflops: gemm.bf16(),
+        gemm_bf16_side: gemm.bf16_side,
+        gemm_fp32_gflops: gemm.fp32(),
+        gemm_fp32_side: gemm.fp32_side,
+        ceiling_gflops: ceiling,
+        ceiling_precision: ceiling_precision.name().into(),
         net_gflop,
         infer_ms,
         infer_path,
@@ -686,10 +752,24 @@ mod tests {
         };
         let report = measure(&opts, &|_| {}).unwrap();
         let json = serde_json::to_value(&report).unwrap();
-        for key in ["gemm_bf16_gflops", "net_gflop", "infer_ms", "train_img_s"] {
+        for key in [
+            "gemm_bf16_gflops",
+            "gemm_fp32_gflops",
+            "ceiling_gflops",
+            "net_gflop",
+            "infer_ms",
+            "train_img_s",
+        ] {
             let v = json[key].as_f64();
             assert!(v.is_some_and(|v| v > 0.0), "{key}: {:?}", json[key]);
         }
+        // The shares are of the faster of the two GEMMs, named.
+        let (fp32, bf16) = (report.gemm_fp32_gflops, report.gemm_bf16_gflops);
+        assert_eq!(report.ceiling_gflops, fp32.max(bf16));
+        let faster = if bf16 >= fp32 { "bf16" } else { "fp32" };
+        assert_eq!(report.ceiling_precision, faster);
+        let share = report.net_gflop / (report.infer_ms / 1000.0) / report.ceiling_gflops;
+        assert!((report.infer_of_ceiling - share).abs() < 1e-9);
         let vs = nn::VarStore::new(Device::Cpu);
         let want = TravNet::new(&vs.root()).forward_gflop(32, 48);
         assert_eq!(json["net_gflop"].as_f64(), Some(want));

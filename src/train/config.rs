@@ -148,6 +148,27 @@ impl Precision {
             .unwrap_or(false)
     }
 
+    /// Whether oneDNN has bf16 instructions to multiply with on this CPU (AVX512-BF16; AMX CPUs
+    /// have it too). Without them bf16 runs on a generic fallback loop.
+    pub fn cpu_multiplies_bf16() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return std::arch::is_x86_feature_detected!("avx512bf16");
+        #[cfg(not(target_arch = "x86_64"))]
+        return false;
+    }
+
+    /// The warning for bf16 asked of a CPU that multiplies it on the fallback, where it is far
+    /// slower than fp32 instead of faster; none elsewhere.
+    pub fn fallback_warning(
+        self,
+        device: DeviceChoice,
+        cpu_multiplies_bf16: bool,
+    ) -> Option<&'static str> {
+        (self == Precision::Bf16 && device == DeviceChoice::Cpu && !cpu_multiplies_bf16).then_some(
+            "warning: this CPU has no AVX512-BF16 or AMX, so bf16 runs on a slow generic loop here (a bf16 matrix product ran about 80x slower than fp32 on such a CPU; docs/benchmarks.md). Drop --precision bf16: fp32, the default, is faster here",
+        )
+    }
+
     /// The flag value, as run sidecars record it: "fp32" or "bf16".
     pub fn name(self) -> &'static str {
         match self {
@@ -563,6 +584,16 @@ mod tests {
     }
 
     #[cfg(feature = "train")]
+    #[test]
+    fn bf16_on_a_cpu_without_bf16_instructions_is_warned_of_and_nothing_else() {
+        use DeviceChoice::{Cpu, Cuda};
+        let warning = Precision::Bf16.fallback_warning(Cpu, false).unwrap();
+        assert!(warning.contains("Drop --precision bf16"), "{warning}");
+        assert_eq!(Precision::Bf16.fallback_warning(Cpu, true), None);
+        assert_eq!(Precision::Bf16.fallback_warning(Cuda, false), None);
+        assert_eq!(Precision::Fp32.fallback_warning(Cpu, false), None);
+    }
+
     #[test]
     fn a_resolved_device_maps_back_to_its_choice() {
         assert_eq!(DeviceChoice::of(tch::Device::Cpu), DeviceChoice::Cpu);

@@ -493,8 +493,7 @@ mod tests {
     /// quietly cover the ATen path twice). bf16 needs AVX512-BF16 or AMX; on a CPU without them
     /// (an AVX2-only AMD EPYC, say) the fallback is tested alone, and the test says so.
     fn both_kernels(precision: Precision) -> Vec<Kernels> {
-        let fused_expected =
-            precision == Precision::Fp32 || crate::train::bench::cpu_multiplies_bf16();
+        let fused_expected = precision == Precision::Fp32 || Precision::cpu_multiplies_bf16();
         let picked = Kernels::best(precision, Device::Cpu);
         if !fused_expected && picked == Kernels::Aten {
             eprintln!(
