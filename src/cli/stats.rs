@@ -284,19 +284,30 @@ fn frame(args: &Args) -> String {
         args.interval
     );
     match Report::gather(args) {
-        Ok(r) => {
-            let mut text = head + &r.table();
-            if !r.merged.warnings.is_empty() {
-                let _ = writeln!(
-                    text,
-                    "{} warnings (run without --watch to see them)",
-                    r.merged.warnings.len()
-                );
-            }
-            text
-        }
+        Ok(r) => head + &r.table() + &frame_warnings(&r.merged.warnings),
         Err(e) => format!("{head}error: {e:#}\n(trying again at the next refresh)\n"),
     }
+}
+
+/// How many warnings a --watch frame shows in full: enough for a wrong folder ("no shards")
+/// to be read on screen, not so many that they push the table away.
+const WARNINGS_SHOWN: usize = 3;
+
+/// A frame's warnings: the first few as plain stats prints them, then how many more.
+fn frame_warnings(warnings: &[String]) -> String {
+    let mut out = String::new();
+    for w in warnings.iter().take(WARNINGS_SHOWN) {
+        let _ = writeln!(out, "warning: {w}");
+    }
+    let more = warnings.len().saturating_sub(WARNINGS_SHOWN);
+    if more > 0 {
+        let _ = writeln!(
+            out,
+            "... and {} (run without --watch to see them)",
+            crate::train::count(more, "more warning", "more warnings")
+        );
+    }
+    out
 }
 
 /// Redraws the report in place until SIGINT, SIGTERM or SIGHUP, then prints the last frame on
@@ -335,7 +346,39 @@ fn watch(args: &Args) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::duration;
+    use super::*;
+
+    #[test]
+    fn a_watch_frame_shows_that_a_folder_holds_no_shards() {
+        let t = tempfile::tempdir().unwrap();
+        let args = Args {
+            inputs: vec![t.path().to_path_buf()],
+            json: false,
+            conflicts: ConflictPolicy::KeepAll,
+            plan: None,
+            watch: true,
+            interval: 5.0,
+        };
+        let text = frame(&args);
+        assert!(
+            text.contains("warning: ") && text.contains("no shards (*.jsonl) in this directory"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_watch_frame_shows_a_few_warnings_and_counts_the_rest() {
+        let few: Vec<String> = (0..WARNINGS_SHOWN).map(|i| format!("w{i}")).collect();
+        assert_eq!(frame_warnings(&few).lines().count(), WARNINGS_SHOWN);
+        assert!(!frame_warnings(&few).contains("more"));
+        let many: Vec<String> = (0..WARNINGS_SHOWN + 1).map(|i| format!("w{i}")).collect();
+        let text = frame_warnings(&many);
+        assert!(
+            text.contains("... and 1 more warning (run without"),
+            "{text}"
+        );
+        assert!(!text.contains(&format!("w{WARNINGS_SHOWN}")), "{text}");
+    }
 
     #[test]
     fn durations_read_as_hours_and_minutes() {
