@@ -583,9 +583,15 @@ fn select_random_adds_a_round_within_the_limits() {
     assert!(e.contains("--select"), "{e}");
     let e = fails_owned(&with(&["--budget", "5"]));
     assert!(e.contains("--select"), "{e}");
-    // Without a round, --model would be ignored: refused as in a random round.
-    let e = fails_owned(&with(&["--model", s(&missing)]));
-    assert!(e.contains("--model is only used by --select active"), "{e}");
+    // Without a round, --model would be ignored: a usage error (status 2), as --random-mix.
+    let o = wrizz(
+        &with(&["--model", s(&missing)])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--select"), "{}", stderr(&o));
     assert_eq!(std::fs::read(&plan_path).unwrap(), before);
 }
 

@@ -85,7 +85,8 @@ pub struct Args {
     #[arg(long, value_name = "N", requires = "select")]
     pub budget: Option<usize>,
     /// A trained run directory (or checkpoint) from `wrizz train`, for --select active.
-    #[arg(long, value_name = "RUN")]
+    // Without a round nothing runs the model: a usage error, as --random-mix without --select.
+    #[arg(long, value_name = "RUN", requires = "select")]
     pub model: Option<PathBuf>,
     /// Share of an active round drawn at random, so the labels stay representative
     /// [default: 0.25]. Only with --select active.
@@ -217,13 +218,8 @@ pub fn run(args: Args) -> Result<()> {
             args.settings().check_gives_pairs()?;
         }
     }
-    match args.select {
-        Some(select) => check_round_flags(&args, select)?,
-        // Without a round nothing runs the model: refused rather than silently ignored.
-        None if args.model.is_some() => bail!(
-            "--model is only used by --select active (with --budget N); add those, or drop --model"
-        ),
-        None => {}
+    if let Some(select) = args.select {
+        check_round_flags(&args, select)?;
     }
 
     let bar = crate::cli::progress::bar("reading images");
