@@ -574,6 +574,36 @@ fn a_file_for_an_output_folder_or_a_missing_images_folder_is_refused_at_once() {
         assert!(err.contains(bad[0]) && err.contains("at least 1"), "{err}");
         assert!(!out.exists());
     }
+    // So are the study's, and a --random-mix no round can draw is refused before any work.
+    for bad in [
+        ["--seeds", "0"],
+        ["--epochs", "0"],
+        ["--scenes", "0"],
+        ["--budgets", "0,8"],
+    ] {
+        let out = dir.path().join("study");
+        let o = wrizz(&["study", "scaling", "--quick", "-o", s(&out), bad[0], bad[1]]);
+        let err = common::stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {err}");
+        assert!(err.contains(bad[0]) && err.contains("at least 1"), "{err}");
+        assert!(!out.exists());
+    }
+    let out = dir.path().join("study");
+    let o = wrizz(&[
+        "study",
+        "scaling",
+        "--quick",
+        "-o",
+        s(&out),
+        "--random-mix",
+        "2",
+    ]);
+    let err = common::stderr(&o);
+    assert!(
+        err.contains("--random-mix must be between 0 and 1"),
+        "{err}"
+    );
+    assert!(!out.exists());
     // A malformed --size names the format.
     let o = wrizz(&[
         "train",

@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use crate::train::config::ranges;
+
 /// Arguments of `wrizz study`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -38,19 +40,19 @@ pub struct ScalingArgs {
     #[arg(long)]
     pub quick: bool,
     /// Seeds (1..=N) [default: 5; --quick: 1].
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", value_parser = ranges::at_least(1u64))]
     pub seeds: Option<u64>,
     /// Labels per arm at which a model is trained, increasing [default: 32,64,128,256,512].
-    #[arg(long, value_name = "N,..", value_delimiter = ',')]
+    #[arg(long, value_name = "N,..", value_delimiter = ',', value_parser = ranges::at_least_one)]
     pub budgets: Vec<usize>,
     /// Which arms to run.
     #[arg(long, value_name = "ARM,..", value_delimiter = ',', value_parser = ["random", "active"], default_value = "random,active")]
     pub arms: Vec<String>,
     /// Training epochs of each model [default: 8; --quick: 2].
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", value_parser = ranges::at_least_one)]
     pub epochs: Option<usize>,
     /// Synthetic pool scenes per seed [default: 64; --quick: 6].
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", value_parser = ranges::at_least(1u64))]
     pub scenes: Option<u64>,
     /// The simulated annotator's mistake probability at the equal band's edge.
     #[arg(long, value_name = "F", default_value_t = 0.1)]

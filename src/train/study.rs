@@ -144,6 +144,12 @@ impl StudyConfig {
         if self.epochs == 0 {
             bail!("--epochs must be at least 1");
         }
+        if !(0.0..=1.0).contains(&self.random_mix) {
+            bail!(
+                "--random-mix must be between 0 and 1, got {}",
+                self.random_mix
+            );
+        }
         if let Scenes::Masks { test_fraction, .. } = self.scenes {
             if !(test_fraction > 0.0 && test_fraction < 1.0) {
                 bail!("--test-fraction must be between 0 and 1, got {test_fraction}");
