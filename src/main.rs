@@ -114,6 +114,7 @@ fn main() -> ExitCode {
         );
         return ExitCode::FAILURE;
     }
+    unset_empty_env_flags();
     let cli = parse(argv).unwrap_or_else(|e| exit_usage(e));
     end_quietly_when_output_fails();
     // Before any tensor exists: large libtorch tensors reuse freed heap memory instead of fresh
@@ -156,6 +157,17 @@ fn main() -> ExitCode {
 /// Flags whose value may come from the environment: a bad value there is named as the
 /// variable's, since clap's own message names only the flag, which the user never typed.
 const FLAGS_FROM_ENV: &[(&str, &str)] = &[("graphics", "WRIZZ_GRAPHICS")];
+
+/// A variable of `FLAGS_FROM_ENV` set to nothing (`WRIZZ_GRAPHICS=`) counts as unset, the usual
+/// convention: clap would take it for a missing value. Called before any thread starts, as
+/// changing the environment needs.
+fn unset_empty_env_flags() {
+    for (_, var) in FLAGS_FROM_ENV {
+        if std::env::var_os(var).is_some_and(|v| v.is_empty()) {
+            std::env::remove_var(var);
+        }
+    }
+}
 
 fn exit_usage(e: clap::Error) -> ! {
     use clap::error::{ContextKind, ContextValue, ErrorKind};

@@ -311,6 +311,13 @@ fn a_bad_wrizz_graphics_value_is_named_as_the_variables() {
         err.contains("environment variable WRIZZ_GRAPHICS") && err.contains("\"Kitty\""),
         "{err}"
     );
+    // Set to nothing, the variable counts as unset: the command runs (and fails on its plan).
+    let (code, err) = run(&[("WRIZZ_GRAPHICS", "")], &["-n", "a"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("missing-plan.json") && !err.contains("WRIZZ_GRAPHICS"),
+        "{err}"
+    );
     // A bad value typed on the command line is the flag's, even with the variable set.
     let (code, err) = run(&[("WRIZZ_GRAPHICS", "Kitty")], &["--graphics", "foo"]);
     assert_eq!(code, Some(2), "{err}");
