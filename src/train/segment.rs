@@ -141,10 +141,10 @@ pub(super) fn prepare(
         say(line);
     }
     say(format!(
-        "loaded {} images with masks at {} ({} classes of tier map {}); held out the last {} for validation",
-        data.cache.names.len(),
+        "loaded {} with masks at {} ({} of tier map {}); held out the last {} for validation",
+        super::count(data.cache.names.len(), "image", "images"),
         cfg.size,
-        map.classes.len(),
+        super::count(map.classes.len(), "class", "classes"),
         map.name,
         data.val.len()
     ));
@@ -434,11 +434,11 @@ impl SegmentRun<'_> {
     ) -> Result<SegmentSummary> {
         let cfg = self.cfg;
         let steps_per_epoch = self.data.train.len().div_ceil(cfg.batch);
-        say(format!(
-            "training segmentation on {} images, {steps_per_epoch} steps per epoch, {}, {}",
+        say(training_line(
             self.data.train.len(),
-            super::count(cfg.epochs, "epoch", "epochs"),
-            cfg.size
+            steps_per_epoch,
+            cfg.epochs,
+            cfg.size,
         ));
         let mut summary = SegmentSummary {
             epochs_done: start.epoch,
@@ -704,14 +704,30 @@ pub fn argmax_classes(scores: &[f32], classes: usize, map: &TierMap) -> Vec<u8> 
         .collect()
 }
 
+/// The line a segmentation run starts training with.
+fn training_line(
+    images: usize,
+    steps_per_epoch: usize,
+    epochs: usize,
+    size: super::config::Size,
+) -> String {
+    format!(
+        "training segmentation on {}, {} per epoch, {}, {size}",
+        super::count(images, "image", "images"),
+        super::count(steps_per_epoch, "step", "steps"),
+        super::count(epochs, "epoch", "epochs"),
+    )
+}
+
 fn val_text(score: ValScore, images: usize, map: &TierMap) -> String {
     let pct = |v: Option<f64>| v.map_or("-".into(), |v| format!("{:.1}%", 100.0 * v));
     match score.miou {
         Some(_) => format!(
-            "val mIoU {} over classes, {} over the {} tiers, on {images} images",
+            "val mIoU {} over classes, {} over the {} tiers, on {}",
             pct(score.miou),
             pct(score.tier_miou),
-            map.name
+            map.name,
+            super::count(images, "image", "images")
         ),
         None => "no validation images".into(),
     }
@@ -789,6 +805,27 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("--seed"), "{err}");
+    }
+
+    #[test]
+    fn one_image_or_step_is_counted_in_the_singular() {
+        let size = Size {
+            height: 32,
+            width: 32,
+        };
+        let line = training_line(1, 1, 1, size);
+        assert_eq!(
+            line,
+            "training segmentation on 1 image, 1 step per epoch, 1 epoch, 32x32"
+        );
+        assert!(training_line(2, 3, 4, size).contains("on 2 images, 3 steps per epoch, 4 epochs"));
+        let map = TierMap::open(Path::new("rugd")).unwrap();
+        let score = ValScore {
+            miou: Some(0.5),
+            tier_miou: Some(0.5),
+        };
+        let val = val_text(score, 1, &map);
+        assert!(val.ends_with("on 1 image"), "{val}");
     }
 
     #[test]
