@@ -191,8 +191,9 @@ pub struct Flags {
         required_unless_present_any = ["resume", "dry_run"]
     )]
     pub out: Option<PathBuf>,
-    /// With --out: when RUN_DIR already holds a run, delete its checkpoints, sidecars and resume
-    /// file first, so that nothing of the old run stays beside the new one.
+    /// With --out: when RUN_DIR already holds a run, delete its checkpoints, sidecars, resume
+    /// file and (segmentation) tiers.json first, so that nothing of the old run stays beside the
+    /// new one.
     #[arg(long, conflicts_with = "resume")]
     pub overwrite: bool,
     /// Continue the run in RUN_DIR exactly where it stopped: weights, Adam state, epoch and

@@ -7,6 +7,8 @@
 //! `last.student.safetensors` (mean teacher only): the student's weights alone, so it can be
 //! scored beside the teacher (bench-train's precision comparison does); runs written before the
 //! resume file existed also resume their student from it.
+//! `tiers.json` (segmentation runs only): the run's copy of its tier map, which `--resume`
+//! compares the map it is given with.
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
@@ -25,10 +27,21 @@ pub const BEST: &str = "best.safetensors";
 pub const LAST: &str = "last.safetensors";
 pub const LAST_STUDENT: &str = "last.student.safetensors";
 pub const RESUME: &str = "last.resume.safetensors";
+/// The copy of its tier map a segmentation run keeps in its directory, as it trained with it: a
+/// resume compares the map it is given with this one.
+pub const TIER_MAP_FILE: &str = "tiers.json";
 
 /// Every file a run writes into its directory (the lock aside): what makes a directory hold a
 /// run, and what `--overwrite` removes before a new one starts there.
-pub const RUN_FILES: [&str; 6] = [BEST, "best.json", LAST, "last.json", LAST_STUDENT, RESUME];
+pub const RUN_FILES: [&str; 7] = [
+    BEST,
+    "best.json",
+    LAST,
+    "last.json",
+    LAST_STUDENT,
+    RESUME,
+    TIER_MAP_FILE,
+];
 
 /// The files of one run directory.
 #[derive(Clone, Debug)]
@@ -403,5 +416,19 @@ mod tests {
             .create(&|m| said.borrow_mut().push(m))
             .unwrap();
         assert!(said.into_inner().is_empty());
+    }
+
+    #[test]
+    fn a_segmentation_runs_tier_map_copy_is_a_run_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::new(dir.path());
+        // A segmentation run stopped before its first checkpoint leaves only its map's copy.
+        std::fs::write(dir.path().join(TIER_MAP_FILE), b"{}").unwrap();
+        let err = run.check_fresh(false).unwrap_err().to_string();
+        assert!(err.contains("already holds a run (tiers.json)"), "{err}");
+        // --overwrite removes it with the rest, so no old map stays beside a new run.
+        std::fs::write(run.best(), b"").unwrap();
+        assert_eq!(run.start_fresh(true).unwrap(), [BEST, TIER_MAP_FILE]);
+        assert!(!dir.path().join(TIER_MAP_FILE).exists());
     }
 }

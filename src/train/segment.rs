@@ -23,7 +23,7 @@ use super::config::TrainConfig;
 use super::fold::FoldedNet;
 use super::infer;
 use super::model::{self, prepare_input, Precision, TravNet};
-use super::run_dir::{adam_info, run_settings, RunDir, RESUME};
+use super::run_dir::{adam_info, run_settings, RunDir, RESUME, TIER_MAP_FILE};
 use super::seeds::{self, derive_seed};
 use super::segment_data::{self, SegmentBatch, SegmentData, IGNORED, IGNORE_INDEX};
 use crate::tiers::metrics::ConfusionMatrix;
@@ -31,10 +31,6 @@ use crate::tiers::{Encoding, TierMap, TierMapFile};
 
 /// The sidecar's variant of a segmentation run.
 pub const VARIANT: &str = "segment";
-
-/// The copy of its tier map a segmentation run keeps in its directory, as it trained with it: a
-/// resume compares the map it is given with this one.
-pub const TIER_MAP_FILE: &str = "tiers.json";
 
 /// Where the masks are and how to read them.
 #[derive(Clone, Debug)]
