@@ -192,12 +192,14 @@ fn bad_input_is_one_clear_error() {
     // One pixel holds no two points: named like an unreadable file, and skipped the same way.
     write_png(&empty.join("tiny.png"), 1, 1, 5);
     let err = fails(&["plan", s(&empty), "-o", s(&out)]);
-    // Every unreadable image is named in the one error, with the way on.
+    // Every unreadable image is named in the one error, with the way on, each by its path
+    // as given (the folder joined) and why: the image too small as the unreadable ones.
+    let line = |name: &str| format!("\n  {}: ", empty.join(name).display());
     assert!(
         err.contains("3 of 5 images could not be read")
-            && err.contains("broken.png")
-            && err.contains("cut.png")
-            && err.contains("tiny.png is 1x1: too small")
+            && err.contains(&line("broken.png"))
+            && err.contains(&line("cut.png"))
+            && err.contains(&format!("{}1x1: too small", line("tiny.png")))
             && err.contains("--skip-unreadable"),
         "{err}"
     );

@@ -201,19 +201,21 @@ pub fn scan_images_with(
     let read: Vec<Result<PlanImage, String>> = paths
         .into_par_iter()
         .map(|rel| {
-            let info = crate::images::image_info(&crate::images::resolve(root, &rel));
+            let path = crate::images::resolve(root, &rel);
+            let info = crate::images::image_info(&path);
             tick();
-            let image = info
-                .map(|info| PlanImage {
-                    path: rel,
-                    w: info.width,
-                    h: info.height,
-                    fp: info.fingerprint,
-                })
-                .map_err(|e| format!("{e:#}"))?;
-            // Like an unreadable file: it is named, and --skip-unreadable plans the others.
-            check_image_size(&image).map_err(|e| format!("{e:#}"))?;
-            Ok(image)
+            let info = info.map_err(|e| format!("{e:#}"))?;
+            // Like an unreadable file: named as the read errors name theirs ("PATH: why"), and
+            // --skip-unreadable plans the others.
+            if let Some(why) = too_small(info.width, info.height) {
+                return Err(format!("{}: {why}", path.display()));
+            }
+            Ok(PlanImage {
+                path: rel,
+                w: info.width,
+                h: info.height,
+                fp: info.fingerprint,
+            })
         })
         .collect();
     let (images, unreadable): (Vec<_>, Vec<_>) = read.into_iter().partition(Result::is_ok);
@@ -510,16 +512,15 @@ pub(crate) fn check_header(path: &Path, bytes: &[u8], want_kind: &str) -> Result
 }
 
 fn check_image_size(im: &PlanImage) -> Result<()> {
-    // Two distinct points need at least two pixels.
-    if (im.w as u64) * (im.h as u64) < 2 {
-        bail!(
-            "image {} is {}x{}: too small to place two points",
-            im.path,
-            im.w,
-            im.h
-        );
+    if let Some(why) = too_small(im.w, im.h) {
+        bail!("image {}: {why}", im.path);
     }
     Ok(())
+}
+
+/// Why an image of `w` x `h` holds no pair, if it does not: two distinct points need two pixels.
+fn too_small(w: u32, h: u32) -> Option<String> {
+    ((w as u64) * (h as u64) < 2).then(|| format!("{w}x{h}: too small to place two points"))
 }
 
 #[cfg(test)]
