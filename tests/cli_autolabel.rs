@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{fails, ok, s};
+use common::{fails, ok, s, stderr, stdout, wrizz};
 use image::{Rgb, RgbImage};
 use std::collections::HashMap;
 use std::path::Path;
@@ -256,6 +256,56 @@ fn bad_masks_and_maps_are_errors_naming_the_file() {
     assert!(e.contains("nonesuch") && e.contains("rugd"), "{e}");
     // Nothing was written by the failed runs.
     assert!(!root.join("out.json").exists());
+}
+
+#[test]
+fn unreadable_images_stop_autolabel_unless_skipped_as_plan_skips_them() {
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path();
+    dataset(root, 3, 32, 24);
+    let broken = root.join("images/img03.png");
+    std::fs::write(&broken, b"not a png").unwrap();
+    let out = root.join("out.json");
+    let mut args = vec![
+        "autolabel".to_string(),
+        "--images".into(),
+        s(&root.join("images")).into(),
+        "--masks".into(),
+        s(&root.join("masks")).into(),
+        "--tiers".into(),
+        s(&root.join("tiny.json")).into(),
+        "-o".into(),
+        s(&out).into(),
+    ];
+    let e = fails(&argv(&args));
+    assert!(
+        e.contains("1 of 4 images could not be read")
+            && e.contains(s(&broken))
+            && e.contains("pass --skip-unreadable to label the others"),
+        "{e}"
+    );
+    assert!(!out.exists(), "nothing written on error");
+    // Skipped: named in a warning, and the others labeled (the broken image has no mask either).
+    args.push("--skip-unreadable".into());
+    let o = wrizz(&argv(&args));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("warning: 1 of 4 images could not be read")
+            && stderr(&o).contains(s(&broken))
+            && stderr(&o).contains("they get no labels (--skip-unreadable)"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(stdout(&o).starts_with("3 images, "), "{}", stdout(&o));
+    let labels = labels(&out);
+    assert!(!labels.is_empty());
+    assert!(labels
+        .iter()
+        .all(|l| l["a"]["image"] != "img03.png" && l["b"]["image"] != "img03.png"));
+}
+
+fn argv(args: &[String]) -> Vec<&str> {
+    args.iter().map(String::as_str).collect()
 }
 
 #[test]

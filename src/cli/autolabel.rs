@@ -4,8 +4,8 @@ use anyhow::Result;
 use std::path::PathBuf;
 
 use crate::labels::files::{check_labels_output, write_labels_file};
-use crate::labels::plan::PlanSettings;
-use crate::tiers::{autolabel::autolabel, TierMap};
+use crate::labels::plan::{scan_images_with, PlanSettings};
+use crate::tiers::{autolabel::autolabel_scanned, TierMap};
 
 /// Arguments of `wrizz autolabel`.
 #[derive(clap::Args, Debug)]
@@ -46,6 +46,11 @@ pub struct Args {
     /// Minimum distance between an intra pair's points, as a fraction of min(W, H).
     #[arg(long, value_name = "F", default_value_t = 0.05)]
     pub min_separation: f64,
+    /// Label the readable images when some cannot be read (corrupt, truncated, not an image),
+    /// naming each; without it they stop autolabel. `wrizz autolabel` again labels them too once
+    /// they are fixed.
+    #[arg(long)]
+    pub skip_unreadable: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -60,7 +65,16 @@ pub fn run(args: Args) -> Result<()> {
         overlap: 0.0,
         repeat: 0.0,
     };
-    let out = autolabel(&args.images, &args.masks, &map, settings)?;
+    // Before the images are read: a flag mistake should not wait for them.
+    settings.check()?;
+    let scan = scan_images_with(&args.images, &|_| {}, &|| {})?;
+    let images = super::plan::readable_images(
+        scan,
+        args.skip_unreadable,
+        "label the others",
+        "they get no labels (--skip-unreadable); once they are fixed, `wrizz autolabel` again labels them too",
+    )?;
+    let out = autolabel_scanned(&args.images, images, &args.masks, &map, settings)?;
     for image in &out.all_ignored {
         eprintln!("warning: the mask of {image} is all ignored classes; it gets no pairs");
     }

@@ -225,19 +225,12 @@ pub fn run(args: Args) -> Result<()> {
     let bar = crate::cli::progress::bar("reading images");
     let scan = scan_images_with(&args.images, &|n| bar.set_length(n as u64), &|| bar.inc(1))?;
     bar.finish_and_clear();
-    if !scan.unreadable.is_empty() && !args.skip_unreadable {
-        bail!(
-            "{}\nfix or remove them, or pass --skip-unreadable to plan the others",
-            crate::images::unreadable_report(&scan.unreadable, scan.total())
-        );
-    }
-    if !scan.unreadable.is_empty() {
-        eprintln!(
-            "warning: {}\nthey get no pairs (--skip-unreadable); once they are fixed, `wrizz plan` again adds their pairs",
-            crate::images::unreadable_report(&scan.unreadable, scan.total())
-        );
-    }
-    let images = scan.images;
+    let images = readable_images(
+        scan,
+        args.skip_unreadable,
+        "plan the others",
+        "they get no pairs (--skip-unreadable); once they are fixed, `wrizz plan` again adds their pairs",
+    )?;
 
     if let Some(select) = args.select {
         return run_round(&args, select, old, base.as_deref(), images);
@@ -258,6 +251,26 @@ pub fn run(args: Args) -> Result<()> {
         _ => Plan::new(images, args.settings())?,
     };
     save_and_summarise(&mut plan, &args.images, &args.output)
+}
+
+/// The images of `scan` to work on. Unreadable ones stop the command, all named, unless
+/// `skip_unreadable`: then they are named in a warning and left out. `instead` ends "pass
+/// --skip-unreadable to ..."; `left_out` says what that costs them (plan's and autolabel's).
+pub fn readable_images(
+    scan: crate::labels::plan::Scan,
+    skip_unreadable: bool,
+    instead: &str,
+    left_out: &str,
+) -> Result<Vec<crate::labels::plan::PlanImage>> {
+    if scan.unreadable.is_empty() {
+        return Ok(scan.images);
+    }
+    let report = crate::images::unreadable_report(&scan.unreadable, scan.total());
+    if !skip_unreadable {
+        bail!("{report}\nfix or remove them, or pass --skip-unreadable to {instead}");
+    }
+    eprintln!("warning: {report}\n{left_out}");
+    Ok(scan.images)
 }
 
 fn warn_about(report: &crate::labels::plan::ExtendReport, images: &Path) {

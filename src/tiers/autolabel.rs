@@ -45,8 +45,9 @@ impl Autolabeled {
 }
 
 /// Labels for the images under `images` from their masks under `masks` (same relative path,
-/// `.png` preferred; see `mask::mask_path`). Errors name the file: a missing or unreadable mask,
-/// a mask whose size differs from its image, colours or indices the map does not list.
+/// `.png` preferred; see `mask::mask_path`). Errors name the file: an unreadable image, a missing
+/// or unreadable mask, a mask whose size differs from its image, colours or indices the map does
+/// not list.
 pub fn autolabel(
     images: &Path,
     masks: &Path,
@@ -54,7 +55,19 @@ pub fn autolabel(
     settings: PlanSettings,
 ) -> Result<Autolabeled> {
     settings.check()?;
-    let scanned = scan_images(images)?;
+    autolabel_scanned(images, scan_images(images)?, masks, map, settings)
+}
+
+/// As `autolabel`, on `scanned`, the images of `images` already read (`wrizz autolabel
+/// --skip-unreadable` leaves out those that could not be).
+pub fn autolabel_scanned(
+    images: &Path,
+    scanned: Vec<PlanImage>,
+    masks: &Path,
+    map: &TierMap,
+    settings: PlanSettings,
+) -> Result<Autolabeled> {
+    settings.check()?;
     let runs: Vec<(PlanImage, ClassRuns, u64)> = scanned
         .into_par_iter()
         .map(|im| {
