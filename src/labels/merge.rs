@@ -4,8 +4,9 @@
 //! the output does not depend on the order of the inputs; merging a merged file again with the
 //! shards it came from gives the same bytes.
 //!
-//! - An exact duplicate is the same pair, annotator and answer (from two shards, or a shard and
-//!   a merged file); only the earliest is kept.
+//! - An exact duplicate is the same pair, annotator and answer given twice (in two shards, say);
+//!   only the earliest is kept. The same label read twice (from a merged file and the shard it
+//!   came from) collapses too, but is one answer: it is not counted as a duplicate.
 //! - A conflict is a pair with two or more different ordinal answers, from different annotators
 //!   or from one annotator in different shards. "skip" answers never conflict.
 //! - Agreement is computed on the labels before conflicts are resolved: for every pair labeled
@@ -71,7 +72,8 @@ pub struct Summary {
     pub labels: usize,
     /// "can't tell" labels kept.
     pub skipped: usize,
-    /// Exact duplicates collapsed.
+    /// Exact duplicates collapsed: second answers, not one label read twice (a merged file
+    /// and its shard).
     pub duplicates: usize,
     /// Pairs with conflicting answers.
     pub conflicts: usize,
@@ -219,13 +221,14 @@ pub fn merge(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
 fn merge_firsts(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
     // Everything below works on compact sorted keys; each label is moved once, at the end.
     let (mut keys, annotators) = sorted_keys(&labels);
+    let copies = copies_of_one_label(&keys, &labels);
     let before = keys.len();
     // Sorted: duplicates (same pair, annotator, answer) are neighbours; the first is earliest.
     keys.dedup_by(|later, earlier| {
         (later.0, later.1, later.2) == (earlier.0, earlier.1, earlier.2)
     });
     let mut summary = Summary {
-        duplicates: before - keys.len(),
+        duplicates: before - keys.len() - copies,
         policy,
         ..Summary::default()
     };
@@ -301,6 +304,20 @@ fn merge_firsts(labels: Vec<PairLabel>, policy: ConflictPolicy) -> Merged {
         warnings: Vec::new(),
         notes: Vec::new(),
     }
+}
+
+/// How many labels of `keys` (sorted) are another copy of the label before them: the same label
+/// read twice, from a merged file and the shard it came from. They collapse as duplicates do but
+/// are no second answer, so a merged file merged with its shards reports the shards' duplicates.
+fn copies_of_one_label(keys: &[Key], labels: &[PairLabel]) -> usize {
+    // Equal labels sort next to each other: `label_order` compares every field but `repeat`,
+    // and none of these is a repeat.
+    keys.windows(2)
+        .filter(|w| {
+            (w[0].0, w[0].1, w[0].2) == (w[1].0, w[1].1, w[1].2)
+                && labels[w[0].3 as usize] == labels[w[1].3 as usize]
+        })
+        .count()
 }
 
 // Counts per annotator (by rank, as in the keys), kind and value: arrays, no lookups.
@@ -536,6 +553,25 @@ mod tests {
             .labels
             .iter()
             .any(|l| l.time == T0 && l.answer != Answer::Skip));
+    }
+
+    #[test]
+    fn a_label_read_twice_is_no_duplicate_but_a_second_answer_is() {
+        // The shards: one answer given twice (a duplicate) and another label.
+        let shards = vec![
+            lab(1, Some(1), "ann", T0),
+            lab(1, Some(1), "ann", T1),
+            lab(2, Some(0), "ann", T0),
+        ];
+        let alone = merge(shards.clone(), ConflictPolicy::KeepAll);
+        assert_eq!(alone.summary.duplicates, 1);
+        // Their merged file given with them: every kept label is read twice, and the summary
+        // is still the shards' (not 3 duplicates).
+        let mut with_merged = alone.labels.clone();
+        with_merged.extend(shards);
+        let again = merge(with_merged, ConflictPolicy::KeepAll);
+        assert_eq!(again.summary, alone.summary);
+        assert_eq!(again.labels, alone.labels);
     }
 
     #[test]
