@@ -122,6 +122,37 @@ fn turns_sideways(o: image::metadata::Orientation) -> bool {
     matches!(o, Rotate90 | Rotate270 | Rotate90FlipH | Rotate270FlipH)
 }
 
+/// Whether the file's EXIF orientation turns it sideways (90 or 270 degrees), so that upright its
+/// width and height are those stored, swapped. An unreadable file or metadata counts as not.
+pub fn stored_sideways(path: &Path) -> bool {
+    let Ok(reader) = image::ImageReader::open(path).and_then(|r| r.with_guessed_format()) else {
+        return false;
+    };
+    reader
+        .into_decoder()
+        .is_ok_and(|mut d| turns_sideways(orientation_of(&mut d)))
+}
+
+/// For an image a plan or label records as `recorded` though it reads as `upright`: when the
+/// record is its stored size (the file is stored sideways, and the plan was made before wrizz
+/// applied EXIF orientation), what happened and what to do. None for any other mismatch.
+pub fn sideways_record_note(
+    path: &Path,
+    recorded: (u32, u32),
+    upright: (u32, u32),
+) -> Option<String> {
+    let swapped = recorded == (upright.1, upright.0) && recorded != upright;
+    (swapped && stored_sideways(path)).then(|| {
+        format!(
+            "it is stored sideways ({}x{}) with an EXIF orientation that wrizz now applies, and \
+             the plan was made before it did: plan the images again into a new plan (another -o, \
+             or --overwrite) and label that, as the old plan's points on this image are in its \
+             sideways frame",
+            recorded.0, recorded.1
+        )
+    })
+}
+
 /// Decodes the whole image and turns it upright (see the module's notes).
 pub fn decode_upright<R: std::io::BufRead + std::io::Seek>(
     reader: image::ImageReader<R>,
@@ -293,6 +324,27 @@ mod tests {
                 "{ext}: bottom {bottom:?}"
             );
         }
+    }
+
+    #[test]
+    fn a_record_of_a_sideways_images_stored_size_is_told_apart() {
+        let dir = tempfile::tempdir().unwrap();
+        let sideways = dir.path().join("sideways.jpg");
+        write_sideways(&sideways, "jpg");
+        assert!(stored_sideways(&sideways));
+        let note = sideways_record_note(&sideways, (32, 16), (16, 32)).expect("a note");
+        assert!(
+            note.contains("stored sideways (32x16) with an EXIF orientation")
+                && note.contains("plan the images again"),
+            "{note}"
+        );
+        // Any other size on record is another mismatch.
+        assert_eq!(sideways_record_note(&sideways, (40, 30), (16, 32)), None);
+        // Swapped sizes of an image stored upright: its pixels were turned, not its metadata.
+        let upright = dir.path().join("upright.png");
+        RgbImage::new(16, 32).save(&upright).unwrap();
+        assert!(!stored_sideways(&upright));
+        assert_eq!(sideways_record_note(&upright, (32, 16), (16, 32)), None);
     }
 
     #[test]

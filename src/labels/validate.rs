@@ -188,10 +188,16 @@ fn check_against_images(
             let image = &claim.image;
             match &facts[image.as_str()] {
                 Err(why) => out.push(format!("{file}: image {image} {why} ({used})")),
-                Ok(info) if (info.width, info.height) != (claim.w, claim.h) => out.push(format!(
-                    "{file}: image {image} is {}x{} but the file says {}x{} ({used})",
-                    info.width, info.height, claim.w, claim.h
-                )),
+                Ok(info) if (info.width, info.height) != (claim.w, claim.h) => {
+                    let now = (info.width, info.height);
+                    let path = images::resolve(root, image);
+                    let note = images::sideways_record_note(&path, (claim.w, claim.h), now)
+                        .map_or(String::new(), |n| format!(": {n}"));
+                    out.push(format!(
+                        "{file}: image {image} is {}x{} but the file says {}x{} ({used}){note}",
+                        now.0, now.1, claim.w, claim.h
+                    ))
+                }
                 Ok(info) if !claim.fp.is_empty() && info.fingerprint != claim.fp => {
                     out.push(format!(
                     "{file}: image {image} changed: fingerprint {} but the file says {} ({used})",
@@ -427,6 +433,38 @@ mod tests {
         let report = validate(std::slice::from_ref(&plan_path), Some(&other)).unwrap();
         assert!(report.problems.is_empty(), "{:?}", report.problems);
         assert_eq!(report.images.unwrap().from_plan, None);
+    }
+
+    #[test]
+    fn a_plan_older_than_exif_orientation_is_told_from_a_changed_image() {
+        let t = tempfile::tempdir().unwrap();
+        let images = t.path().join("images");
+        std::fs::create_dir_all(&images).unwrap();
+        // Planned at their stored size, as before wrizz turned images upright.
+        let planned = ["a.png", "b.png"].map(|name| {
+            let path = images.join(name);
+            crate::images::write_sideways(&path, "png");
+            crate::labels::plan::PlanImage {
+                path: name.into(),
+                w: 32,
+                h: 16,
+                fp: crate::images::fingerprint_file(&path).unwrap(),
+            }
+        });
+        let plan_path = t.path().join("plan.json");
+        Plan::new(planned.to_vec(), PlanSettings::default())
+            .unwrap()
+            .save(&plan_path)
+            .unwrap();
+        let report = validate(std::slice::from_ref(&plan_path), Some(&images)).unwrap();
+        assert_eq!(report.problems.len(), 2, "{:?}", report.problems);
+        for p in &report.problems {
+            assert!(
+                p.contains("is 16x32 but the file says 32x16")
+                    && p.contains("stored sideways (32x16) with an EXIF orientation"),
+                "{p}"
+            );
+        }
     }
 
     #[test]

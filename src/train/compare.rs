@@ -436,7 +436,7 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
     let resolved = data::resolve_pairs(&val_set, &mut names, &mut index);
     let val_pairs: Vec<Pair> = resolved.iter().map(|r| r.0).collect();
     let val_cache = ImageCache::load(&val_images, names, cfg.size)?;
-    data::check_sizes(&val_cache, &resolved)?;
+    data::check_sizes(&val_cache, &resolved, &val_images)?;
     say(format!(
         "{} training labels, {} held-out labels",
         train_set.len(),

@@ -156,20 +156,27 @@ pub fn resolve_pairs(
         .collect()
 }
 
-/// Checks that the labels' stated image sizes match the decoded images.
-pub fn check_sizes(cache: &ImageCache, stated: &[StatedPair]) -> Result<()> {
+/// Checks that the labels' stated image sizes match the decoded images (under `images`, the
+/// folder the cache was read from, to tell a plan older than EXIF orientation from a change).
+pub fn check_sizes(cache: &ImageCache, stated: &[StatedPair], images: &Path) -> Result<()> {
     for (p, sa, sb) in stated {
         for (img, s) in [(p.a_image, sa), (p.b_image, sb)] {
-            if cache.source_sizes[img] != *s {
-                bail!(
-                    "label says {} is {}x{} but the file is {}x{}; the image changed since it was labeled (re-plan, or point --images at the labeled copy)",
-                    cache.names[img],
-                    s.0,
-                    s.1,
-                    cache.source_sizes[img].0,
-                    cache.source_sizes[img].1
-                );
+            let file = cache.source_sizes[img];
+            if file == *s {
+                continue;
             }
+            let name = &cache.names[img];
+            let path = crate::images::resolve(images, name);
+            let why = crate::images::sideways_record_note(&path, *s, file).unwrap_or_else(|| {
+                "the image changed since it was labeled (re-plan, or point --images at the labeled copy)".into()
+            });
+            bail!(
+                "label says {name} is {}x{} but the file is {}x{}; {why}",
+                s.0,
+                s.1,
+                file.0,
+                file.1
+            );
         }
     }
     Ok(())
@@ -362,6 +369,43 @@ pub fn count_kinds(labels: &[PairLabel]) -> (usize, usize, usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn labels_of_a_plan_older_than_exif_orientation_say_so() {
+        let dir = tempfile::tempdir().unwrap();
+        crate::images::write_sideways(&dir.path().join("s.png"), "png");
+        let size = Size {
+            height: 16,
+            width: 16,
+        };
+        let cache = ImageCache::load(dir.path(), vec!["s.png".into()], size).unwrap();
+        let pair = Pair {
+            a_image: 0,
+            a: (1, 1),
+            b_image: 0,
+            b: (2, 2),
+            t: 1,
+        };
+        let stated = |s: (u32, u32)| [(pair, s, s)];
+        // Labeled on the stored (sideways) 32x16: said so, with what to do.
+        let err = check_sizes(&cache, &stated((32, 16)), dir.path())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("label says s.png is 32x16 but the file is 16x32; it is stored sideways")
+                && err.contains("plan the images again"),
+            "{err}"
+        );
+        // Any other size: the image changed.
+        let err = check_sizes(&cache, &stated((40, 30)), dir.path())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("the image changed since it was labeled"),
+            "{err}"
+        );
+        check_sizes(&cache, &stated((16, 32)), dir.path()).unwrap();
+    }
 
     #[test]
     fn skips_are_counted_apart_from_the_labels_trained_on() {

@@ -76,8 +76,8 @@ impl Dataset {
         } else {
             ImageCache::load_paths(&paths, names, cfg.size)?
         };
-        data::check_sizes(&cache, &train)?;
-        data::check_sizes(&cache, &val)?;
+        data::check_sizes(&cache, &train, &cfg.images)?;
+        data::check_sizes(&cache, &val, &cfg.images)?;
         if let Some(line) = transposed_size_warning(cfg.size, &cache.source_sizes, &cache.names) {
             say(line);
         }

@@ -128,7 +128,7 @@ pub fn eval_checkpoints_in(
             Some(i) => &caches[i],
             None => {
                 let c = ImageCache::load(images, names.clone(), size)?;
-                data::check_sizes(&c, &resolved)?;
+                data::check_sizes(&c, &resolved, images)?;
                 caches.push(c);
                 caches.last().expect("just pushed")
             }

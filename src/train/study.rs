@@ -287,7 +287,7 @@ fn setup(cfg: &StudyConfig, seed: u64, dir: &Path) -> Result<SeedSetup> {
     let mut index = std::collections::HashMap::new();
     let resolved = data::resolve_pairs(&test_labels, &mut names, &mut index);
     let test_cache = ImageCache::load(&images, names, cfg.size)?;
-    data::check_sizes(&test_cache, &resolved)?;
+    data::check_sizes(&test_cache, &resolved, &images)?;
     Ok(SeedSetup {
         pool: empty_plan(pool_images, seed, cfg.bottom_bias)?,
         images,

@@ -72,14 +72,21 @@ pub fn load_picture(expected: &Expected, rects: &[Rect]) -> Result<Picture, Stri
         })?
         .into_rgb8();
     if img.dimensions() != (expected.w, expected.h) {
-        return Err(format!(
+        let mut why = format!(
             "{} is {}x{}, the plan says {}x{}",
             expected.path.display(),
             img.width(),
             img.height(),
             expected.w,
             expected.h
-        ));
+        );
+        let planned = (expected.w, expected.h);
+        if let Some(note) =
+            crate::images::sideways_record_note(&expected.path, planned, img.dimensions())
+        {
+            why = format!("{why}: {note}");
+        }
+        return Err(why);
     }
     let mut pic = Picture::new(img);
     for r in rects {
@@ -187,6 +194,26 @@ mod tests {
         assert_eq!(pic.src.dimensions(), (16, 32));
         let top = pic.src.get_pixel(8, 4).0;
         assert!(top[0] > 150 && top[2] < 100, "top {top:?}");
+    }
+
+    #[test]
+    fn a_plan_made_before_exif_orientation_is_named_as_such() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sideways.png");
+        crate::images::write_sideways(&path, "png");
+        // As planned before the orientation was applied: the stored 32x16, same bytes.
+        let expected = Expected {
+            fp: crate::images::fingerprint_file(&path).unwrap(),
+            path,
+            w: 32,
+            h: 16,
+        };
+        let why = load_picture(&expected, &[]).err().unwrap();
+        assert!(
+            why.contains("is 16x32, the plan says 32x16: it is stored sideways")
+                && why.contains("plan the images again"),
+            "{why}"
+        );
     }
 
     #[test]
