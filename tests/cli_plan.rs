@@ -192,12 +192,14 @@ fn bad_input_is_one_clear_error() {
     // One pixel holds no two points: named like an unreadable file, and skipped the same way.
     write_png(&empty.join("tiny.png"), 1, 1, 5);
     let err = fails(&["plan", s(&empty), "-o", s(&out)]);
-    // Every unreadable image is named in the one error, with the way on.
+    // Every unreadable image is named in the one error, with the way on, each by its path
+    // as given (the folder joined) and why: the image too small as the unreadable ones.
+    let line = |name: &str| format!("\n  {}: ", empty.join(name).display());
     assert!(
         err.contains("3 of 5 images could not be read")
-            && err.contains("broken.png")
-            && err.contains("cut.png")
-            && err.contains("tiny.png is 1x1: too small")
+            && err.contains(&line("broken.png"))
+            && err.contains(&line("cut.png"))
+            && err.contains(&format!("{}1x1: too small", line("tiny.png")))
             && err.contains("--skip-unreadable"),
         "{err}"
     );
@@ -583,9 +585,15 @@ fn select_random_adds_a_round_within_the_limits() {
     assert!(e.contains("--select"), "{e}");
     let e = fails_owned(&with(&["--budget", "5"]));
     assert!(e.contains("--select"), "{e}");
-    // Without a round, --model would be ignored: refused as in a random round.
-    let e = fails_owned(&with(&["--model", s(&missing)]));
-    assert!(e.contains("--model is only used by --select active"), "{e}");
+    // Without a round, --model would be ignored: a usage error (status 2), as --random-mix.
+    let o = wrizz(
+        &with(&["--model", s(&missing)])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--select"), "{}", stderr(&o));
     assert_eq!(std::fs::read(&plan_path).unwrap(), before);
 }
 
