@@ -30,7 +30,8 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     pub device: DeviceChoice,
     /// Inference arithmetic (BatchNorm is folded into the convolutions either way): bf16
-    /// runs in channels-last layout, several times faster on AMX CPUs, maps within about 0.01.
+    /// runs in channels-last layout, several times faster on AMX CPUs (and slower on CPUs
+    /// without bf16 instructions, which a warning names), maps within about 0.01.
     #[arg(long, value_enum, default_value_t = Precision::Fp32)]
     pub precision: Precision,
 }

@@ -165,7 +165,7 @@ impl Precision {
         cpu_multiplies_bf16: bool,
     ) -> Option<&'static str> {
         (self == Precision::Bf16 && device == DeviceChoice::Cpu && !cpu_multiplies_bf16).then_some(
-            "warning: this CPU has no AVX512-BF16 or AMX, so bf16 runs on a slow generic loop here (a bf16 matrix product ran about 80x slower than fp32 on such a CPU; docs/benchmarks.md). Drop --precision bf16: fp32, the default, is faster here",
+            "warning: this CPU has no AVX512-BF16 or AMX, so bf16 runs on slow generic kernels here: on such a CPU (an AVX2 AMD EPYC) a bf16 training step took 7.6x as long as an fp32 one, and batch-1 inference 9.6x (docs/benchmarks.md). Drop --precision bf16: fp32, the default, is faster here",
         )
     }
 
