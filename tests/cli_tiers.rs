@@ -425,7 +425,10 @@ fn a_segment_resume_compares_the_maps_content_and_eval_says_what_differs() {
         &["--out", s(&run), "--epochs", "1"],
     )));
     assert!(out.contains("steps per epoch, 1 epoch, 48x80"), "{out}");
-    assert!(run.join("tiers.json").is_file(), "the run keeps its map");
+    assert!(
+        run.join("run.tiers.json").is_file(),
+        "the run keeps its map"
+    );
     let resume_with = |map: &Path| {
         let mut args = segment_args(&synth, &["--resume", s(&run), "--epochs", "2", "--dry-run"]);
         let at = args.iter().position(|a| a == "--tiers").unwrap();
@@ -450,6 +453,15 @@ fn a_segment_resume_compares_the_maps_content_and_eval_says_what_differs() {
             && err.contains(r#"class "sky" is ignored (the run's: tier 0)"#),
         "{err}"
     );
+    // A run from before the copy's rename kept it as tiers.json: still compared, by that file.
+    std::fs::rename(run.join("run.tiers.json"), run.join("tiers.json")).unwrap();
+    let err = fails(&strs(&resume_with(&sky_ignored)));
+    assert!(
+        err.contains(&format!("({})", run.join("tiers.json").display()))
+            && err.contains(r#"class "sky" is ignored (the run's: tier 0)"#),
+        "{err}"
+    );
+    std::fs::rename(run.join("tiers.json"), run.join("run.tiers.json")).unwrap();
     let renamed = d.join("renamed.json");
     edited_map(&synth, &renamed, |m| {
         m["name"] = "other".into();

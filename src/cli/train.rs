@@ -192,7 +192,7 @@ pub struct Flags {
     )]
     pub out: Option<PathBuf>,
     /// With --out: when RUN_DIR already holds a run, delete its checkpoints, sidecars, resume
-    /// file and (segmentation) tiers.json first, so that nothing of the old run stays beside the
+    /// file and (segmentation) run.tiers.json first, so that nothing of the old run stays beside the
     /// new one.
     #[arg(long, conflicts_with = "resume")]
     pub overwrite: bool,

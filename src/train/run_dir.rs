@@ -7,8 +7,10 @@
 //! `last.student.safetensors` (mean teacher only): the student's weights alone, so it can be
 //! scored beside the teacher (bench-train's precision comparison does); runs written before the
 //! resume file existed also resume their student from it.
-//! `tiers.json` (segmentation runs only): the run's copy of its tier map, which `--resume`
-//! compares the map it is given with.
+//! `run.tiers.json` (segmentation runs only): the run's copy of its tier map, which `--resume`
+//! compares the map it is given with. Not `tiers.json`, the name `wrizz synth` gives a dataset's
+//! map, so that a run in a dataset's folder neither mistakes that map for a run's nor deletes it
+//! with `--overwrite`.
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
@@ -29,7 +31,10 @@ pub const LAST_STUDENT: &str = "last.student.safetensors";
 pub const RESUME: &str = "last.resume.safetensors";
 /// The copy of its tier map a segmentation run keeps in its directory, as it trained with it: a
 /// resume compares the map it is given with this one.
-pub const TIER_MAP_FILE: &str = "tiers.json";
+pub const TIER_MAP_FILE: &str = "run.tiers.json";
+/// Where runs before 2026-12-22 kept that copy. Read on `--resume` only (a dataset's own map has
+/// this name), never counted as a run file or deleted.
+pub const LEGACY_TIER_MAP_FILE: &str = "tiers.json";
 
 /// Every file a run writes into its directory (the lock aside): what makes a directory hold a
 /// run, and what `--overwrite` removes before a new one starts there.
@@ -425,10 +430,30 @@ mod tests {
         // A segmentation run stopped before its first checkpoint leaves only its map's copy.
         std::fs::write(dir.path().join(TIER_MAP_FILE), b"{}").unwrap();
         let err = run.check_fresh(false).unwrap_err().to_string();
-        assert!(err.contains("already holds a run (tiers.json)"), "{err}");
+        assert!(
+            err.contains("already holds a run (run.tiers.json)"),
+            "{err}"
+        );
         // --overwrite removes it with the rest, so no old map stays beside a new run.
         std::fs::write(run.best(), b"").unwrap();
         assert_eq!(run.start_fresh(true).unwrap(), [BEST, TIER_MAP_FILE]);
         assert!(!dir.path().join(TIER_MAP_FILE).exists());
+    }
+
+    #[test]
+    fn a_datasets_tier_map_is_neither_a_run_nor_deleted_by_overwrite() {
+        // `wrizz synth` writes DIR/tiers.json; a run started in DIR is not refused for it, and
+        // --overwrite of a run there keeps it.
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::new(dir.path());
+        let dataset_map = dir.path().join(LEGACY_TIER_MAP_FILE);
+        std::fs::write(&dataset_map, b"{\"name\": \"synth\"}").unwrap();
+        assert!(run.check_fresh(false).is_ok());
+        std::fs::write(run.last(), b"").unwrap();
+        assert_eq!(run.start_fresh(true).unwrap(), [LAST]);
+        assert_eq!(
+            std::fs::read(&dataset_map).unwrap(),
+            b"{\"name\": \"synth\"}"
+        );
     }
 }

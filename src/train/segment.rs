@@ -23,7 +23,9 @@ use super::config::TrainConfig;
 use super::fold::FoldedNet;
 use super::infer;
 use super::model::{self, prepare_input, Precision, TravNet};
-use super::run_dir::{adam_info, run_settings, RunDir, RESUME, TIER_MAP_FILE};
+use super::run_dir::{
+    adam_info, run_settings, RunDir, LEGACY_TIER_MAP_FILE, RESUME, TIER_MAP_FILE,
+};
 use super::seeds::{self, derive_seed};
 use super::segment_data::{self, SegmentBatch, SegmentData, IGNORED, IGNORE_INDEX};
 use crate::tiers::metrics::ConfusionMatrix;
@@ -238,9 +240,13 @@ fn check_resume(
         );
     };
     let mut diffs = Vec::new();
-    let kept = dir.root().join(TIER_MAP_FILE);
-    let map_diffs = if kept.exists() {
-        let bytes = crate::fsio::read_named(&kept)?;
+    // A run before 2026-12-22 kept its copy as tiers.json (`LEGACY_TIER_MAP_FILE`).
+    let kept = [TIER_MAP_FILE, LEGACY_TIER_MAP_FILE]
+        .map(|f| dir.root().join(f))
+        .into_iter()
+        .find(|p| p.exists());
+    let map_diffs = if let Some(kept) = &kept {
+        let bytes = crate::fsio::read_named(kept)?;
         let run: TierMapFile = serde_json::from_slice(&bytes).with_context(|| {
             format!("reading {}, the run's copy of its tier map", kept.display())
         })?;
@@ -260,10 +266,9 @@ fn check_resume(
         d
     };
     if !map_diffs.is_empty() {
-        let source = if kept.exists() {
-            kept.display().to_string()
-        } else {
-            "its sidecar".into()
+        let source = match &kept {
+            Some(kept) => kept.display().to_string(),
+            None => "its sidecar".into(),
         };
         diffs.push(format!(
             "--tiers {}: not the map the run trained with ({source}): {}",
