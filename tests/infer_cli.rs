@@ -532,3 +532,54 @@ fn eval_refuses_table_iv_flags_without_tiers() {
         );
     }
 }
+
+/// The float map `predict --format npy` writes for `img` with `extra` flags.
+fn npy_map(model: &Path, img: &Path, out: &Path, extra: &[&str]) -> Vec<f32> {
+    let mut args = vec!["predict", "--model", s(model), s(img), "-o", s(out)];
+    args.extend(["--format", "npy"]);
+    args.extend(extra);
+    ok(&args);
+    let bytes = std::fs::read(out.join("photo.npy")).unwrap();
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    bytes[10 + header_len..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+#[test]
+fn predict_resizes_as_the_model_was_trained_unless_told() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = untrained(dir.path());
+    // Twice the model's 48x32, with detail finer than a pixel of the input: the reference's
+    // anti-aliasing and a plain bilinear resize give different inputs.
+    let img = dir.path().join("photo.png");
+    image::RgbImage::from_fn(96, 64, |x, y| {
+        image::Rgb([
+            ((x * 37 + y * 91) % 256) as u8,
+            ((x * y) % 256) as u8,
+            (x * 8) as u8,
+        ])
+    })
+    .save(&img)
+    .unwrap();
+    let out = |name: &str| dir.path().join(name);
+    let default = npy_map(&model, &img, &out("default"), &[]);
+    let reference = npy_map(&model, &img, &out("reference"), &["--resize", "reference"]);
+    let bilinear = npy_map(&model, &img, &out("bilinear"), &["--resize", "bilinear"]);
+    assert_eq!(default.len(), 32 * 48);
+    // The checkpoint records the reference resize (what `train` does by default).
+    assert_eq!(default, reference);
+    assert_ne!(
+        default, bilinear,
+        "the two resizes fed the network the same input"
+    );
+    // A sidecar from before --resize: that run trained on bilinear, so predict resizes so.
+    let sidecar = model.with_extension("json");
+    let mut side: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&sidecar).unwrap()).unwrap();
+    assert_eq!(side["resize"], "reference");
+    side.as_object_mut().unwrap().remove("resize");
+    std::fs::write(&sidecar, serde_json::to_vec_pretty(&side).unwrap()).unwrap();
+    assert_eq!(npy_map(&model, &img, &out("old"), &[]), bilinear);
+}

@@ -893,6 +893,10 @@ fn dry_run_prints_the_plan_without_training() {
     );
     assert_eq!(n("steps_per_epoch"), n("rows_after").div_ceil(2));
     assert!(n("val_pairs") > 0, "{plan}");
+    assert_eq!(
+        plan["resize"], "reference",
+        "the reference's resize by default"
+    );
 
     // The text form says the same; student-only has no ramp; nothing was written.
     let mut args = vec![
@@ -902,10 +906,13 @@ fn dry_run_prints_the_plan_without_training() {
         "--labels",
         s(&labels),
         "--no-mean-teacher",
+        "--resize",
+        "bilinear",
         "--dry-run",
     ];
     args.extend_from_slice(TINY);
     let text = ok(&args);
+    assert!(text.contains("(bilinear resize)"), "{text}");
     assert!(
         text.contains(&format!("steps per epoch: {}", n("steps_per_epoch")))
             && text.contains("lr by epoch:")

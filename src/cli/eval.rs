@@ -33,6 +33,11 @@ pub struct Args {
     /// runs in channels-last layout, several times faster on AMX CPUs, maps within about 0.01.
     #[arg(long, value_enum, default_value_t = Precision::Fp32)]
     pub precision: Precision,
+    /// How images of another size become the network's input: reference (the authors' skimage
+    /// resize) or bilinear [default: the model's, as its sidecar records; the authors' .pth:
+    /// reference; a wrizz run from before --resize: bilinear].
+    #[arg(long, value_enum)]
+    pub resize: Option<crate::images::Resize>,
 }
 
 #[cfg(not(feature = "train"))]
@@ -51,6 +56,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &args.labels,
         args.device.resolve()?,
         args.precision,
+        args.resize,
     )?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&eval_json(&reports)?)?);

@@ -85,6 +85,7 @@ pub fn run(args: &super::eval::Args, tiers: &std::path::Path) -> anyhow::Result<
         save_maps: t.save_maps.clone(),
         device: args.device.resolve()?,
         precision: args.precision,
+        resize: args.resize,
     };
     let say = |line: String| {
         if args.json {

@@ -39,6 +39,11 @@ pub struct Args {
     /// runs in channels-last layout, several times faster on AMX CPUs, maps within about 0.01.
     #[arg(long, value_enum, default_value_t = Precision::Fp32)]
     pub precision: Precision,
+    /// How images of another size become the network's input: reference (the authors' skimage
+    /// resize) or bilinear [default: the model's, as its sidecar records; the authors' .pth:
+    /// reference; a wrizz run from before --resize: bilinear].
+    #[arg(long, value_enum)]
+    pub resize: Option<crate::images::Resize>,
 }
 
 /// An output of `wrizz predict`.
@@ -121,7 +126,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.out.display()
         );
     }
-    let model = crate::train::checkpoint::load(&args.model, device)?;
+    let mut model = crate::train::checkpoint::load(&args.model, device)?;
+    if let Some(resize) = args.resize {
+        model.sidecar.resize = resize;
+    }
     let bar = crate::cli::progress::bar("predicting");
     bar.set_length(files.len() as u64);
     let mut shown: Result<(), anyhow::Error> = Ok(());

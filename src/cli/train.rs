@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use crate::images::Resize;
 use crate::train::config::{
     ranges, BestBy, DeviceChoice, LossKind, Precision, Size, TeacherNorm, TrainConfig,
 };
@@ -255,6 +256,12 @@ pub struct Flags {
     /// Network input size, HxW.
     #[arg(long, default_value_t = defaults().size, value_name = "HxW")]
     pub size: Size,
+    /// How images of another size become the network's input: reference, the authors' loader
+    /// (skimage.transform.resize: Gaussian anti-aliasing, then bilinear; byte for byte), or
+    /// bilinear (wrizz's earlier resize). Recorded in the checkpoints, so eval and predict resize
+    /// as the run did; a run from before this flag trained on bilinear.
+    #[arg(long, value_enum, default_value_t = defaults().resize)]
+    pub resize: Resize,
     /// Seed for initialisation, shuffling and augmentation (repeatable on CPU).
     #[arg(long, default_value_t = defaults().seed)]
     pub seed: u64,
@@ -329,6 +336,7 @@ impl Flags {
             lr_step: self.lr_step,
             lr_gamma: self.lr_gamma,
             size: self.size,
+            resize: self.resize,
             seed: self.seed,
             device: self.device,
             rebalance: !self.no_rebalance,

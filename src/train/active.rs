@@ -163,10 +163,11 @@ impl Infer for Member<'_> {
     }
 }
 
-/// The committee's networks, all of one input size.
+/// The committee's networks, all of one input size and resize.
 struct Committee {
     nets: Vec<FoldedNet>,
     size: super::data::Size,
+    resize: super::data::Resize,
     device: Device,
 }
 
@@ -174,7 +175,7 @@ impl Committee {
     /// The networks of a run directory or checkpoint file (see the module docs).
     fn load(model: &Path, device: Device) -> Result<Committee> {
         let first = checkpoint::load(model, device)?;
-        let size = first.sidecar.size;
+        let (size, resize) = (first.sidecar.size, first.sidecar.resize);
         let mut nets = vec![FoldedNet::new(&first.net, Precision::Fp32)];
         if model.is_dir() {
             let run = RunDir::new(model);
@@ -190,12 +191,19 @@ impl Committee {
                 nets.push(vs_net()?);
             } else if run.last().is_file() {
                 let last = checkpoint::load(&run.last(), device)?;
-                if last.sidecar.epoch != first.sidecar.epoch && last.sidecar.size == size {
+                if last.sidecar.epoch != first.sidecar.epoch
+                    && (last.sidecar.size, last.sidecar.resize) == (size, resize)
+                {
                     nets.push(FoldedNet::new(&last.net, Precision::Fp32));
                 }
             }
         }
-        Ok(Committee { nets, size, device })
+        Ok(Committee {
+            nets,
+            size,
+            resize,
+            device,
+        })
     }
 
     fn members(&self) -> Vec<Member<'_>> {
@@ -212,9 +220,10 @@ impl Committee {
         let images: Vec<(&String, &ImagePoints)> = queries.by_image.iter().collect();
         for chunk in images.chunks(IMAGES_PER_CHUNK) {
             let names: Vec<String> = chunk.iter().map(|(n, _)| n.to_string()).collect();
-            let cache = ImageCache::load(images_dir, names, self.size).with_context(|| {
-                format!("reading the plan's images in {}", images_dir.display())
-            })?;
+            let cache =
+                ImageCache::load(images_dir, names, self.size, self.resize).with_context(|| {
+                    format!("reading the plan's images in {}", images_dir.display())
+                })?;
             let indices: Vec<usize> = (0..chunk.len()).collect();
             for (m, member) in members.iter().enumerate() {
                 let maps = predict_cached(member, &cache, &indices, self.device, 8);

@@ -542,6 +542,7 @@ mod tests {
             images: vec![marked(10, 10), marked(50, 30)],
             source_sizes: vec![(120, 80), (120, 80)],
             size: SIZE,
+            resize: Default::default(),
         };
         let item = Item {
             images: [0, 1],

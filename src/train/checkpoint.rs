@@ -14,7 +14,7 @@ use tch::{nn, Device, Tensor};
 
 use super::adam::Adam;
 
-use super::data::{Size, MEAN, STD};
+use super::data::{Resize, Size, MEAN, STD};
 use super::loss::LossKind;
 use super::model::{self, TravNet};
 pub use super::names::InitReport;
@@ -55,6 +55,11 @@ pub struct Sidecar {
     pub architecture: String,
     /// Input resolution, height x width.
     pub size: Size,
+    /// How images of another size were resized to `size` in training, and so are in eval and
+    /// predict. Absent in sidecars written before wrizz had the reference's resize: those runs
+    /// trained on bilinear.
+    #[serde(default = "Resize::unrecorded")]
+    pub resize: Resize,
     pub normalization: Normalization,
     /// "mean-teacher" or "init" (plain supervised training).
     pub variant: String,
@@ -476,6 +481,8 @@ fn foreign_sidecar(layout: Layout) -> Sidecar {
         kind: SIDECAR_KIND.into(),
         architecture: model::ARCHITECTURE.into(),
         size: REFERENCE_SIZE,
+        // The authors' models trained on their loader's skimage resize.
+        resize: Resize::Reference,
         normalization: Normalization::default(),
         variant: format!("{layout}"),
         loss: LossKind::Rizz,
@@ -601,6 +608,7 @@ pub(crate) mod tests {
                 height: 32,
                 width: 48,
             },
+            resize: Resize::Reference,
             normalization: Normalization::default(),
             variant: "init".into(),
             loss: LossKind::Rizz,

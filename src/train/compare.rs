@@ -435,7 +435,8 @@ pub fn run(cfg: &CompareConfig, stop: Arc<AtomicBool>, say: &dyn Fn(String)) -> 
     let mut index = std::collections::HashMap::new();
     let resolved = data::resolve_pairs(&val_set, &mut names, &mut index);
     let val_pairs: Vec<Pair> = resolved.iter().map(|r| r.0).collect();
-    let val_cache = ImageCache::load(&val_images, names, cfg.size)?;
+    // Resized as the runs it trains resize (TrainConfig's default).
+    let val_cache = ImageCache::load(&val_images, names, cfg.size, Default::default())?;
     data::check_sizes(&val_cache, &resolved)?;
     say(format!(
         "{} training labels, {} held-out labels",

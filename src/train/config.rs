@@ -331,6 +331,9 @@ pub struct TrainConfig {
     pub lr_step: usize,
     pub lr_gamma: f64,
     pub size: Size,
+    /// How images of another size become the network's input (`--resize`): the reference's
+    /// skimage resize by default; recorded in the sidecars, which eval and predict follow.
+    pub resize: crate::images::Resize,
     pub seed: u64,
     pub device: DeviceChoice,
     pub rebalance: bool,
@@ -381,6 +384,7 @@ impl Default for TrainConfig {
                 height: 240,
                 width: 424,
             },
+            resize: crate::images::Resize::Reference,
             seed: 0,
             device: DeviceChoice::Cpu,
             rebalance: true,

@@ -20,6 +20,7 @@ pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 pub use super::config::Size;
+pub use crate::images::Resize;
 
 /// A labeled pair, resolved to cache indices; points in source pixels of their images.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -38,16 +39,18 @@ pub struct ImageCache {
     /// Source size (width, height) of each image.
     pub source_sizes: Vec<(u32, u32)>,
     pub size: Size,
+    /// How the images were resized to `size` (images decoded later, streamed, are resized so too).
+    pub resize: Resize,
 }
 
 impl ImageCache {
     /// Decodes and resizes `names` (relative to `root`) in parallel.
-    pub fn load(root: &Path, names: Vec<String>, size: Size) -> Result<ImageCache> {
+    pub fn load(root: &Path, names: Vec<String>, size: Size, resize: Resize) -> Result<ImageCache> {
         let paths: Vec<_> = names
             .iter()
             .map(|n| crate::images::resolve(root, n))
             .collect();
-        Self::load_paths(&paths, names, size)
+        Self::load_paths(&paths, names, size, resize)
     }
 
     /// As `load`, from full paths; `names` label them.
@@ -55,6 +58,7 @@ impl ImageCache {
         paths: &[std::path::PathBuf],
         names: Vec<String>,
         size: Size,
+        resize: Resize,
     ) -> Result<ImageCache> {
         // Each image resized, with its size on disk; or why it could not be read.
         type Decoded = Result<(RgbImage, (u32, u32)), String>;
@@ -63,10 +67,7 @@ impl ImageCache {
             .map(|path| {
                 let img = crate::images::load_rgb(path).map_err(|e| format!("{e:#}"))?;
                 let src = img.dimensions();
-                Ok((
-                    crate::images::resize_rgb(&img, size.width, size.height),
-                    src,
-                ))
+                Ok((resize.apply(&img, size.width, size.height), src))
             })
             .collect();
         // Every unreadable image in one error, so that fixing them takes one pass, not one run
@@ -89,6 +90,7 @@ impl ImageCache {
             images,
             source_sizes,
             size,
+            resize,
         })
     }
 
@@ -97,22 +99,19 @@ impl ImageCache {
         names: Vec<String>,
         photos: impl IntoIterator<Item = &'a RgbImage>,
         size: Size,
+        resize: Resize,
     ) -> ImageCache {
         let photos: Vec<&RgbImage> = photos.into_iter().collect();
         let (images, source_sizes) = photos
             .par_iter()
-            .map(|img| {
-                (
-                    crate::images::resize_rgb(img, size.width, size.height),
-                    img.dimensions(),
-                )
-            })
+            .map(|img| (resize.apply(img, size.width, size.height), img.dimensions()))
             .unzip();
         ImageCache {
             names,
             images,
             source_sizes,
             size,
+            resize,
         }
     }
 
@@ -429,7 +428,7 @@ mod tests {
         let load = |paths: &[&std::path::Path]| {
             let paths: Vec<std::path::PathBuf> = paths.iter().map(|p| p.to_path_buf()).collect();
             let names = paths.iter().map(|p| p.display().to_string()).collect();
-            ImageCache::load_paths(&paths, names, size)
+            ImageCache::load_paths(&paths, names, size, Resize::Reference)
                 .err()
                 .map(|e| e.to_string())
         };

@@ -72,9 +72,9 @@ impl Dataset {
             .map(|n| crate::images::resolve(&cfg.images, n))
             .collect();
         let mut cache = if streamed {
-            headers_only(&paths, names, cfg.size)?
+            headers_only(&paths, names, cfg.size, cfg.resize)?
         } else {
-            ImageCache::load_paths(&paths, names, cfg.size)?
+            ImageCache::load_paths(&paths, names, cfg.size, cfg.resize)?
         };
         data::check_sizes(&cache, &train)?;
         data::check_sizes(&cache, &val)?;
@@ -119,7 +119,8 @@ impl Dataset {
         let source = if streamed {
             let held = decode_validation(&mut cache, &paths, &val_pairs)?;
             say(format!(
-                "streaming training images from disk (decoded per batch on worker threads, {} batches ahead): caching the {} at {} would take {}, over the {} budget (--cache-budget); {} cached",
+                "streaming training images from disk (decoded and given the {} resize per batch on worker threads, {} batches ahead): caching the {} at {} would take {}, over the {} budget (--cache-budget); {} cached",
+                cfg.resize,
                 stream::DECODE_AHEAD,
                 super::count(cache.names.len(), "image", "images"),
                 cfg.size,
@@ -140,9 +141,10 @@ impl Dataset {
                 format!("of the {} budget, --cache-budget", bytes(budget))
             };
             say(format!(
-                "cached {} at {} in {:.1} s ({} {of_budget})",
+                "cached {} at {} ({} resize) in {:.1} s ({} {of_budget})",
                 super::count(cache.names.len(), "image", "images"),
                 cfg.size,
+                cfg.resize,
                 started.elapsed().as_secs_f64(),
                 bytes(need),
             ));
@@ -192,6 +194,7 @@ fn headers_only(
     paths: &[std::path::PathBuf],
     names: Vec<String>,
     size: data::Size,
+    resize: data::Resize,
 ) -> Result<ImageCache> {
     use rayon::prelude::*;
     let source_sizes = paths
@@ -203,6 +206,7 @@ fn headers_only(
         names,
         source_sizes,
         size,
+        resize,
     })
 }
 
@@ -220,7 +224,7 @@ fn decode_validation(
     wanted.dedup();
     let chosen: Vec<_> = wanted.iter().map(|&i| paths[i].clone()).collect();
     let names = wanted.iter().map(|&i| cache.names[i].clone()).collect();
-    let decoded = ImageCache::load_paths(&chosen, names, cache.size)?;
+    let decoded = ImageCache::load_paths(&chosen, names, cache.size, cache.resize)?;
     for (image, &i) in decoded.images.into_iter().zip(&wanted) {
         cache.images[i] = image;
     }

@@ -89,6 +89,7 @@ pub fn save_untrained(path: &Path, size: Size, seed: u64) -> Result<()> {
         kind: checkpoint::SIDECAR_KIND.into(),
         architecture: model::ARCHITECTURE.into(),
         size,
+        resize: crate::images::Resize::default(),
         normalization: Normalization::default(),
         variant: "untrained".into(),
         loss: super::loss::LossKind::Rizz,

@@ -22,6 +22,8 @@ pub struct RunPlan {
     pub epochs: usize,
     pub batch: usize,
     pub size: String,
+    /// `--resize`: reference or bilinear.
+    pub resize: String,
     /// Labels in the training files, by kind.
     pub labels_intra: usize,
     pub labels_cross: usize,
@@ -74,6 +76,7 @@ pub fn plan(cfg: &TrainConfig, say: &dyn Fn(String)) -> Result<RunPlan> {
         epochs: cfg.epochs,
         batch: cfg.batch,
         size: cfg.size.to_string(),
+        resize: cfg.resize.to_string(),
         labels_intra,
         labels_cross,
         labels_skipped,
@@ -107,7 +110,7 @@ impl RunPlan {
                 .join(" ")
         };
         let mut out = format!(
-            "dry run: training {} for {} at {}, batch {}\n",
+            "dry run: training {} for {} at {} ({} resize), batch {}\n",
             if self.mean_teacher {
                 "with mean teacher"
             } else {
@@ -115,6 +118,7 @@ impl RunPlan {
             },
             super::count(self.epochs, "epoch", "epochs"),
             self.size,
+            self.resize,
             self.batch
         );
         out += &format!(
@@ -197,6 +201,8 @@ pub struct SegmentPlan {
     pub epochs: usize,
     pub batch: usize,
     pub size: String,
+    /// `--resize`: reference or bilinear.
+    pub resize: String,
     pub augment: bool,
     pub steps_per_epoch: usize,
     /// Over epochs `first_epoch`..E.
@@ -232,6 +238,7 @@ pub fn segment_plan(
         epochs: cfg.epochs,
         batch: cfg.batch,
         size: cfg.size.to_string(),
+        resize: cfg.resize.to_string(),
         augment: cfg.augment,
         steps_per_epoch: run.data.train.len().div_ceil(cfg.batch),
         lr_by_epoch: (first_epoch..=cfg.epochs)
@@ -244,9 +251,10 @@ impl SegmentPlan {
     /// The plan as lines for a person.
     pub fn text(&self) -> String {
         let mut out = format!(
-            "dry run: training segmentation for {} at {}, batch {}{}\n",
+            "dry run: training segmentation for {} at {} ({} resize), batch {}{}\n",
             super::count(self.epochs, "epoch", "epochs"),
             self.size,
+            self.resize,
             self.batch,
             if self.augment {
                 ""

@@ -100,16 +100,18 @@ pub fn eval_checkpoints(
     labels: &[std::path::PathBuf],
     device: Device,
 ) -> Result<Vec<(String, crate::metrics::HdrReport)>> {
-    eval_checkpoints_in(models, images, labels, device, Precision::Fp32)
+    eval_checkpoints_in(models, images, labels, device, Precision::Fp32, None)
 }
 
-/// `eval_checkpoints` with BatchNorm folded in `precision`.
+/// `eval_checkpoints` with BatchNorm folded in `precision`, images resized by `resize` (none:
+/// each model's own, as its sidecar records).
 pub fn eval_checkpoints_in(
     models: &[std::path::PathBuf],
     images: &std::path::Path,
     labels: &[std::path::PathBuf],
     device: Device,
     precision: Precision,
+    resize: Option<data::Resize>,
 ) -> Result<Vec<(String, crate::metrics::HdrReport)>> {
     let labels = data::load_label_files(labels)?;
     let mut names = Vec::new();
@@ -123,11 +125,14 @@ pub fn eval_checkpoints_in(
     let mut out = Vec::new();
     for m in models {
         let loaded = super::checkpoint::load(m, device)?;
-        let size = loaded.sidecar.size;
-        let cache = match caches.iter().position(|c| c.size == size) {
+        let (size, resize) = (loaded.sidecar.size, resize.unwrap_or(loaded.sidecar.resize));
+        let cache = match caches
+            .iter()
+            .position(|c| (c.size, c.resize) == (size, resize))
+        {
             Some(i) => &caches[i],
             None => {
-                let c = ImageCache::load(images, names.clone(), size)?;
+                let c = ImageCache::load(images, names.clone(), size, resize)?;
                 data::check_sizes(&c, &resolved)?;
                 caches.push(c);
                 caches.last().expect("just pushed")

@@ -292,6 +292,7 @@ pub fn predict_images_as(
                 .collect(),
             readable.iter().map(|(_, img)| *img),
             size,
+            model.sidecar.resize,
         );
         let idx: Vec<usize> = (0..readable.len()).collect();
         let mut maps = infer::predict_cached(&net, &cache, &idx, device, 8).into_iter();

@@ -107,6 +107,8 @@ pub fn mismatches(side: &Sidecar, cfg: &TrainConfig) -> Vec<String> {
     // (flag, now, the run's)
     let mut compared = vec![
         ("--size", cfg.size.to_string(), side.size.to_string()),
+        // A run from before --resize records none and trained on bilinear (`Sidecar::resize`).
+        ("--resize", cfg.resize.to_string(), side.resize.to_string()),
         ("--loss", loss_name(cfg.loss), loss_name(side.loss)),
         ("--seed", cfg.seed.to_string(), side.seed.to_string()),
     ];
@@ -394,6 +396,7 @@ mod tests {
         other.teacher_norm = TeacherNorm::Running;
         other.ema_warmup = false;
         other.best_by = BestBy::Hdr025;
+        other.resize = crate::images::Resize::Bilinear;
         let err = format!(
             "{:#}",
             train(&other, Arc::new(AtomicBool::new(false)), &|_| {}).unwrap_err()
@@ -408,6 +411,7 @@ mod tests {
             "--teacher-norm running (the run: batch)",
             "EMA warm-up (--no-ema-warmup) off (the run: on)",
             "--best-by hdr0.25 (the run: reference)",
+            "--resize bilinear (the run: reference)",
             "--out",
         ] {
             assert!(err.contains(part), "missing {part:?} in: {err}");
@@ -423,6 +427,17 @@ mod tests {
         flags_of_today.best_by = BestBy::Hdr025;
         assert!(mismatches(&old_side, &flags_of_today).is_empty());
         assert_eq!(mismatches(&side, &flags_of_today).len(), 2);
+        // A run made before --resize trained on bilinear: resuming it takes --resize bilinear.
+        let mut json = serde_json::to_value(&side).unwrap();
+        json.as_object_mut().unwrap().remove("resize").unwrap();
+        let unrecorded: Sidecar = serde_json::from_value(json).unwrap();
+        assert_eq!(
+            mismatches(&unrecorded, &cfg),
+            ["--resize reference (the run: bilinear)"]
+        );
+        let mut bilinear = cfg.clone();
+        bilinear.resize = crate::images::Resize::Bilinear;
+        assert!(mismatches(&unrecorded, &bilinear).is_empty());
         // Another precision is accepted, and the note names the flag that keeps the run's.
         let mut bf16 = cfg.clone();
         bf16.precision = crate::train::config::Precision::Bf16;

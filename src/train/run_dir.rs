@@ -297,6 +297,7 @@ impl<'a> RunWriter<'a> {
             kind: checkpoint::SIDECAR_KIND.into(),
             architecture: model::ARCHITECTURE.into(),
             size: cfg.size,
+            resize: cfg.resize,
             normalization: Normalization::default(),
             variant: cfg.variant().into(),
             loss: cfg.loss,

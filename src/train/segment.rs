@@ -135,7 +135,14 @@ pub(super) fn prepare(
         }
         None
     };
-    let data = SegmentData::load(&cfg.images, &task.masks, &map, cfg.size, cfg.val_fraction)?;
+    let data = SegmentData::load(
+        &cfg.images,
+        &task.masks,
+        &map,
+        cfg.size,
+        cfg.resize,
+        cfg.val_fraction,
+    )?;
     let sizes = (&data.cache.source_sizes, &data.cache.names);
     if let Some(line) = super::dataset::transposed_size_warning(cfg.size, sizes.0, sizes.1) {
         say(line);
@@ -657,6 +664,7 @@ impl SegmentRun<'_> {
             kind: checkpoint::SIDECAR_KIND.into(),
             architecture: model::ARCHITECTURE.into(),
             size: cfg.size,
+            resize: cfg.resize,
             normalization: Normalization::default(),
             variant: VARIANT.into(),
             // Unused by a segmentation run (its loss is cross-entropy); kept for the schema.

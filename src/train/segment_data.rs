@@ -34,13 +34,14 @@ pub struct SegmentData {
 
 impl SegmentData {
     /// Loads every image under `images` and its mask under `masks` (`mask::mask_path`) at
-    /// `size`, holding out the last `val_fraction` of them in name order. Errors name the file:
+    /// `size` (images resized by `resize`, masks by nearest class), holding out the last `val_fraction` of them in name order. Errors name the file:
     /// a missing mask, a mask of another size than its image, classes the map does not list.
     pub fn load(
         images: &Path,
         masks: &Path,
         map: &TierMap,
         size: Size,
+        resize: crate::images::Resize,
         val_fraction: f64,
     ) -> Result<SegmentData> {
         let names = crate::images::find_images(images)?;
@@ -53,7 +54,7 @@ impl SegmentData {
                 let path = crate::images::resolve(images, rel);
                 let img = crate::images::load_rgb(&path)?;
                 let mask = read_image_mask(map, masks, rel, img.dimensions())?;
-                let small = crate::images::resize_rgb(&img, size.width, size.height);
+                let small = resize.apply(&img, size.width, size.height);
                 Ok((small, img.dimensions(), nearest_classes(&mask, map, size)))
             })
             .collect::<Result<_>>()?;
@@ -62,6 +63,7 @@ impl SegmentData {
             images: Vec::with_capacity(loaded.len()),
             source_sizes: Vec::with_capacity(loaded.len()),
             size,
+            resize,
         };
         let mut targets = Vec::with_capacity(loaded.len());
         for (img, source, target) in loaded {
@@ -281,6 +283,7 @@ mod tests {
                 images: vec![RgbImage::new(SIZE.width, SIZE.height)],
                 source_sizes: vec![(SIZE.width, SIZE.height)],
                 size: SIZE,
+                resize: Default::default(),
             },
             targets: vec![(0..SIZE.width * SIZE.height)
                 .map(|i| if i % 3 == 0 { IGNORED } else { (i % 7) as u8 })

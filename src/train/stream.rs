@@ -71,7 +71,7 @@ pub fn decode(
     let (globals, items) = localise(items);
     let batch_paths: Vec<PathBuf> = globals.iter().map(|&g| paths[g].clone()).collect();
     let names = globals.iter().map(|&g| full.names[g].clone()).collect();
-    let cache = ImageCache::load_paths(&batch_paths, names, size)?;
+    let cache = ImageCache::load_paths(&batch_paths, names, size, full.resize)?;
     for (k, &g) in globals.iter().enumerate() {
         if cache.source_sizes[k] != full.source_sizes[g] {
             bail!(

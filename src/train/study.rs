@@ -280,7 +280,8 @@ fn setup(cfg: &StudyConfig, seed: u64, dir: &Path) -> Result<SeedSetup> {
     let mut names = Vec::new();
     let mut index = std::collections::HashMap::new();
     let resolved = data::resolve_pairs(&test_labels, &mut names, &mut index);
-    let test_cache = ImageCache::load(&images, names, cfg.size)?;
+    // Resized as the runs it trains resize (TrainConfig's default).
+    let test_cache = ImageCache::load(&images, names, cfg.size, Default::default())?;
     data::check_sizes(&test_cache, &resolved)?;
     Ok(SeedSetup {
         pool: empty_plan(pool_images, seed, cfg.bottom_bias)?,

@@ -55,6 +55,8 @@ pub struct TierEval<'a> {
     pub save_maps: Option<PathBuf>,
     pub device: Device,
     pub precision: Precision,
+    /// How images are resized to a model's input; none: the model's own (its sidecar's).
+    pub resize: Option<crate::images::Resize>,
 }
 
 /// One model's row of Table IV.
@@ -93,6 +95,7 @@ pub fn evaluate(
             kind,
             classes: loaded.net.outputs() as usize,
             size: loaded.sidecar.size,
+            resize: eval.resize.unwrap_or(loaded.sidecar.resize),
         };
         let (cutoffs, train_images) = match kind {
             ModelKind::Segment => (vec![], 0),
@@ -197,6 +200,7 @@ struct Net<'a> {
     kind: ModelKind,
     classes: usize,
     size: Size,
+    resize: crate::images::Resize,
 }
 
 /// What `for_each_output` hands each image to: (relative path, output, mask tiers, mask size).
@@ -217,17 +221,14 @@ fn for_each_output(
         bail!("no images under {}", set.images.display());
     }
     // Only plain data crosses into the decoding threads (tensors are not Sync).
-    let (size, map) = (net.size, eval.map);
+    let (size, resize, map) = (net.size, net.resize, eval.map);
     for chunk in names.chunks(CHUNK) {
         let loaded: Vec<(image::RgbImage, ClassMask)> = chunk
             .par_iter()
             .map(|rel| {
                 let img = crate::images::load_rgb(&crate::images::resolve(&set.images, rel))?;
                 let mask = read_image_mask(map, &set.masks, rel, img.dimensions())?;
-                Ok((
-                    crate::images::resize_rgb(&img, size.width, size.height),
-                    mask,
-                ))
+                Ok((resize.apply(&img, size.width, size.height), mask))
             })
             .collect::<Result<_>>()?;
         let (images, masks): (Vec<_>, Vec<_>) = loaded.into_iter().unzip();
@@ -236,6 +237,7 @@ fn for_each_output(
             source_sizes: masks.iter().map(|m| (m.w, m.h)).collect(),
             images,
             size: net.size,
+            resize,
         };
         let indices: Vec<usize> = (0..chunk.len()).collect();
         let outputs = infer::predict_cached(net.folded, &cache, &indices, eval.device, CHUNK);

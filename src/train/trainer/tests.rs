@@ -132,7 +132,10 @@ fn streamed_images_and_end_only_checkpoints_train_exactly_like_the_cache() {
     };
     let (cached, said_cached) = run(u64::MAX, "cached");
     let (streamed, said_streamed) = run(0, "streamed");
-    assert!(said_cached.contains("cached 6 images"), "{said_cached}");
+    assert!(
+        said_cached.contains("cached 6 images") && said_cached.contains("(reference resize)"),
+        "{said_cached}"
+    );
     assert!(said_cached.contains("epoch 1 saved: true"), "{said_cached}");
     assert!(
         said_streamed.contains("epoch 1 saved: false"),

@@ -12,6 +12,9 @@ use image::RgbImage;
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
+pub mod resize;
+pub use resize::{resize_reference, Resize};
+
 /// File extensions wrizz treats as images (lower case).
 pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "tif", "tiff"];
 
