@@ -38,6 +38,8 @@ test: libtorch tmux
 	@# The annotator's build first: it must link and answer without libtorch.
 	$(CARGO) build --no-default-features --bins
 	$(CARGO) test --no-default-features --test cli_build
+	@# The labeler's own unit tests, built as the annotator builds them (no tch).
+	$(CARGO) test --no-default-features --lib
 	$(CARGO) test --all-targets
 	@# Tests on the real frames beside the checkout are #[ignore]d so they never pass silently
 	@# without them; where the data is there they run here.
