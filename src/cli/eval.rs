@@ -31,7 +31,7 @@ pub struct Args {
     pub device: DeviceChoice,
     /// Inference arithmetic (BatchNorm is folded into the convolutions either way): bf16
     /// runs in channels-last layout, several times faster on AMX CPUs (and slower on CPUs
-    /// without bf16 instructions, which a warning names), maps within about 0.01.
+    /// without bf16 instructions, which a warning names), maps typically within 0.01 of fp32's.
     #[arg(long, value_enum, default_value_t = Precision::Fp32)]
     pub precision: Precision,
     /// How images of another size become the network's input: reference (the authors' skimage
