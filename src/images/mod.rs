@@ -49,7 +49,7 @@ pub fn find_images(root: &Path) -> Result<Vec<String>> {
     check_images_dir(root)?;
     let mut found = Vec::new();
     for entry in walkdir::WalkDir::new(root).follow_links(true) {
-        let entry = entry.with_context(|| format!("listing {}", root.display()))?;
+        let entry = entry.map_err(|e| listing_error(root, e))?;
         if entry.file_type().is_file() && is_image_path(entry.path()) {
             let rel = entry
                 .path()
@@ -60,6 +60,26 @@ pub fn find_images(root: &Path) -> Result<Vec<String>> {
     }
     found.sort();
     Ok(found)
+}
+
+/// Why `root` could not be listed; a dangling symbolic link (an image deleted or moved from
+/// under a folder of links) is named as one, since walkdir's own text says only "not found".
+fn listing_error(root: &Path, e: walkdir::Error) -> anyhow::Error {
+    if let Some(path) = e.path() {
+        let dangling = std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink())
+            && std::fs::metadata(path).is_err();
+        if dangling {
+            let target = std::fs::read_link(path).unwrap_or_default();
+            return anyhow::anyhow!(
+                "listing {}: {} is a symbolic link to {}, which does not exist; remove the link or \
+                 put its file back",
+                root.display(),
+                path.display(),
+                target.display()
+            );
+        }
+    }
+    anyhow::Error::new(e).context(format!("listing {}", root.display()))
 }
 
 /// `rel` with `/` separators, as label files store it.
@@ -348,6 +368,20 @@ mod tests {
         RgbImage::new(16, 32).save(&upright).unwrap();
         assert!(!stored_sideways(&upright));
         assert_eq!(sideways_record_note(&upright, (32, 16), (16, 32)), None);
+    }
+
+    #[test]
+    #[cfg(unix)]
+    fn a_dangling_link_among_the_images_is_named_as_one() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("a.png"), b"").unwrap();
+        std::os::unix::fs::symlink(dir.path().join("gone.jpg"), dir.path().join("b.jpg")).unwrap();
+        let err = format!("{:#}", find_images(dir.path()).unwrap_err());
+        assert!(
+            err.contains("b.jpg is a symbolic link to")
+                && err.contains("gone.jpg, which does not exist"),
+            "{err}"
+        );
     }
 
     #[test]
