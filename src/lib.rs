@@ -14,6 +14,7 @@ pub mod metrics;
 pub mod simulate;
 pub mod synth;
 pub mod tiers;
+pub mod traction;
 pub mod tui;
 
 /// Only `train::config` builds without the `train` feature (the CLI parses into it).

@@ -36,7 +36,8 @@ enum Command {
     Export(cli::export::Args),
     /// Import labels from the paper's reference CSV format.
     Import(cli::import::Args),
-    /// Label pairs automatically from class masks and a tier map (the paper's automatic labels).
+    /// Label pairs automatically from class masks and a tier map (the paper's automatic labels),
+    /// or from WayFAST's traction images.
     Autolabel(cli::autolabel::Args),
     /// Generate synthetic outdoor scenes with ground-truth traversability.
     Synth(cli::synth::Args),

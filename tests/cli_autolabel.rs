@@ -516,3 +516,216 @@ fn ycor_frames_autolabel_with_the_built_in_ranked_map() {
     });
     ok(&["validate", s(&out), "--images", s(&t.path().join("images"))]);
 }
+
+/// A WayFAST-shaped dataset: colour frames beside depth, path, μ and ν images of the same names
+/// and an index naming each sample's files, colour frame first. The path and traction images are
+/// half the frames' size; the path is the bottom half, columns 2 to w/2 - 3 of the map; μ at map
+/// column x is 10 x + 5 i (8-bit) in frame i. Returns the index.
+fn wayfast(root: &Path, n: u32, w: u32, h: u32) -> std::path::PathBuf {
+    use image::{GrayImage, Luma};
+    for sub in ["rgb", "depth", "path", "mu", "nu"] {
+        std::fs::create_dir_all(root.join(sub)).unwrap();
+    }
+    let (tw, th) = (w / 2, h / 2);
+    let mut index = String::from("image,depth,path,mu,nu,v,w,x,y,z,t\n");
+    for i in 0..n {
+        let name = format!("{i:05}.png");
+        RgbImage::from_fn(w, h, |x, y| Rgb([(i * 9) as u8, x as u8, y as u8]))
+            .save(root.join("rgb").join(&name))
+            .unwrap();
+        for sub in ["depth", "nu"] {
+            GrayImage::new(w, h)
+                .save(root.join(sub).join(&name))
+                .unwrap();
+        }
+        GrayImage::from_fn(tw, th, |x, y| {
+            Luma([if y >= th / 2 && (2..tw - 2).contains(&x) {
+                255
+            } else {
+                0
+            }])
+        })
+        .save(root.join("path").join(&name))
+        .unwrap();
+        GrayImage::from_fn(tw, th, |x, _| Luma([(10 * x + 5 * i).min(255) as u8]))
+            .save(root.join("mu").join(&name))
+            .unwrap();
+        index += &format!("rgb/{name},depth/{name},path/{name},mu/{name},nu/{name},0,0,0,0,0,0\n");
+    }
+    let csv = root.join("train.csv");
+    std::fs::write(&csv, index).unwrap();
+    csv
+}
+
+#[test]
+fn wayfast_traction_labels_lie_on_the_path_and_follow_its_traction() {
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path().join("wayfast");
+    let index = wayfast(&root, 6, 48, 32);
+    let out = t.path().join("traction.json");
+    let args = [
+        "autolabel",
+        "--images",
+        s(&root),
+        "--traction",
+        s(&index),
+        "-o",
+        s(&out),
+        "--intra-per-image",
+        "8",
+        "--equal-band",
+        "0.15",
+    ];
+    let said = ok(&args);
+    assert!(
+        said.contains("6 images, 51 labels from traction (equal within 0.15)"),
+        "{said}"
+    );
+    let labels = labels(&out);
+    assert_eq!(labels.len(), 6 * 8 + 3);
+    // μ under a point, from the files: the map pixel under the frame pixel's centre.
+    let mu = |e: &serde_json::Value| {
+        let image = e["image"].as_str().unwrap();
+        assert!(
+            image.starts_with("rgb/"),
+            "{image}: only colour frames are labeled"
+        );
+        let (x, y) = (
+            e["x"].as_u64().unwrap() as u32,
+            e["y"].as_u64().unwrap() as u32,
+        );
+        let name = &image["rgb/".len()..];
+        let on_path = image::open(root.join("path").join(name))
+            .unwrap()
+            .to_luma8();
+        assert_eq!(
+            on_path.get_pixel(x / 2, y / 2)[0],
+            255,
+            "{e} is off the path"
+        );
+        let traction = image::open(root.join("mu").join(name)).unwrap().to_luma8();
+        traction.get_pixel(x / 2, y / 2)[0] as f64 / 255.0
+    };
+    let mut seen = [false; 3];
+    for l in &labels {
+        let d = mu(&l["b"]) - mu(&l["a"]);
+        let want = if d.abs() <= 0.15 {
+            0
+        } else {
+            d.signum() as i64
+        };
+        assert_eq!(l["answer"].as_i64().unwrap(), want, "{l}");
+        assert_eq!(l["annotator"], "auto:traction");
+        seen[(want + 1) as usize] = true;
+    }
+    assert_eq!(seen, [true; 3]);
+    // An ordinary labels file; the same inputs give the same bytes.
+    ok(&["validate", s(&out), "--images", s(&root)]);
+    let again = t.path().join("again.json");
+    let mut args2 = args;
+    args2[6] = s(&again);
+    ok(&args2);
+    assert_eq!(std::fs::read(&again).unwrap(), std::fs::read(&out).unwrap());
+
+    // A frame without a path is named and gets no pairs; a missing traction image stops it,
+    // named, unless skipped.
+    image::GrayImage::new(24, 16)
+        .save(root.join("path/00001.png"))
+        .unwrap();
+    std::fs::remove_file(root.join("mu/00002.png")).unwrap();
+    let bad = t.path().join("bad.json");
+    let e = fails(&[
+        "autolabel",
+        "--images",
+        s(&root),
+        "--traction",
+        s(&index),
+        "-o",
+        s(&bad),
+    ]);
+    assert!(
+        e.contains("1 of 6 path or traction images could not be used")
+            && e.contains("mu/00002.png"),
+        "{e}"
+    );
+    assert!(!bad.exists());
+    let o = wrizz(&[
+        "autolabel",
+        "--images",
+        s(&root),
+        "--traction",
+        s(&index),
+        "-o",
+        s(&bad),
+        "--skip-unreadable",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("1 frame could not be used") && e.contains("mu/00002.png"),
+        "{e}"
+    );
+    assert!(
+        e.contains("rgb/00001.png: its path image marks no pixel; it gets no pairs"),
+        "{e}"
+    );
+    assert!(stdout(&o).contains("4 images"), "{}", stdout(&o));
+    let images: std::collections::HashSet<String> = labels_images(&bad);
+    assert!(!images.contains("rgb/00001.png") && !images.contains("rgb/00002.png"));
+}
+
+fn labels_images(path: &Path) -> std::collections::HashSet<String> {
+    labels(path)
+        .iter()
+        .flat_map(|l| [&l["a"]["image"], &l["b"]["image"]])
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn traction_and_masks_are_two_ways_and_a_wrong_mix_is_a_usage_error() {
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path();
+    let out = root.join("o.json");
+    let o = s(&out);
+    let e = common::usage_error(&["autolabel", "--images", "x", "-o", o, "--masks", "m"]);
+    assert!(e.contains("--tiers"), "{e}");
+    let e = common::usage_error(&[
+        "autolabel",
+        "--images",
+        "x",
+        "-o",
+        o,
+        "--traction",
+        "i.csv",
+        "--masks",
+        "m",
+    ]);
+    assert!(e.contains("cannot be used with"), "{e}");
+    let e = common::usage_error(&[
+        "autolabel",
+        "--images",
+        "x",
+        "-o",
+        o,
+        "--masks",
+        "m",
+        "--tiers",
+        "rugd",
+        "--equal-band",
+        "0.2",
+    ]);
+    assert!(e.contains("--equal-band"), "{e}");
+    let e = common::usage_error(&[
+        "autolabel",
+        "--images",
+        "x",
+        "-o",
+        o,
+        "--traction",
+        "i.csv",
+        "--equal-band",
+        "2",
+    ]);
+    assert!(e.contains("between 0 and 1"), "{e}");
+}

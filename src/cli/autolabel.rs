@@ -1,17 +1,23 @@
-//! `wrizz autolabel`: W-RIZZ labels from class masks and a tier map (the paper's automatic labels).
+//! `wrizz autolabel`: W-RIZZ labels from class masks and a tier map (the paper's automatic labels),
+//! or from the WayFAST dataset's traction images.
 
 use anyhow::Result;
 use std::path::PathBuf;
 
 use crate::labels::files::{check_labels_output, write_labels_file};
-use crate::labels::plan::{scan_images_with, PlanSettings};
+use crate::labels::plan::{scan_images_with, scan_listed_with, PlanSettings};
 use crate::tiers::{
     autolabel::{autolabel_scanned, MaskFailures},
     TierMap,
 };
+use crate::traction::{autolabel_traction, read_index, IndexRow, DEFAULT_EQUAL_BAND};
+use crate::train::config::ranges;
 
 /// Arguments of `wrizz autolabel`.
 #[derive(clap::Args, Debug)]
+#[command(override_usage = "\
+wrizz autolabel --images <DIR> --masks <DIR> --tiers <MAP> --output <LABELS.json> [OPTIONS]
+       wrizz autolabel --images <DIR> --traction <INDEX.csv> --output <LABELS.json> [OPTIONS]")]
 #[command(after_help = "\
 Pairs are sampled as `wrizz plan` samples them (by default one intra pair per image and one \
 cross pair per two images: 3 pairs per 2 images), never on a pixel of an ignored class, and each \
@@ -19,17 +25,41 @@ gets t by comparing the tiers of its two points (equal tiers give 0, unless the 
 within a tier). Each image's mask is the file under --masks with the same relative path and a \
 .png (or other image) extension. The output is an ordinary labels file, annotator \
 auto:<map name>: validate, merge, export and train read it. The same inputs and seed give the \
-same bytes. Map format: docs/tiers.md.")]
+same bytes. Map format: docs/tiers.md.
+
+With --traction INDEX.csv (the WayFAST dataset), --images is the dataset folder and the index \
+names each sample's colour frame, path image and traction image (columns 1, 3 and 4, after a \
+header row). Points are drawn on the driven path only, and t compares the traction μ under them: \
+0 within --equal-band, else the point with more traction is the more traversable. Annotator \
+auto:traction. docs/tiers.md has the details.")]
 pub struct Args {
-    /// Folder of images (searched recursively).
+    /// Folder of images (searched recursively); with --traction, the dataset folder the index's
+    /// paths are relative to.
     #[arg(long, value_name = "DIR")]
     pub images: PathBuf,
     /// Folder of class masks, laid out as the images are.
-    #[arg(long, value_name = "DIR")]
-    pub masks: PathBuf,
+    #[arg(long, value_name = "DIR", required_unless_present = "traction")]
+    pub masks: Option<PathBuf>,
     /// Tier map file, or a built-in map: rugd, ycor, ycor-ranked.
-    #[arg(long, value_name = "MAP")]
-    pub tiers: PathBuf,
+    #[arg(long, value_name = "MAP", required_unless_present = "traction")]
+    pub tiers: Option<PathBuf>,
+    /// Label from traction instead of masks: a WayFAST index CSV (colour frame, depth, path
+    /// image, traction image, ...), paths relative to --images.
+    #[arg(long, value_name = "INDEX.csv", conflicts_with_all = ["masks", "tiers"])]
+    pub traction: Option<PathBuf>,
+    /// With --traction: traction differences up to this (μ is 0 to 1) are labeled equal
+    /// [default: 0.1].
+    // An Option, not a default_value: clap's `requires` would not see a flag that always has
+    // one. The conflicts too: clap drops a `requires` whose target conflicts with an argument
+    // given, so `--masks M --equal-band F` would pass and ignore the band.
+    #[arg(
+        long,
+        value_name = "F",
+        value_parser = ranges::probability,
+        requires = "traction",
+        conflicts_with_all = ["masks", "tiers"]
+    )]
+    pub equal_band: Option<f64>,
     /// Labels file to write.
     #[arg(short, long, value_name = "LABELS.json")]
     pub output: PathBuf,
@@ -50,8 +80,8 @@ pub struct Args {
     #[arg(long, value_name = "F", default_value_t = 0.05)]
     pub min_separation: f64,
     /// Label the readable images when some cannot be read (corrupt, truncated, not an image),
-    /// or their masks can't be (missing, unreadable, not the image's size), naming each; without
-    /// it they stop autolabel. A mask with classes the map does not list stops it either way.
+    /// or their masks (or path and traction images) can't be (missing, unreadable, not the
+    /// image's size), naming each; without it they stop autolabel. A mask with classes the map does not list stops it either way.
     /// `wrizz autolabel` again labels them too once they are fixed.
     #[arg(long)]
     pub skip_unreadable: bool,
@@ -59,7 +89,14 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<()> {
     check_labels_output(&args.output)?;
-    let map = TierMap::open(&args.tiers)?;
+    // Before the images are read: a mistake in the map or the index should not wait for them.
+    let source = match (&args.traction, &args.masks, &args.tiers) {
+        (Some(index), _, _) => Source::Traction(read_index(index)?),
+        (None, Some(masks), Some(tiers)) => {
+            Source::Masks(masks.clone(), Box::new(TierMap::open(tiers)?))
+        }
+        _ => unreachable!("clap requires --masks and --tiers without --traction"),
+    };
     let settings = PlanSettings {
         seed: args.seed,
         intra_per_image: args.intra_per_image,
@@ -69,52 +106,76 @@ pub fn run(args: Args) -> Result<()> {
         overlap: 0.0,
         repeat: 0.0,
     };
-    // Before the images are read: a flag mistake should not wait for them.
     settings.check()?;
-    let scan = scan_images_with(&args.images, &|_| {}, &|| {})?;
+    let scan = match &source {
+        Source::Traction(rows) => {
+            let listed = rows.iter().map(|r| r.image.clone()).collect();
+            scan_listed_with(&args.images, listed, &|_| {}, &|| {})?
+        }
+        Source::Masks(..) => scan_images_with(&args.images, &|_| {}, &|| {})?,
+    };
     let images = super::plan::readable_images(
         scan,
         args.skip_unreadable,
         "label the others",
         "they get no labels (--skip-unreadable); once they are fixed, `wrizz autolabel` again labels them too",
     )?;
-    let mask_failures = if args.skip_unreadable {
+    let failures = if args.skip_unreadable {
         MaskFailures::Skip
     } else {
         MaskFailures::Stop
     };
-    let out = autolabel_scanned(
-        &args.images,
-        images,
-        &args.masks,
-        &map,
-        settings,
-        mask_failures,
-    )?;
+    let (out, from, files) = match &source {
+        Source::Masks(masks, map) => (
+            autolabel_scanned(&args.images, images, masks, map, settings, failures)?,
+            format!("tier map {}", map.name),
+            ("mask", "masks", "the masks"),
+        ),
+        Source::Traction(rows) => {
+            let band = args.equal_band.unwrap_or(DEFAULT_EQUAL_BAND);
+            (
+                autolabel_traction(&args.images, rows, images, settings, band, failures)?,
+                format!("traction (equal within {band})"),
+                ("frame", "frames", "their path and traction images"),
+            )
+        }
+    };
     if !out.skipped_masks.is_empty() {
+        let (one, many, fixed) = files;
         eprintln!(
-            "warning: {}\ntheir images get no labels (--skip-unreadable); once the masks are \
+            "warning: {}\ntheir images get no labels (--skip-unreadable); once {fixed} are \
              fixed, `wrizz autolabel` again labels them too",
             crate::images::listed_report(
                 &format!(
                     "{} could not be used:",
-                    crate::train::count(out.skipped_masks.len(), "mask", "masks")
+                    crate::train::count(out.skipped_masks.len(), one, many)
                 ),
                 &out.skipped_masks
             )
         );
     }
     for image in &out.all_ignored {
-        eprintln!("warning: the mask of {image} is all ignored classes; it gets no pairs");
+        match source {
+            Source::Masks(..) => {
+                eprintln!("warning: the mask of {image} is all ignored classes; it gets no pairs")
+            }
+            // "frame: why".
+            Source::Traction(_) => eprintln!("warning: {image}; it gets no pairs"),
+        }
     }
     write_labels_file(&args.output, &out.labels)?;
     let [worse, equal, better] = out.t_counts();
     println!(
-        "{}, {} from tier map {} (t = -1: {worse}, 0: {equal}, 1: {better})",
+        "{}, {} from {from} (t = -1: {worse}, 0: {equal}, 1: {better})",
         crate::train::count(out.images, "image", "images"),
         crate::train::count(out.labels.len(), "label", "labels"),
-        map.name
     );
     println!("wrote {}", args.output.display());
     Ok(())
+}
+
+/// Where t comes from.
+enum Source {
+    Masks(PathBuf, Box<TierMap>),
+    Traction(Vec<IndexRow>),
 }

@@ -69,7 +69,7 @@ fn csv_first_column(file: &Path, bytes: &[u8]) -> Result<Vec<(usize, String)>> {
 }
 
 /// `path` as the planner stores it: relative, `/`-separated, inside the folder.
-fn relative_path(path: &str) -> Result<String> {
+pub(crate) fn relative_path(path: &str) -> Result<String> {
     let path = path.replace('\\', "/");
     let parts: Vec<&str> = path
         .split('/')

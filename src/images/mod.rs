@@ -255,6 +255,12 @@ pub fn listed_report(heading: &str, reasons: &[String]) -> String {
 
 /// Decodes an image to 8-bit RGB. The error names the file and says why.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
+    Ok(load_dynamic(path)?.into_rgb8())
+}
+
+/// Decodes an image as stored (its channels and bit depth kept), upright. The error names the
+/// file and says why.
+pub fn load_dynamic(path: &Path) -> Result<image::DynamicImage> {
     let img = image::ImageReader::open(path)
         .with_context(|| format!("cannot open image {}", path.display()))?
         .with_guessed_format()
@@ -263,7 +269,7 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
         // As text, not as a cause: the image crate's decoding errors print their own source
         // too, so a cause chain would say it twice.
         .map_err(|e| anyhow::anyhow!("{}: corrupt or unsupported image: {e}", path.display()))?;
-    Ok(img.into_rgb8())
+    Ok(img)
 }
 
 /// Resizes RGB to exactly `width` x `height` (aspect ratio not kept) with a bilinear filter,

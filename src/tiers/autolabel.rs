@@ -12,9 +12,9 @@ use std::path::Path;
 
 use super::mask::{mask_path, read_mask, ClassRuns, UnlistedClasses};
 use super::TierMap;
-use crate::labels::format::{Answer, Ordinal, PairLabel};
+use crate::labels::format::{Answer, Endpoint, Ordinal, PairLabel};
 use crate::labels::merge::label_order;
-use crate::labels::plan::{scan_images, Plan, PlanImage, PlanSettings};
+use crate::labels::plan::{scan_images, Plan, PlanImage, PlanSettings, PointFilter};
 
 /// The `time` of every automatic label: they record no moment of labeling, and a fixed value
 /// keeps the output reproducible.
@@ -114,41 +114,28 @@ pub fn autolabel_scanned(
             Ok((im, ClassRuns::new(&mask), usable))
         })
         .collect();
-    // Every failing mask is named at once, so a large set is fixed in one pass, not one rerun
-    // per mask.
-    let (runs, failed): (Vec<_>, Vec<_>) = read.into_iter().partition(Result::is_ok);
-    let runs: Vec<_> = runs.into_iter().map(Result::unwrap).collect();
-    let (unlisted, unreadable): (Vec<_>, Vec<_>) = failed
-        .into_iter()
-        .map(Result::unwrap_err)
-        .partition(|e| e.is::<UnlistedClasses>());
+    // A map that doesn't fit its masks stops it even with --skip-unreadable: skipping would
+    // hide that they don't belong together.
+    let unlisted: Vec<String> = read
+        .iter()
+        .filter_map(|r| r.as_ref().err())
+        .filter(|e| e.is::<UnlistedClasses>())
+        .map(|e| format!("{e:#}"))
+        .collect();
     if !unlisted.is_empty() {
-        let reasons: Vec<String> = unlisted.iter().map(|e| format!("{e:#}")).collect();
         bail!(
             "{}\nuse the tier map these masks were made for, or add the classes to it",
             crate::images::listed_report(
                 &format!(
                     "{} of {total} masks use classes the tier map {} does not list:",
-                    reasons.len(),
+                    unlisted.len(),
                     map.name
                 ),
-                &reasons
+                &unlisted
             )
         );
     }
-    let skipped_masks: Vec<String> = unreadable.iter().map(|e| format!("{e:#}")).collect();
-    if !skipped_masks.is_empty() && mask_failures == MaskFailures::Stop {
-        bail!(
-            "{}\nfix or remove them, or pass --skip-unreadable to label the others",
-            crate::images::listed_report(
-                &format!(
-                    "{} of {total} masks could not be used:",
-                    skipped_masks.len()
-                ),
-                &skipped_masks
-            )
-        );
-    }
+    let (runs, skipped_masks) = usable_or_stop(read, "masks", mask_failures)?;
     let mut all_ignored = Vec::new();
     let mut plan_images = Vec::new();
     let mut by_path: HashMap<String, ClassRuns> = HashMap::new();
@@ -178,36 +165,78 @@ pub fn autolabel_scanned(
     let class_at = |image: &str, x: u32, y: u32| by_path[image].class_at(x, y);
     let allowed = |image: &str, x: u32, y: u32| map.tier(class_at(image, x, y)).is_some();
     let n_images = plan_images.len();
-    let plan = Plan::new_filtered(plan_images, settings, &allowed)?;
-    let annotator = map.annotator();
-    let mut labels: Vec<PairLabel> = plan
-        .pairs
-        .into_iter()
-        .map(|p| {
-            let t = map.compare(
-                class_at(&p.a.image, p.a.x, p.a.y),
-                class_at(&p.b.image, p.b.x, p.b.y),
-            );
-            PairLabel {
-                pair: p.id,
-                kind: p.kind,
-                a: p.a,
-                b: p.b,
-                answer: Answer::Ordinal(Ordinal::from_t(t).expect("compare gives -1, 0 or 1")),
-                annotator: annotator.clone(),
-                time: AUTO_TIME.to_string(),
-                shown_ms: 0,
-                repeat: false,
-            }
-        })
-        .collect();
-    labels.sort_by(label_order);
+    let labels = sampled_labels(
+        plan_images,
+        settings,
+        &allowed,
+        &|a, b| map.compare(class_at(&a.image, a.x, a.y), class_at(&b.image, b.x, b.y)),
+        &map.annotator(),
+    )?;
     Ok(Autolabeled {
         labels,
         images: n_images,
         all_ignored,
         skipped_masks,
     })
+}
+
+/// Splits what was read per image into the usable and the failures ("path: why" each). Every
+/// failure is named at once, so a large set is fixed in one pass, not one rerun per file; with
+/// `Stop` any failure stops it. `what` names the files in the message ("masks").
+pub(crate) fn usable_or_stop<T>(
+    read: Vec<Result<T>>,
+    what: &str,
+    failures: MaskFailures,
+) -> Result<(Vec<T>, Vec<String>)> {
+    let total = read.len();
+    let (usable, failed): (Vec<_>, Vec<_>) = read.into_iter().partition(Result::is_ok);
+    let usable: Vec<T> = usable.into_iter().map(Result::unwrap).collect();
+    let failed: Vec<String> = failed
+        .into_iter()
+        .map(|e| format!("{:#}", e.err().expect("partitioned")))
+        .collect();
+    if !failed.is_empty() && failures == MaskFailures::Stop {
+        bail!(
+            "{}\nfix or remove them, or pass --skip-unreadable to label the others",
+            crate::images::listed_report(
+                &format!("{} of {total} {what} could not be used:", failed.len()),
+                &failed
+            )
+        );
+    }
+    Ok((usable, failed))
+}
+
+/// The planner's pairs on `images` (points only where `allowed`), each answered by `compare`
+/// (t of points A and B: -1, 0 or 1), as automatic labels of `annotator`, sorted as `wrizz merge`
+/// sorts.
+pub(crate) fn sampled_labels(
+    images: Vec<PlanImage>,
+    settings: PlanSettings,
+    allowed: PointFilter,
+    compare: &(dyn Fn(&Endpoint, &Endpoint) -> i8 + Sync),
+    annotator: &str,
+) -> Result<Vec<PairLabel>> {
+    let plan = Plan::new_filtered(images, settings, allowed)?;
+    let mut labels: Vec<PairLabel> = plan
+        .pairs
+        .into_iter()
+        .map(|p| PairLabel {
+            answer: Answer::Ordinal(
+                Ordinal::from_t(compare(&p.a, &p.b)).expect("compare gives -1, 0 or 1"),
+            ),
+            pair: p.id,
+            kind: p.kind,
+            a: p.a,
+            b: p.b,
+            annotator: annotator.to_string(),
+            time: AUTO_TIME.to_string(),
+            shown_ms: 0,
+            repeat: false,
+        })
+        .collect();
+    labels.sort_by(label_order);
+    Ok(labels)
 }
 
 #[cfg(test)]
