@@ -152,6 +152,29 @@ fn replanning_after_adding_images_keeps_existing_pairs() {
     assert_eq!(Plan::load(&plan_path).unwrap().settings.seed, 6);
 }
 
+/// `wrizz plan ROOT/images -o plan.json` after `wrizz plan ROOT -o plan.json` once extended the
+/// plan with the same frames under other relative paths, each old image "missing".
+#[test]
+fn extending_from_another_folder_is_refused_and_the_same_folder_spelt_otherwise_is_not() {
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path().join("root");
+    write_pngs(&root.join("images"), 4, 32, 32);
+    let plan_path = t.path().join("plan.json");
+    ok(&["plan", s(&root), "-o", s(&plan_path)]);
+    let held = std::fs::read(&plan_path).unwrap();
+    let err = fails(&["plan", s(&root.join("images")), "-o", s(&plan_path)]);
+    assert!(
+        err.contains("was planned on the images in")
+            && err.contains("root/images")
+            && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&plan_path).unwrap(), held);
+    // The same folder by another path extends it (no new images: nothing added).
+    let out = ok_in(t.path(), &["plan", "./root/", "-o", "plan.json"]);
+    assert!(out.contains("kept 6 pairs, 0 new images"), "{out}");
+}
+
 #[test]
 fn bad_input_is_one_clear_error() {
     let t = tempfile::tempdir().unwrap();
@@ -279,6 +302,9 @@ fn an_image_list_plans_only_the_frames_it_names() {
             "rgb/img03.png"
         ]
     );
+    // `wrizz label` takes the list with a folder; a plan holds only its images already.
+    let e = usage_error(&["label", s(&out), "-n", "ann", "--image-list", s(&csv)]);
+    assert!(e.contains("--image-list picks images of a folder"), "{e}");
     // Without the list, the depth and traction images would be planned too.
     let all = t.path().join("all.json");
     let said = ok(&["plan", s(&root), "-o", s(&all)]);

@@ -58,17 +58,21 @@ pub fn run(args: Args) -> Result<()> {
     check_output(&args.output, FileKind::Csv)?;
     crate::fsio::write_atomic(&args.output, &bytes)?;
     println!(
-        "wrote {} labels in {} rows to {} ({} full rows of 3, {} partial rows)",
-        r.labels,
-        r.rows,
+        "wrote {} in {} to {} ({} of 3, {})",
+        crate::train::count(r.labels, "label", "labels"),
+        crate::train::count(r.rows, "row", "rows"),
         args.output.display(),
-        r.full_rows,
-        r.partial_rows
+        crate::train::count(r.full_rows, "full row", "full rows"),
+        crate::train::count(r.partial_rows, "partial row", "partial rows")
     );
     if r.partial_rows > 0 {
         println!(
-            "note: {} rows hold fewer than 3 labels: labels without an intra/cross partner got rows of their own",
-            r.partial_rows
+            "note: {} fewer than 3 labels: labels without an intra/cross partner got rows of their own",
+            if r.partial_rows == 1 {
+                "1 row holds".to_string()
+            } else {
+                format!("{} rows hold", r.partial_rows)
+            }
         );
     }
     if r.skipped_not_written > 0 {

@@ -77,8 +77,8 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     println!(
-        "wrote {} labels to {}",
-        merged.labels.len(),
+        "wrote {} to {}",
+        crate::train::count(merged.labels.len(), "label", "labels"),
         args.output.display()
     );
     Ok(())

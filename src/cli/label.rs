@@ -35,6 +35,12 @@ pub struct Args {
     #[arg(long)]
     pub images: Option<PathBuf>,
 
+    /// With a folder INPUT: label only the images FILE lists, one path per line relative to
+    /// INPUT, or a .csv's first column after a header row (the WayFAST dataset's index). The same
+    /// list always gives the same pairs.
+    #[arg(long, value_name = "FILE")]
+    pub image_list: Option<PathBuf>,
+
     /// How images are drawn. auto (the default): half-blocks inside tmux/screen (graphics
     /// there need passthrough and break on re-attach), elsewhere a terminal query of at most
     /// 200 ms and full-resolution kitty, sixel or iTerm2 images if the terminal speaks one,
@@ -58,13 +64,22 @@ pub struct Args {
 /// Pairs `label --model` adds to a finished plan: about ten minutes at a few seconds a pair.
 pub const DEFAULT_ROUND: usize = 200;
 
-/// The default plan of a folder given to `label` directly. Unreadable images stop it, all named,
-/// with the way to label the rest.
-fn plan_on_the_fly(dir: &Path) -> Result<Plan> {
-    let scan = crate::labels::plan::scan_images_with(dir, &|_| {}, &|| {})?;
+/// The default plan of a folder given to `label` directly (of the images `image_list` names,
+/// when given). Unreadable images stop it, all named, with the way to label the rest.
+fn plan_on_the_fly(dir: &Path, image_list: Option<&Path>) -> Result<Plan> {
+    let scan = match image_list {
+        Some(file) => crate::labels::plan::scan_listed_with(
+            dir,
+            crate::images::list::read_image_list(file)?,
+            &|_| {},
+            &|| {},
+        )?,
+        None => crate::labels::plan::scan_images_with(dir, &|_| {}, &|| {})?,
+    };
     if !scan.unreadable.is_empty() {
+        let list = image_list.map_or(String::new(), |f| format!(" --image-list {}", f.display()));
         bail!(
-            "{}\nfix or remove them, or plan the others with `wrizz plan {} -o plan.json --skip-unreadable` and label plan.json",
+            "{}\nfix or remove them, or plan the others with `wrizz plan {}{list} -o plan.json --skip-unreadable` and label plan.json",
             crate::images::unreadable_report(&scan.unreadable, scan.total()),
             dir.display()
         );
@@ -130,8 +145,18 @@ pub fn run(args: Args) -> Result<()> {
             args.input.display()
         );
     }
+    if args.image_list.is_some() && !args.input.is_dir() {
+        crate::bail_usage!(
+            "--image-list picks images of a folder, and {} is not one; a plan made with `wrizz \
+             plan DIR --image-list FILE` holds only the listed images already: drop --image-list",
+            args.input.display()
+        );
+    }
     let (plan, default_root) = if args.input.is_dir() {
-        (plan_on_the_fly(&args.input)?, args.input.clone())
+        (
+            plan_on_the_fly(&args.input, args.image_list.as_deref())?,
+            args.input.clone(),
+        )
     } else if args.input.is_file() && looks_like_image(&args.input) {
         bail!(
             "{} is an image, not a plan: give its folder to label the images there \
@@ -212,7 +237,8 @@ fn next_round_if_done(
     let left = pairs_left(&plan.pairs, &args.shard_dir, &args.annotator)?;
     if left > 0 {
         eprintln!(
-            "{left} pairs of the plan are still to label; the next active round comes after them"
+            "{} of the plan still to label; the next active round comes after them",
+            crate::train::count(left, "pair", "pairs")
         );
         return Ok(plan);
     }
@@ -237,7 +263,8 @@ fn next_round_if_done(
     plan.check()?;
     plan.save(&args.input)?;
     eprintln!(
-        "the plan was done: added an active round of {added} pairs to {} (from {})",
+        "the plan was done: added an active round of {} to {} (from {})",
+        crate::train::count(added, "pair", "pairs"),
         args.input.display(),
         model.display()
     );
@@ -255,6 +282,7 @@ mod tests {
             annotator: "ann".into(),
             shard_dir: shards.to_path_buf(),
             images: None,
+            image_list: None,
             graphics: Graphics::Halfblocks,
             model: Some(model.to_path_buf()),
             budget: 9,
@@ -322,12 +350,42 @@ mod tests {
 mod checks {
     use super::*;
 
+    #[test]
+    fn a_folder_with_an_image_list_plans_only_the_listed_images() {
+        let t = tempfile::tempdir().unwrap();
+        let dir = t.path().join("wayfast");
+        for sub in ["rgb", "depth"] {
+            std::fs::create_dir_all(dir.join(sub)).unwrap();
+            for i in 0..3 {
+                image::RgbImage::from_pixel(16, 12, image::Rgb([i * 40, 9, 9]))
+                    .save(dir.join(format!("{sub}/{i}.png")))
+                    .unwrap();
+            }
+        }
+        let list = t.path().join("index.csv");
+        std::fs::write(&list, "color,depth\nrgb/0.png,depth/0.png\nrgb/2.png,depth/2.png\n")
+            .unwrap();
+        let plan = plan_on_the_fly(&dir, Some(&list)).unwrap();
+        let images: Vec<&str> = plan.images.iter().map(|i| i.path.as_str()).collect();
+        assert_eq!(images, ["rgb/0.png", "rgb/2.png"]);
+        // The same list gives the same pairs, so a session resumes; without it, all six images.
+        assert_eq!(plan, plan_on_the_fly(&dir, Some(&list)).unwrap());
+        assert_eq!(plan_on_the_fly(&dir, None).unwrap().images.len(), 6);
+        std::fs::write(&list, "color\nrgb/0.png\nrgb/gone.png\n").unwrap();
+        let e = format!("{:#}", plan_on_the_fly(&dir, Some(&list)).unwrap_err());
+        assert!(
+            e.contains("gone.png") && e.contains("--image-list") && e.contains("--skip-unreadable"),
+            "{e}"
+        );
+    }
+
     fn args(model: Option<&str>) -> Args {
         Args {
             input: PathBuf::from("work/plan.json"),
             annotator: "ann".into(),
             shard_dir: PathBuf::from("labels"),
             images: None,
+            image_list: None,
             graphics: Graphics::Halfblocks,
             model: model.map(PathBuf::from),
             budget: DEFAULT_ROUND,

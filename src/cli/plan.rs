@@ -206,6 +206,7 @@ pub fn run(args: Args) -> Result<()> {
         None => None,
     };
     if let (Some(old), Some(p)) = (&old, &base) {
+        check_same_images_dir(old, p, &args.images)?;
         // A round's --seed seeds the round, not the plan.
         let clashes = args.clashes(&old.settings, args.select.is_none());
         if !clashes.is_empty() {
@@ -253,10 +254,11 @@ pub fn run(args: Args) -> Result<()> {
             let kept = old.pairs.len();
             let (plan, report) = old.extend(images)?;
             println!(
-                "extending {}: kept {kept} pairs, {} new images, {} new pairs",
+                "extending {}: kept {}, {} new, {} new",
                 p.display(),
-                report.new_images.len(),
-                report.new_pairs
+                crate::train::count(kept, "pair", "pairs"),
+                crate::train::count(report.new_images.len(), "image", "images"),
+                crate::train::count(report.new_pairs, "pair", "pairs")
             );
             warn_about(&report, &args.images);
             plan
@@ -264,6 +266,32 @@ pub fn run(args: Args) -> Result<()> {
         _ => Plan::new(images, args.settings())?,
     };
     save_and_summarise(&mut plan, &args.images, &args.output)
+}
+
+/// Extending `old` (saved at `path`) from another folder than the one it was planned on would
+/// mix image paths relative to two folders, and its old images would look missing. A folder
+/// that no longer exists is not compared: the images may have moved without the plan.
+fn check_same_images_dir(old: &Plan, path: &Path, images: &Path) -> Result<()> {
+    let Some(planned) = old.images_dir_from(path) else {
+        return Ok(());
+    };
+    let (Ok(was), Ok(now)) = (
+        std::fs::canonicalize(&planned),
+        std::fs::canonicalize(images),
+    ) else {
+        return Ok(());
+    };
+    if was != now {
+        bail!(
+            "{} was planned on the images in {}, not {}; extending it would mix paths relative \
+             to two folders. Give {} again, write a new plan with another -o, or pass --overwrite",
+            path.display(),
+            planned.display(),
+            images.display(),
+            planned.display()
+        );
+    }
+    Ok(())
 }
 
 /// The images of `scan` to work on. Unreadable ones stop the command, all named, unless
@@ -313,8 +341,8 @@ fn save_and_summarise(plan: &mut Plan, images: &Path, output: &Path) -> Result<(
     );
     if plan.repeat_count() > 0 {
         println!(
-            "{} pairs marked repeat (shown again to the same annotator)",
-            plan.repeat_count()
+            "{} marked repeat (shown again to the same annotator)",
+            crate::train::count(plan.repeat_count(), "pair", "pairs")
         );
     }
     println!("wrote {}", output.display());
@@ -330,25 +358,29 @@ fn check_round_flags(args: &Args, select: Select) -> Result<()> {
              draws every pair at random already: drop it, or use --select active"
         );
     }
+    // The command line first, so a wrong one is a usage error in every build.
+    match (select, &args.model) {
+        (Select::Active, None) => crate::bail_usage!(
+            "--select active needs --model RUN, a run directory from `wrizz train` on the labels \
+             so far; for a first round, before any model exists, use --select random"
+        ),
+        (Select::Random, Some(_)) => crate::bail_usage!(
+            "--model is only used by --select active; drop it, or use --select active"
+        ),
+        _ => {}
+    }
     if select == Select::Active && !cfg!(feature = "train") {
         bail!(
             "--select active runs the model, and {}; --select random works in this build",
             super::train::NO_TRAIN_FEATURE
         );
     }
-    match (select, &args.model) {
-        (Select::Active, None) => Err(crate::usage(
-            "--select active needs --model RUN, a run directory from `wrizz train` on the labels \
-             so far; for a first round, before any model exists, use --select random",
-        )),
-        (Select::Active, Some(m)) if !m.exists() => bail!(
+    match &args.model {
+        Some(m) if !m.exists() => bail!(
             "--model {}: no such run directory or checkpoint (give a run directory from \
              `wrizz train`, or its best.safetensors)",
             m.display()
         ),
-        (Select::Random, Some(_)) => Err(crate::usage(
-            "--model is only used by --select active; drop it, or use --select active",
-        )),
         _ => Ok(()),
     }
 }
@@ -403,17 +435,21 @@ fn run_round(
     };
     let (intra, cross) = kinds(&round);
     let what = format!(
-        "{} round of {} pairs ({intra} intra, {cross} cross)",
+        "{} round of {} ({intra} intra, {cross} cross)",
         match select {
             Select::Active => "an active",
             Select::Random => "a random",
         },
-        intra + cross
+        crate::train::count(intra + cross, "pair", "pairs")
     );
     plan.pairs.extend(round);
     plan.check()?;
     match base {
-        Some(p) => println!("extending {}: kept {kept} pairs, added {what}", p.display()),
+        Some(p) => println!(
+            "extending {}: kept {}, added {what}",
+            p.display(),
+            crate::train::count(kept, "pair", "pairs")
+        ),
         None => println!("a new plan with {what}"),
     }
     save_and_summarise(&mut plan, &args.images, &args.output)

@@ -82,8 +82,8 @@ pub fn run(args: Args) -> Result<()> {
     };
     let skips = labels.iter().filter(|l| l.answer == Answer::Skip).count();
     println!(
-        "{} labels by {} (t = -1: {}, 0: {}, 1: {}, skip: {skips}), {:.0} s of simulated answering",
-        labels.len(),
+        "{} by {} (t = -1: {}, 0: {}, 1: {}, skip: {skips}), {:.0} s of simulated answering",
+        crate::train::count(labels.len(), "label", "labels"),
         who.name(),
         count(Ordinal::AMore),
         count(Ordinal::Equal),

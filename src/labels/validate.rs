@@ -283,7 +283,10 @@ fn check_file(path: &Path) -> Checked {
                 all.extend(file.set_aside);
                 add_labels(&mut out, Ok(all));
                 if aside > 0 {
-                    out.what = format!("{kept} labels, {aside} set aside");
+                    out.what = format!(
+                        "{}, {aside} set aside",
+                        crate::train::count(kept, "label", "labels")
+                    );
                 }
             }
             Err(e) => add_labels(&mut out, Err(e)),
@@ -296,7 +299,7 @@ fn check_file(path: &Path) -> Checked {
 fn add_labels(out: &mut Checked, labels: Result<Vec<PairLabel>>) {
     match labels {
         Ok(labels) => {
-            out.what = format!("{} labels", labels.len());
+            out.what = crate::train::count(labels.len(), "label", "labels");
             for l in &labels {
                 for e in [&l.a, &l.b] {
                     *out.claims.entry(e.into()).or_default() += 1;

@@ -42,10 +42,12 @@ pub fn draw(state: &State, frame: &mut Frame) {
         Some(s) => draw_pair(state, s, frame, &lay),
         None => {
             let text = match state.held_elsewhere() {
+                0 if state.total == 1 => "The pair is done. [ reviews this session's labels, u undoes the last, q quits.".to_string(),
                 0 => format!(
                     "All {} pairs are done. [ reviews this session's labels, u undoes the last, q quits.",
                     state.total
                 ),
+                1 => "1 pair left, held by another session: it comes here if that session quits without it. q quits.".to_string(),
                 n => format!(
                     "{n} pairs left, held by other sessions: they come here if a session quits without them. q quits."
                 ),

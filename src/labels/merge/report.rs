@@ -87,7 +87,10 @@ pub fn render_summary(s: &Summary) -> String {
         s.conflicts,
         policy_name(s.policy),
         if s.dropped > 0 {
-            format!(", {} labels dropped", s.dropped)
+            format!(
+                ", {} dropped",
+                crate::train::count(s.dropped, "label", "labels")
+            )
         } else {
             String::new()
         }
