@@ -219,7 +219,8 @@ pub fn compare(mu_a: u16, mu_b: u16, equal_band: f64) -> i8 {
 /// Labels for the colour frames `scanned` (already read, from `rows`' colour column) of the
 /// dataset folder `root`. `Autolabeled::all_ignored` names the frames whose path is empty or
 /// too small, and `skipped_masks` (with `MaskFailures::Skip`) those whose path or traction
-/// image could not be used.
+/// image could not be used. Calls `tick()` after each frame's images are read (for a progress
+/// bar).
 pub fn autolabel_traction(
     root: &Path,
     rows: &[IndexRow],
@@ -227,6 +228,7 @@ pub fn autolabel_traction(
     settings: PlanSettings,
     equal_band: f64,
     failures: MaskFailures,
+    tick: &(dyn Fn() + Sync),
 ) -> Result<Autolabeled> {
     settings.check()?;
     if !(0.0..=1.0).contains(&equal_band) {
@@ -244,8 +246,9 @@ pub fn autolabel_traction(
                 &crate::images::resolve(root, &row.traction),
                 im.w,
                 im.h,
-            )?;
-            Ok((im, traction))
+            );
+            tick();
+            Ok((im, traction?))
         })
         .collect();
     let (read, skipped) = usable_or_stop(read, "path or traction images", failures)?;
@@ -369,6 +372,7 @@ mod tests {
             s,
             0.1,
             MaskFailures::Stop,
+            &|| {},
         )
         .unwrap();
         assert_eq!(out.images, 6);
@@ -412,6 +416,7 @@ mod tests {
                 PlanSettings::default(),
                 0.1,
                 failures,
+                &|| {},
             )
         };
         let out = run(MaskFailures::Stop).unwrap();
@@ -469,6 +474,7 @@ mod tests {
             PlanSettings::default(),
             0.1,
             MaskFailures::Stop,
+            &|| {},
         )
         .unwrap();
         assert_eq!(out.images, 1);

@@ -107,13 +107,16 @@ pub fn run(args: Args) -> Result<()> {
         repeat: 0.0,
     };
     settings.check()?;
+    let bar = crate::cli::progress::bar("reading images");
+    let (found, tick) = (|n| bar.set_length(n as u64), || bar.inc(1));
     let scan = match &source {
         Source::Traction(rows) => {
             let listed = rows.iter().map(|r| r.image.clone()).collect();
-            scan_listed_with(&args.images, listed, &|_| {}, &|| {})?
+            scan_listed_with(&args.images, listed, &found, &tick)?
         }
-        Source::Masks(..) => scan_images_with(&args.images, &|_| {}, &|| {})?,
+        Source::Masks(..) => scan_images_with(&args.images, &found, &tick)?,
     };
+    bar.finish_and_clear();
     let images = super::plan::readable_images(
         scan,
         args.skip_unreadable,
@@ -125,21 +128,28 @@ pub fn run(args: Args) -> Result<()> {
     } else {
         MaskFailures::Stop
     };
+    let bar = crate::cli::progress::bar(match source {
+        Source::Masks(..) => "reading masks",
+        Source::Traction(_) => "reading path and traction images",
+    });
+    bar.set_length(images.len() as u64);
+    let tick = || bar.inc(1);
     let (out, from, files) = match &source {
         Source::Masks(masks, map) => (
-            autolabel_scanned(&args.images, images, masks, map, settings, failures)?,
+            autolabel_scanned(&args.images, images, masks, map, settings, failures, &tick)?,
             format!("tier map {}", map.name),
             ("mask", "masks", "the masks"),
         ),
         Source::Traction(rows) => {
             let band = args.equal_band.unwrap_or(DEFAULT_EQUAL_BAND);
             (
-                autolabel_traction(&args.images, rows, images, settings, band, failures)?,
+                autolabel_traction(&args.images, rows, images, settings, band, failures, &tick)?,
                 format!("traction (equal within {band})"),
                 ("frame", "frames", "their path and traction images"),
             )
         }
     };
+    bar.finish_and_clear();
     if !out.skipped_masks.is_empty() {
         let (one, many, fixed) = files;
         eprintln!(

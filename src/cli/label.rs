@@ -363,8 +363,11 @@ mod checks {
             }
         }
         let list = t.path().join("index.csv");
-        std::fs::write(&list, "color,depth\nrgb/0.png,depth/0.png\nrgb/2.png,depth/2.png\n")
-            .unwrap();
+        std::fs::write(
+            &list,
+            "color,depth\nrgb/0.png,depth/0.png\nrgb/2.png,depth/2.png\n",
+        )
+        .unwrap();
         let plan = plan_on_the_fly(&dir, Some(&list)).unwrap();
         let images: Vec<&str> = plan.images.iter().map(|i| i.path.as_str()).collect();
         assert_eq!(images, ["rgb/0.png", "rgb/2.png"]);

@@ -1,10 +1,12 @@
 //! Progress bars for long commands; hidden when stderr is not a terminal (scripts, tests).
 
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressFinish, ProgressStyle};
 
-/// A bar with a message and a count; its length is set once known.
+/// A bar with a message and a count; its length is set once known. Dropped unfinished (an
+/// error returned mid-way), it clears itself, so the error is not printed after a stale bar.
 pub fn bar(message: &'static str) -> ProgressBar {
-    let bar = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr());
+    let bar = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr())
+        .with_finish(ProgressFinish::AndClear);
     bar.set_style(
         ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} ({eta})").expect("valid template"),
     );

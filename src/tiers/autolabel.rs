@@ -75,11 +75,13 @@ pub fn autolabel(
         map,
         settings,
         MaskFailures::Stop,
+        &|| {},
     )
 }
 
 /// As `autolabel`, on `scanned`, the images of `images` already read (`wrizz autolabel
 /// --skip-unreadable` leaves out those that could not be, and those whose masks can't be read).
+/// Calls `tick()` after each mask is read (for a progress bar).
 pub fn autolabel_scanned(
     images: &Path,
     scanned: Vec<PlanImage>,
@@ -87,6 +89,7 @@ pub fn autolabel_scanned(
     map: &TierMap,
     settings: PlanSettings,
     mask_failures: MaskFailures,
+    tick: &(dyn Fn() + Sync),
 ) -> Result<Autolabeled> {
     settings.check()?;
     let total = scanned.len();
@@ -94,7 +97,9 @@ pub fn autolabel_scanned(
         .into_par_iter()
         .map(|im| {
             let path = mask_path(masks, &im.path)?;
-            let mask = read_mask(map, &path)?;
+            let mask = read_mask(map, &path);
+            tick();
+            let mask = mask?;
             if (mask.w, mask.h) != (im.w, im.h) {
                 bail!(
                     "{}: the mask is {}x{} but its image {} is {}x{}",
