@@ -6,7 +6,9 @@
 //! `DIR/traversability/scene_NNNN.png`, an 8-bit grayscale PNG of the same size whose value v
 //! means traversability v / 255 (0 = impassable, 255 = best); `DIR/masks/scene_NNNN.png`, an
 //! 8-bit grey class mask (value = the material's position in `MATERIALS`); and `DIR/tiers.json`,
-//! the tier map of those masks, so `wrizz autolabel` runs on synth output.
+//! the tier map of those masks, so `wrizz autolabel` runs on synth output. `write_wayfast` adds
+//! the WayFAST dataset's layout (a driven path, traction along it, an index) for
+//! `wrizz autolabel --traction`.
 
 use anyhow::{Context, Result};
 use image::{GrayImage, Luma, Rgb, RgbImage};
@@ -428,6 +430,64 @@ pub fn tier_map() -> crate::tiers::TierMapFile {
     }
 }
 
+/// The index `write_wayfast` writes.
+pub const WAYFAST_INDEX_FILE: &str = "index.csv";
+
+/// The driven path of a `w` x `h` WayFAST-style map: a trapezoid ahead of the robot, from the
+/// bottom row (40% of the width, centred) up to 60% of the height (10% wide). It is the same in
+/// every scene and crosses whatever lies there: a robot that drove it, obstacles included.
+pub fn driven_path(w: u32, h: u32, x: u32, y: u32) -> bool {
+    let (w, h, x, y) = (w as f64, h as f64, x as f64, y as f64);
+    let top = 0.6 * h;
+    if y < top {
+        return false;
+    }
+    let along = ((y - top) / (h - 1.0 - top).max(1.0)).clamp(0.0, 1.0);
+    let half = (0.05 + 0.15 * along) * w;
+    (x + 0.5 - w / 2.0).abs() <= half
+}
+
+/// WayFAST's layout over the scenes `write_dataset` wrote in `dir`: `DIR/path/scene_NNNN.png`
+/// (255 on `driven_path`, else 0) and `DIR/mu/scene_NNNN.png` (the traversability map as
+/// traction: the mean of each 2x2 block), both at half size as network-size label images are,
+/// and `DIR/index.csv` naming each scene's colour frame, path and traction images. The depth and
+/// ν columns are left empty: wrizz reads neither. Returns the index.
+pub fn write_wayfast(dir: &Path, count: u64) -> Result<PathBuf> {
+    use rayon::prelude::*;
+    let (paths, mus) = (dir.join("path"), dir.join("mu"));
+    for d in [&paths, &mus] {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    (0..count).into_par_iter().try_for_each(|i| -> Result<()> {
+        let name = scene_name(i);
+        let gt = image::open(dir.join("traversability").join(&name))
+            .with_context(|| format!("reading the scene's traversability {name}"))?
+            .into_luma8();
+        let (w, h) = ((gt.width() / 2).max(1), (gt.height() / 2).max(1));
+        let path = GrayImage::from_fn(w, h, |x, y| Luma([255 * driven_path(w, h, x, y) as u8]));
+        let mu = GrayImage::from_fn(w, h, |x, y| {
+            let at = |dx: u32, dy: u32| {
+                let (sx, sy) = (
+                    (2 * x + dx).min(gt.width() - 1),
+                    (2 * y + dy).min(gt.height() - 1),
+                );
+                gt.get_pixel(sx, sy)[0] as u32
+            };
+            Luma([((at(0, 0) + at(1, 0) + at(0, 1) + at(1, 1) + 2) / 4) as u8])
+        });
+        save_png_atomic(&paths.join(&name), |p| path.save(p))?;
+        save_png_atomic(&mus.join(&name), |p| mu.save(p))
+    })?;
+    let mut index = String::from("image,depth,path,mu,nu\n");
+    for i in 0..count {
+        let name = scene_name(i);
+        index += &format!("images/{name},,path/{name},mu/{name},\n");
+    }
+    let file = dir.join(WAYFAST_INDEX_FILE);
+    crate::fsio::write_atomic(&file, index.as_bytes())?;
+    Ok(file)
+}
+
 fn save_png_atomic(path: &Path, save: impl FnOnce(&Path) -> image::ImageResult<()>) -> Result<()> {
     crate::fsio::write_atomic_with(path, |tmp| {
         save(tmp).with_context(|| format!("writing {}", tmp.display()))
@@ -453,6 +513,56 @@ pub fn load_traversability(path: &Path) -> Result<(u32, u32, Vec<f32>)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_wayfast_layout_is_a_path_ahead_and_the_traversability_as_traction() {
+        // By hand at 20x10: the path starts at row 6 (0.6 h); there it is 10% of the width
+        // each side of the centre (x + 0.5 within 1 of 10: columns 9 and 10), and on the
+        // bottom row 0.2 w = 4 (columns 6 to 13).
+        let on = |y| {
+            (0..20)
+                .filter(|&x| driven_path(20, 10, x, y))
+                .collect::<Vec<u32>>()
+        };
+        assert!(on(5).is_empty());
+        assert_eq!(on(6), [9, 10]);
+        assert_eq!(on(9), (6..14).collect::<Vec<_>>());
+
+        let dir = tempfile::tempdir().unwrap();
+        write_dataset(dir.path(), 2, 40, 24, 3).unwrap();
+        let index = write_wayfast(dir.path(), 2).unwrap();
+        let rows = crate::traction::read_index(&index).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert_eq!(
+            (
+                rows[1].image.as_str(),
+                rows[1].path.as_str(),
+                rows[1].traction.as_str()
+            ),
+            (
+                "images/scene_0001.png",
+                "path/scene_0001.png",
+                "mu/scene_0001.png"
+            )
+        );
+        let gt = image::open(dir.path().join("traversability/scene_0001.png"))
+            .unwrap()
+            .into_luma8();
+        let mu = image::open(dir.path().join("mu/scene_0001.png"))
+            .unwrap()
+            .into_luma8();
+        let path = image::open(dir.path().join("path/scene_0001.png"))
+            .unwrap()
+            .into_luma8();
+        assert_eq!((mu.dimensions(), path.dimensions()), ((20, 12), (20, 12)));
+        let block: u32 = [(6, 8), (7, 8), (6, 9), (7, 9)]
+            .iter()
+            .map(|&(x, y)| gt.get_pixel(x, y)[0] as u32)
+            .sum();
+        assert_eq!(mu.get_pixel(3, 4)[0] as u32, (block + 2) / 4);
+        assert_eq!(path.get_pixel(10, 11)[0], 255);
+        assert_eq!(path.get_pixel(0, 11)[0], 0);
+    }
 
     #[test]
     fn scenes_are_deterministic_and_seed_dependent() {

@@ -583,41 +583,7 @@ fn wayfast_traction_labels_lie_on_the_path_and_follow_its_traction() {
     );
     let labels = labels(&out);
     assert_eq!(labels.len(), 6 * 8 + 3);
-    // μ under a point, from the files: the map pixel under the frame pixel's centre.
-    let mu = |e: &serde_json::Value| {
-        let image = e["image"].as_str().unwrap();
-        assert!(
-            image.starts_with("rgb/"),
-            "{image}: only colour frames are labeled"
-        );
-        let (x, y) = (
-            e["x"].as_u64().unwrap() as u32,
-            e["y"].as_u64().unwrap() as u32,
-        );
-        let name = &image["rgb/".len()..];
-        let on_path = image::open(root.join("path").join(name))
-            .unwrap()
-            .to_luma8();
-        assert_eq!(
-            on_path.get_pixel(x / 2, y / 2)[0],
-            255,
-            "{e} is off the path"
-        );
-        let traction = image::open(root.join("mu").join(name)).unwrap().to_luma8();
-        traction.get_pixel(x / 2, y / 2)[0] as f64 / 255.0
-    };
-    let mut seen = [false; 3];
-    for l in &labels {
-        let d = mu(&l["b"]) - mu(&l["a"]);
-        let want = if d.abs() <= 0.15 {
-            0
-        } else {
-            d.signum() as i64
-        };
-        assert_eq!(l["answer"].as_i64().unwrap(), want, "{l}");
-        assert_eq!(l["annotator"], "auto:traction");
-        seen[(want + 1) as usize] = true;
-    }
+    let seen = check_against_traction(&labels, &root, "rgb/", 0.15);
     assert_eq!(seen, [true; 3]);
     // An ordinary labels file; the same inputs give the same bytes.
     ok(&["validate", s(&out), "--images", s(&root)]);
@@ -672,6 +638,86 @@ fn wayfast_traction_labels_lie_on_the_path_and_follow_its_traction() {
     assert!(stdout(&o).contains("4 images"), "{}", stdout(&o));
     let images: std::collections::HashSet<String> = labels_images(&bad);
     assert!(!images.contains("rgb/00001.png") && !images.contains("rgb/00002.png"));
+}
+
+/// Every label's points lie on the path and its t compares the traction under them (μ from the
+/// files, at the map pixel under the frame pixel's centre; the maps are half the frames' size),
+/// equal within `band`. Colour frames are under `frames` ("rgb/"), their maps under path/ and
+/// mu/ with the same names. Returns which of t = -1, 0, 1 occurred.
+fn check_against_traction(
+    labels: &[serde_json::Value],
+    root: &Path,
+    frames: &str,
+    band: f64,
+) -> [bool; 3] {
+    let mu = |e: &serde_json::Value| {
+        let image = e["image"].as_str().unwrap();
+        let name = image
+            .strip_prefix(frames)
+            .unwrap_or_else(|| panic!("{image}: only colour frames are labeled"));
+        let (x, y) = (
+            e["x"].as_u64().unwrap() as u32,
+            e["y"].as_u64().unwrap() as u32,
+        );
+        let on_path = image::open(root.join("path").join(name))
+            .unwrap()
+            .to_luma8();
+        assert_eq!(
+            on_path.get_pixel(x / 2, y / 2)[0],
+            255,
+            "{e} is off the path"
+        );
+        let traction = image::open(root.join("mu").join(name)).unwrap().to_luma8();
+        traction.get_pixel(x / 2, y / 2)[0] as f64 / 255.0
+    };
+    let mut seen = [false; 3];
+    for l in labels {
+        let d = mu(&l["b"]) - mu(&l["a"]);
+        let want = if d.abs() <= band {
+            0
+        } else {
+            d.signum() as i64
+        };
+        assert_eq!(l["answer"].as_i64().unwrap(), want, "{l}");
+        assert_eq!(l["annotator"], "auto:traction");
+        seen[(want + 1) as usize] = true;
+    }
+    seen
+}
+
+#[test]
+fn synth_writes_a_wayfast_layout_that_autolabels_from_traction() {
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path().join("scenes");
+    let said = ok(&[
+        "synth",
+        "-o",
+        s(&root),
+        "--count",
+        "4",
+        "--size",
+        "64x40",
+        "--wayfast",
+    ]);
+    assert!(
+        said.contains("WayFAST layout") && said.contains("index.csv"),
+        "{said}"
+    );
+    let out = t.path().join("traction.json");
+    let said = ok(&[
+        "autolabel",
+        "--images",
+        s(&root),
+        "--traction",
+        s(&root.join("index.csv")),
+        "-o",
+        s(&out),
+        "--intra-per-image",
+        "10",
+    ]);
+    assert!(said.contains("4 images, 42 labels from traction"), "{said}");
+    check_against_traction(&labels(&out), &root, "images/", 0.1);
+    ok(&["validate", s(&out), "--images", s(&root)]);
 }
 
 fn labels_images(path: &Path) -> std::collections::HashSet<String> {

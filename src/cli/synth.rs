@@ -5,7 +5,7 @@ use std::path::PathBuf;
 /// Arguments of `wrizz synth`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Writes DIR/images/scene_NNNN.png; DIR/traversability/scene_NNNN.png, an 8-bit grayscale map of the same size where value/255 is the ground-truth traversability (0 impassable, 255 best); DIR/masks/scene_NNNN.png, an 8-bit grey class mask (value = material); and DIR/tiers.json, their tier map, for `wrizz autolabel --tiers DIR/tiers.json`. DIR must be new or empty: a folder that already holds files is refused, so two scene sets never mix."
+    after_help = "Writes DIR/images/scene_NNNN.png; DIR/traversability/scene_NNNN.png, an 8-bit grayscale map of the same size where value/255 is the ground-truth traversability (0 impassable, 255 best); DIR/masks/scene_NNNN.png, an 8-bit grey class mask (value = material); and DIR/tiers.json, their tier map, for `wrizz autolabel --tiers DIR/tiers.json`. With --wayfast, also DIR/path/ and DIR/mu/ (a driven path ahead of the robot and the traversability as traction, at half size) and DIR/index.csv, the WayFAST dataset's layout. DIR must be new or empty: a folder that already holds files is refused, so two scene sets never mix."
 )]
 pub struct Args {
     /// Output directory.
@@ -20,6 +20,11 @@ pub struct Args {
     /// Seed of the scenes: the same seed, count and size give the same files.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Also write the WayFAST dataset's layout: DIR/path/ (a driven path ahead of the robot),
+    /// DIR/mu/ (the traversability as traction), both at half size, and DIR/index.csv, for
+    /// `wrizz autolabel --images DIR --traction DIR/index.csv`.
+    #[arg(long)]
+    pub wayfast: bool,
 }
 
 /// Parses "WxH" (a flag value parser: a bad size is a usage error, as for `train --size`).
@@ -48,5 +53,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.join("masks").display(),
         args.out.join(crate::synth::TIER_MAP_FILE).display()
     );
+    if args.wayfast {
+        let index = crate::synth::write_wayfast(&args.out, args.count)?;
+        println!(
+            "wrote a WayFAST layout: driven paths in {}, traction in {}, index {}",
+            args.out.join("path").display(),
+            args.out.join("mu").display(),
+            index.display()
+        );
+    }
     Ok(())
 }
