@@ -733,45 +733,18 @@ fn traction_and_masks_are_two_ways_and_a_wrong_mix_is_a_usage_error() {
     let t = tempfile::tempdir().unwrap();
     let root = t.path();
     let out = root.join("o.json");
-    let o = s(&out);
-    let e = common::usage_error(&["autolabel", "--images", "x", "-o", o, "--masks", "m"]);
+    // `wrizz autolabel --images x -o OUT` and `rest`.
+    let refused = |rest: &[&str]| {
+        let mut args = vec!["autolabel", "--images", "x", "-o", s(&out)];
+        args.extend(rest);
+        common::usage_error(&args)
+    };
+    let e = refused(&["--masks", "m"]);
     assert!(e.contains("--tiers"), "{e}");
-    let e = common::usage_error(&[
-        "autolabel",
-        "--images",
-        "x",
-        "-o",
-        o,
-        "--traction",
-        "i.csv",
-        "--masks",
-        "m",
-    ]);
+    let e = refused(&["--traction", "i.csv", "--masks", "m"]);
     assert!(e.contains("cannot be used with"), "{e}");
-    let e = common::usage_error(&[
-        "autolabel",
-        "--images",
-        "x",
-        "-o",
-        o,
-        "--masks",
-        "m",
-        "--tiers",
-        "rugd",
-        "--equal-band",
-        "0.2",
-    ]);
+    let e = refused(&["--masks", "m", "--tiers", "rugd", "--equal-band", "0.2"]);
     assert!(e.contains("--equal-band"), "{e}");
-    let e = common::usage_error(&[
-        "autolabel",
-        "--images",
-        "x",
-        "-o",
-        o,
-        "--traction",
-        "i.csv",
-        "--equal-band",
-        "2",
-    ]);
+    let e = refused(&["--traction", "i.csv", "--equal-band", "2"]);
     assert!(e.contains("between 0 and 1"), "{e}");
 }
