@@ -251,7 +251,7 @@ pub fn autolabel_traction(
             Ok((im, traction?))
         })
         .collect();
-    let (read, skipped) = usable_or_stop(read, "path or traction images", failures)?;
+    let (read, skipped) = usable_or_stop(read, "frames (their path or traction image)", failures)?;
     let mut unusable = Vec::new();
     let mut plan_images = Vec::new();
     let mut by_path: HashMap<String, Traction> = HashMap::new();
@@ -439,7 +439,7 @@ mod tests {
         std::fs::remove_file(d.path().join("mu/f3.png")).unwrap();
         let e = format!("{:#}", run(MaskFailures::Stop).unwrap_err());
         assert!(
-            e.contains("3 of 4 path or traction images could not be used"),
+            e.contains("3 of 4 frames (their path or traction image) could not be used"),
             "{e}"
         );
         assert!(

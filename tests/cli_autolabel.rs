@@ -600,31 +600,22 @@ fn wayfast_traction_labels_lie_on_the_path_and_follow_its_traction() {
         .unwrap();
     std::fs::remove_file(root.join("mu/00002.png")).unwrap();
     let bad = t.path().join("bad.json");
-    let e = fails(&[
-        "autolabel",
-        "--images",
-        s(&root),
-        "--traction",
-        s(&index),
-        "-o",
-        s(&bad),
-    ]);
+    let run = |extra: &[&str]| {
+        let mut args = vec!["autolabel", "--images", s(&root), "--traction", s(&index)];
+        args.extend(["-o", s(&bad)]);
+        args.extend(extra);
+        wrizz(&args)
+    };
+    let o = run(&[]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
     assert!(
-        e.contains("1 of 6 path or traction images could not be used")
+        e.contains("1 of 6 frames (their path or traction image) could not be used")
             && e.contains("mu/00002.png"),
         "{e}"
     );
     assert!(!bad.exists());
-    let o = wrizz(&[
-        "autolabel",
-        "--images",
-        s(&root),
-        "--traction",
-        s(&index),
-        "-o",
-        s(&bad),
-        "--skip-unreadable",
-    ]);
+    let o = run(&["--skip-unreadable"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(
