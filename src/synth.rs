@@ -433,8 +433,8 @@ pub fn tier_map() -> crate::tiers::TierMapFile {
 /// The index `write_wayfast` writes.
 pub const WAYFAST_INDEX_FILE: &str = "index.csv";
 
-/// The driven path of a `w` x `h` WayFAST-style map: a trapezoid ahead of the robot, from the
-/// bottom row (40% of the width, centred) up to 60% of the height (10% wide). It is the same in
+/// The driven path of a `w` x `h` WayFAST-style map: a trapezoid ahead of the robot, centred,
+/// 40% of the width on the bottom row and 10% on the row 60% of the way down, its top. It is the same in
 /// every scene and crosses whatever lies there: a robot that drove it, obstacles included.
 pub fn driven_path(w: u32, h: u32, x: u32, y: u32) -> bool {
     let (w, h, x, y) = (w as f64, h as f64, x as f64, y as f64);
