@@ -254,11 +254,11 @@ pub fn run(args: Args) -> Result<()> {
             let kept = old.pairs.len();
             let (plan, report) = old.extend(images)?;
             println!(
-                "extending {}: kept {}, {} new, {} new",
+                "extending {}: kept {}, {}, {}",
                 p.display(),
                 crate::train::count(kept, "pair", "pairs"),
-                crate::train::count(report.new_images.len(), "image", "images"),
-                crate::train::count(report.new_pairs, "pair", "pairs")
+                crate::train::count(report.new_images.len(), "new image", "new images"),
+                crate::train::count(report.new_pairs, "new pair", "new pairs")
             );
             warn_about(&report, &args.images);
             plan
