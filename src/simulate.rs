@@ -133,7 +133,8 @@ fn standard_normal(rng: &mut impl Rng) -> f64 {
 
 /// Where ground truth comes from.
 pub enum Source {
-    /// A synth scene set: `DIR/traversability/<image>` (v / 255), images in `DIR/images/`.
+    /// A synth scene set: `DIR/traversability/<image>` (v / 255), images in `DIR/images/`;
+    /// plan images may be named relative to either folder (`NAME` or `images/NAME`).
     Scenes(PathBuf),
     /// Class masks laid out as the images are, and their tier map.
     /// (The map is boxed: it is large beside a path.)
@@ -187,7 +188,10 @@ impl GroundTruth {
     fn read(&self, e: &Endpoint) -> Result<Map> {
         let (path, w, h, values) = match &self.source {
             Source::Scenes(dir) => {
-                let image = crate::images::resolve(&dir.join("images"), &e.image);
+                // A plan made on the scene folder itself (its WayFAST layout, `wrizz plan DIR
+                // --image-list DIR/index.csv`) names images/NAME; one made on DIR/images, NAME.
+                let name = e.image.strip_prefix("images/").unwrap_or(&e.image);
+                let image = crate::images::resolve(&dir.join("images"), name);
                 if image.is_file() {
                     let fp = crate::images::fingerprint_file(&image)?;
                     if fp != e.fp {
@@ -198,7 +202,7 @@ impl GroundTruth {
                         );
                     }
                 }
-                let path = crate::images::resolve(&dir.join("traversability"), &e.image);
+                let path = crate::images::resolve(&dir.join("traversability"), name);
                 if !path.is_file() {
                     bail!(
                         "{}: no ground-truth map for plan image {} (is --scenes the folder `wrizz synth` wrote?)",
@@ -429,6 +433,42 @@ mod tests {
         .check()
         .unwrap_err();
         assert!(e.to_string().contains("--equal-band"));
+    }
+
+    #[test]
+    fn a_plan_made_on_the_scene_folder_itself_reads_the_same_truth() {
+        use crate::labels::plan::{scan_listed_with, PlanSettings};
+        let dir = tempfile::tempdir().unwrap();
+        crate::synth::write_dataset(dir.path(), 2, 48, 32, 5).unwrap();
+        let index = crate::synth::write_wayfast(dir.path(), 2).unwrap();
+        let listed = crate::images::list::read_image_list(&index).unwrap();
+        let rooted = scan_listed_with(dir.path(), listed, &|_| {}, &|| {}).unwrap();
+        let settings = PlanSettings {
+            intra_per_image: 30,
+            ..Default::default()
+        };
+        let plan = Plan::new(rooted.images, settings).unwrap();
+        let mut truth = GroundTruth::new(Source::Scenes(dir.path().to_path_buf()));
+        let labels = answer_pairs(&plan.pairs, &mut truth, &who(0.0)).unwrap();
+        // By hand from the maps: noiseless answers are the sign of the difference past the band.
+        let at = |image: &str, x: u32, y: u32| {
+            let name = image
+                .strip_prefix("images/")
+                .expect("named from the scene folder");
+            let (w, _, v) =
+                crate::synth::load_traversability(&dir.path().join("traversability").join(name))
+                    .unwrap();
+            v[(y * w + x) as usize] as f64
+        };
+        for l in &labels {
+            let d = at(&l.b.image, l.b.x, l.b.y) - at(&l.a.image, l.a.x, l.a.y);
+            let t = if d.abs() <= 0.1 { 0 } else { d.signum() as i8 };
+            assert_eq!(
+                l.answer,
+                Answer::Ordinal(Ordinal::from_t(t).unwrap()),
+                "{l:?}"
+            );
+        }
     }
 
     #[test]

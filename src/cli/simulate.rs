@@ -19,7 +19,8 @@ are \"equal\". Mistakes follow a psychometric curve: probability --noise at the 
 falling off away from it; response times (shown_ms) are longer near the edge. The output is an \
 ordinary labels file, annotator sim:<seed>; the same seed gives the same bytes.")]
 pub struct Args {
-    /// A folder written by `wrizz synth` (images/, traversability/).
+    /// A folder written by `wrizz synth` (images/, traversability/); the plan may be made on
+    /// DIR/images or on DIR itself (as for its --wayfast layout).
     #[arg(long, value_name = "DIR", required_unless_present = "masks")]
     pub scenes: Option<PathBuf>,
     /// Class masks laid out as the plan's images (with --tiers), instead of --scenes.
