@@ -51,18 +51,9 @@ pub struct IndexRow {
 pub fn read_index(file: &Path) -> Result<Vec<IndexRow>> {
     let bytes =
         std::fs::read(file).with_context(|| format!("cannot read the index {}", file.display()))?;
-    let mut reader = csv::ReaderBuilder::new()
-        .has_headers(true)
-        .flexible(true)
-        .from_reader(bytes.as_slice());
     let mut rows: Vec<IndexRow> = Vec::new();
     let mut seen: HashMap<String, usize> = HashMap::new();
-    for record in reader.records() {
-        let record = record.with_context(|| format!("{}: not a readable CSV", file.display()))?;
-        let line = record.position().map_or(0, |p| p.line() as usize);
-        if record.iter().all(|f| f.trim().is_empty()) {
-            continue;
-        }
+    for (line, record) in crate::images::list::csv_rows(file, &bytes)? {
         let at = || format!("{} line {line}", file.display());
         let cell = |column: usize, what: &str| -> Result<String> {
             match record.get(column).map(str::trim) {

@@ -48,6 +48,22 @@ pub fn read_image_list(file: &Path) -> Result<Vec<String>> {
 
 /// (line, first field) of each row after the header.
 fn csv_first_column(file: &Path, bytes: &[u8]) -> Result<Vec<(usize, String)>> {
+    let mut out = Vec::new();
+    for (line, record) in csv_rows(file, bytes)? {
+        match record.get(0).map(str::trim) {
+            Some(path) if !path.is_empty() => out.push((line, path.to_string())),
+            _ => bail!(
+                "{} line {line}: the first column (the image) is empty",
+                file.display()
+            ),
+        }
+    }
+    Ok(out)
+}
+
+/// (line, fields) of each row of a CSV after its header row, rows of empty fields skipped.
+/// Rows may differ in length (pandas writes what it was given).
+pub(crate) fn csv_rows(file: &Path, bytes: &[u8]) -> Result<Vec<(usize, csv::StringRecord)>> {
     let mut reader = csv::ReaderBuilder::new()
         .has_headers(true)
         .flexible(true)
@@ -55,15 +71,11 @@ fn csv_first_column(file: &Path, bytes: &[u8]) -> Result<Vec<(usize, String)>> {
     let mut out = Vec::new();
     for record in reader.records() {
         let record = record.with_context(|| format!("{}: not a readable CSV", file.display()))?;
-        let line = record.position().map_or(0, |p| p.line() as usize);
-        match record.get(0).map(str::trim) {
-            Some(path) if !path.is_empty() => out.push((line, path.to_string())),
-            _ if record.iter().all(|f| f.trim().is_empty()) => {}
-            _ => bail!(
-                "{} line {line}: the first column (the image) is empty",
-                file.display()
-            ),
+        if record.iter().all(|f| f.trim().is_empty()) {
+            continue;
         }
+        let line = record.position().map_or(0, |p| p.line() as usize);
+        out.push((line, record));
     }
     Ok(out)
 }
