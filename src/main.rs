@@ -47,6 +47,8 @@ enum Command {
     Eval(cli::eval::Args),
     /// Write traversability heatmaps for images.
     Predict(cli::predict::Args),
+    /// Write a trained model as TorchScript, or as the authors' PyTorch state_dict.
+    ExportModel(cli::export_model::Args),
     /// Answer a plan's pairs from ground truth with a simulated annotator.
     Simulate(cli::simulate::Args),
     /// Learning curves with the simulated annotator: HDR against labels, random vs active pairs.
@@ -66,7 +68,15 @@ const HAS_TRAIN: bool = cfg!(feature = "train");
 
 /// The subcommands that run libtorch; a build without the `train` feature marks them in its help
 /// and refuses them at once.
-const TRAIN_COMMANDS: &[&str] = &["train", "eval", "predict", "study", "demo", "bench-train"];
+const TRAIN_COMMANDS: &[&str] = &[
+    "train",
+    "eval",
+    "predict",
+    "export-model",
+    "study",
+    "demo",
+    "bench-train",
+];
 
 /// What a build without libtorch appends to those commands' one-line help.
 const NOT_IN_THIS_BUILD: &str = "(not in this build: needs libtorch; `make build`)";
@@ -139,6 +149,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cli::train::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Predict(a) => cli::predict::run(a),
+        Command::ExportModel(a) => cli::export_model::run(a),
         Command::Simulate(a) => cli::simulate::run(a),
         Command::Study(a) => cli::study::run(a),
         Command::Demo(a) => cli::demo::run(a),

@@ -25,15 +25,21 @@ mod label_only {
 
     #[test]
     fn libtorch_commands_are_marked_in_help_and_refused_before_their_flags() {
-        // train, eval, predict, study and demo (bench-train is hidden), however the help wraps.
+        // train, eval, predict, export-model, study and demo (bench-train is hidden), however the
+        // help wraps.
         let help = common::ok(&["--help"]);
         let flat = help.split_whitespace().collect::<Vec<_>>().join(" ");
         assert_eq!(
             flat.matches("(not in this build: needs libtorch").count(),
-            5,
+            6,
             "{help}"
         );
-        for args in [&["train"][..], &["eval"], &["demo", "--out", "d"]] {
+        for args in [
+            &["train"][..],
+            &["eval"],
+            &["demo", "--out", "d"],
+            &["export-model", "-o", "m.pt"],
+        ] {
             let o = common::wrizz(args);
             let err = common::stderr(&o);
             assert_eq!(o.status.code(), Some(1), "{args:?}: {err}");

@@ -7,6 +7,7 @@ pub mod demo;
 pub mod eval;
 pub mod eval_tiers;
 pub mod export;
+pub mod export_model;
 pub mod import;
 pub mod label;
 pub mod merge;

@@ -510,6 +510,31 @@ impl TrainConfig {
     }
 }
 
+/// Which file `wrizz export-model` writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelFormat {
+    /// A traced TorchScript module (normalisation included).
+    Torchscript,
+    /// The authors' state_dict names, in torch.save's format.
+    Pth,
+    /// The authors' state_dict names, as safetensors.
+    Safetensors,
+}
+
+impl ModelFormat {
+    /// The format a file name implies: `.pt`/`.ts`/`.torchscript`, `.pth`, `.safetensors`.
+    pub fn from_extension(path: &std::path::Path) -> Option<ModelFormat> {
+        let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+        Some(match ext.as_str() {
+            "pt" | "ts" | "torchscript" => ModelFormat::Torchscript,
+            "pth" => ModelFormat::Pth,
+            "safetensors" => ModelFormat::Safetensors,
+            _ => return None,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -37,6 +37,8 @@ pub mod demo;
 #[cfg(feature = "train")]
 pub mod dry_run;
 #[cfg(feature = "train")]
+pub mod export;
+#[cfg(feature = "train")]
 pub mod fold;
 #[cfg(feature = "train")]
 pub mod infer;

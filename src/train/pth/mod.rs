@@ -24,6 +24,7 @@ use tch::{Kind, Tensor};
 mod pickle;
 #[cfg(test)]
 pub(crate) mod tests;
+pub mod write;
 
 use pickle::Value;
 
