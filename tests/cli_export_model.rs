@@ -98,8 +98,7 @@ fn exported_files_give_predicts_map() {
         // wrizz reads the authors' names back as their model; run at the photo's size.
         let back = wrizz::train::checkpoint::load(&path, Device::Cpu).unwrap();
         let norm = wrizz::train::checkpoint::Normalization::default();
-        let mean = Tensor::from_slice(&norm.mean).view([1, 3, 1, 1]);
-        let std = Tensor::from_slice(&norm.std).view([1, 3, 1, 1]);
+        let (mean, std) = wrizz::train::export::mean_std(&norm);
         let x = (rgb01(&photo) - mean) / std;
         let got = tch::no_grad(|| back.net.forward_t(&x, false));
         let d = max_diff(&got.view([32, 48]), &want);

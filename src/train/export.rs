@@ -46,9 +46,7 @@ pub fn traced(loaded: &mut Loaded) -> Result<CModule> {
     // reference's wiring (upsample, then convolve) keeps the batch free.
     loaded.net.set_full_res_tail(true);
     let size = loaded.sidecar.size;
-    let norm = &loaded.sidecar.normalization;
-    let mean = Tensor::from_slice(&norm.mean).view([1, 3, 1, 1]);
-    let std = Tensor::from_slice(&norm.std).view([1, 3, 1, 1]);
+    let (mean, std) = mean_std(&loaded.sidecar.normalization);
     let example = Tensor::full(
         [1, 3, size.height as i64, size.width as i64],
         0.5,
@@ -64,19 +62,23 @@ pub fn traced(loaded: &mut Loaded) -> Result<CModule> {
     Ok(module)
 }
 
+/// The normalisation's mean and std as 1 x 3 x 1 x 1 tensors, to broadcast over a batch.
+pub fn mean_std(norm: &super::checkpoint::Normalization) -> (Tensor, Tensor) {
+    let view = |v: &[f32; 3]| Tensor::from_slice(v).view([1, 3, 1, 1]);
+    (view(&norm.mean), view(&norm.std))
+}
+
 /// Runs `module` and the network side by side on a batch of two random images and returns the
 /// largest difference of their maps: a trace that fixed something it should not have (the
 /// batch size, a shape) shows here, not on the robot.
 pub fn check_trace(module: &CModule, loaded: &Loaded) -> Result<f64> {
     let size = loaded.sidecar.size;
-    let norm = &loaded.sidecar.normalization;
     let _rng = super::torch_rng::seeded(1);
     let x = Tensor::rand(
         [2, 3, size.height as i64, size.width as i64],
         (Kind::Float, Device::Cpu),
     );
-    let mean = Tensor::from_slice(&norm.mean).view([1, 3, 1, 1]);
-    let std = Tensor::from_slice(&norm.std).view([1, 3, 1, 1]);
+    let (mean, std) = mean_std(&loaded.sidecar.normalization);
     tch::no_grad(|| {
         let traced = module
             .forward_ts(&[x.shallow_clone()])

@@ -23,9 +23,7 @@ fn loaded_model(dir: &Path) -> Loaded {
 }
 
 fn normalised(x: &Tensor) -> Tensor {
-    let norm = checkpoint::Normalization::default();
-    let mean = Tensor::from_slice(&norm.mean).view([1, 3, 1, 1]);
-    let std = Tensor::from_slice(&norm.std).view([1, 3, 1, 1]);
+    let (mean, std) = mean_std(&checkpoint::Normalization::default());
     (x - mean) / std
 }
 
