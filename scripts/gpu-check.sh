@@ -19,8 +19,10 @@
 #   3. predicts the same images on CUDA and on the CPU: maps within 0.05 (--format npy);
 #   4. runs `bench-train --device cuda --json` at 240x424: batch-1 latency in fp32 and bf16,
 #      training img/s, and the GEMM ceiling, then the step's phases in both precisions
-#      (`--profile-loop phases`), for docs/benchmarks.md.
-# A failed step is reported and the others still run (2 and 3 need 1); the exit status is 1 if
+#      (`--profile-loop phases`), for docs/benchmarks.md;
+#   5. exports the run as TorchScript (`wrizz export-model`), loads it in that PyTorch on the GPU,
+#      compares its maps with predict's on the CPU (within 0.05) and times batch-1 fp32.
+# A failed step is reported and the others still run (2, 3 and 5 need 1); the exit status is 1 if
 # any failed. Everything it measures lands in OUT_DIR (default $OUT, else /tmp/gpu-check).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -134,11 +136,48 @@ PY
   done
 }
 
+export_step() {
+  # Scenes at the model's own size, so predict's input is the PNG itself (no resize to repeat).
+  local h=${size%x*} w=${size#*x}
+  "$bin" synth -o "$work/at-size" --count 4 --size "${w}x${h}" --seed 3 >/dev/null
+  "$bin" predict --model "$work/run" --format npy --device cpu -o "$work/ts-ref" "$work/at-size/images" >/dev/null
+  "$bin" export-model --model "$work/run" -o "$work/travnet.pt" | tee "$out/export.txt" | head -1
+  python3 - "$work/travnet.pt" "$work/at-size/images" "$work/ts-ref" "$dev" <<'PY'
+import glob, os, statistics, sys, time
+import numpy as np
+try:
+    import torch
+except ImportError:
+    print("gpu-check:    skipped: this python3 has no PyTorch to load the module with")
+    sys.exit(0)
+from PIL import Image
+pt, images, ref, dev = sys.argv[1:5]
+torch.set_grad_enabled(False)
+m = torch.jit.load(pt, map_location=dev)
+worst = 0.0
+for p in sorted(glob.glob(os.path.join(images, "*.png"))):
+    x = torch.from_numpy(np.asarray(Image.open(p).convert("RGB")).copy()).permute(2, 0, 1)[None].float().div(255).to(dev)
+    got = m(x)[0, 0].cpu().numpy()
+    want = np.load(os.path.join(ref, os.path.basename(p)[:-4] + ".npy"))
+    worst = max(worst, float(np.abs(got - want).max()))
+print(f"gpu-check:    TorchScript on {dev} vs predict on the CPU: largest map difference {worst:.2e}")
+assert worst <= 0.05, "the exported module's maps differ from predict's by more than 0.05"
+sync = torch.cuda.synchronize if dev == "cuda" else (lambda: None)
+for _ in range(5):
+    m(x)
+sync()
+t = []
+for _ in range(50):
+    s = time.perf_counter(); m(x); sync(); t.append((time.perf_counter() - s) * 1e3)
+print(f"gpu-check:    TorchScript batch-1 on {dev}, fp32: median {statistics.median(t):.2f} ms (min {min(t):.2f})")
+PY
+}
+
 # Each step in a subshell with -e, so that one failing ends that step alone.
 failed=()
 step() { # NAME FUNCTION
   say "$1"
-  if [[ "$2" == eval_step || "$2" == predict_step ]] && [[ " ${failed[*]} " == *" train_step "* ]]; then
+  if [[ "$2" == eval_step || "$2" == predict_step || "$2" == export_step ]] && [[ " ${failed[*]} " == *" train_step "* ]]; then
     say "   skipped: training failed"
     failed+=("$2")
     return
@@ -156,6 +195,7 @@ step "1. training on $dev" train_step
 step "2. the $dev checkpoint scored on $dev and on the CPU" eval_step
 step "3. the same maps on $dev and on the CPU" predict_step
 step "4. bench-train --device $dev" bench_step
+step "5. the exported TorchScript module on $dev" export_step
 if [ "${#failed[@]}" -gt 0 ]; then
   say "FAILED: ${failed[*]}; the log and figures are in $out"
   exit 1

@@ -39,3 +39,21 @@ macro_rules! bail_usage {
         return Err($crate::usage(format!($($arg)*)))
     };
 }
+
+/// `n` and the noun for it: `one` when n is 1, else `many` ("1 epoch", "3 epochs", "0 labels").
+pub fn count(n: usize, one: &str, many: &str) -> String {
+    format!("{n} {}", if n == 1 { one } else { many })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_count_of_one_takes_the_singular() {
+        assert_eq!(super::count(1, "epoch", "epochs"), "1 epoch");
+        assert_eq!(super::count(0, "label", "labels"), "0 labels");
+        assert_eq!(
+            super::count(3, "image pair", "image pairs"),
+            "3 image pairs"
+        );
+    }
+}

@@ -173,7 +173,7 @@ fn authors_csv_layout_imports_with_border_points_clamped() {
     let msg = stderr(&o);
     assert!(!stdout(&o).contains("clamped"), "{}", stdout(&o));
     assert!(
-        msg.contains("note: clamped 2 point(s)")
+        msg.contains("note: clamped 2 points on or past the border")
             && msg.contains("train.csv:2")
             && msg.contains("--strict"),
         "{msg}"

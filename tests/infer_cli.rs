@@ -289,7 +289,7 @@ fn predict_again_into_its_input_folder_skips_its_own_maps() {
         let err = common::stderr(&o);
         let maps = if out == photos { 12 } else { 6 };
         assert!(
-            err.contains(&format!("note: left out {maps} earlier map(s)")),
+            err.contains(&format!("note: left out {maps} earlier maps")),
             "{err}"
         );
         assert!(out.join("x.heatmap.png").is_file());

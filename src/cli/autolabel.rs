@@ -158,7 +158,7 @@ pub fn run(args: Args) -> Result<()> {
             crate::images::listed_report(
                 &format!(
                     "{} could not be used:",
-                    crate::train::count(out.skipped_masks.len(), one, many)
+                    crate::count(out.skipped_masks.len(), one, many)
                 ),
                 &out.skipped_masks
             )
@@ -177,8 +177,8 @@ pub fn run(args: Args) -> Result<()> {
     let [worse, equal, better] = out.t_counts();
     println!(
         "{}, {} from {from} (t = -1: {worse}, 0: {equal}, 1: {better})",
-        crate::train::count(out.images, "image", "images"),
-        crate::train::count(out.labels.len(), "label", "labels"),
+        crate::count(out.images, "image", "images"),
+        crate::count(out.labels.len(), "label", "labels"),
     );
     println!("wrote {}", args.output.display());
     Ok(())

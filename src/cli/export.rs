@@ -59,11 +59,11 @@ pub fn run(args: Args) -> Result<()> {
     crate::fsio::write_atomic(&args.output, &bytes)?;
     println!(
         "wrote {} in {} to {} ({} of 3, {})",
-        crate::train::count(r.labels, "label", "labels"),
-        crate::train::count(r.rows, "row", "rows"),
+        crate::count(r.labels, "label", "labels"),
+        crate::count(r.rows, "row", "rows"),
         args.output.display(),
-        crate::train::count(r.full_rows, "full row", "full rows"),
-        crate::train::count(r.partial_rows, "partial row", "partial rows")
+        crate::count(r.full_rows, "full row", "full rows"),
+        crate::count(r.partial_rows, "partial row", "partial rows")
     );
     if r.partial_rows > 0 {
         println!(

@@ -68,17 +68,19 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(first) = first_clamped {
         // A note, like merge's and export's: on stderr, so stdout stays the summary.
         eprintln!(
-            "note: clamped {clamped} point(s) on or past the border into their images, as the reference's loader does (first at {first}; --strict rejects them)"
+            "note: clamped {} on or past the border into their images, as the reference's loader does (first at {first}; --strict rejects them)",
+            crate::count(clamped, "point", "points")
         );
     }
     if let Some(first) = first_merged {
         eprintln!(
-            "note: left out {merged_points} intra pair(s) whose two points clamping put on one pixel, which no label can hold (first at {first})"
+            "note: left out {} whose two points clamping put on one pixel, which no label can hold (first at {first})",
+            crate::count(merged_points, "intra pair", "intra pairs")
         );
     }
     println!(
         "wrote {} to {}",
-        crate::train::count(merged.labels.len(), "label", "labels"),
+        crate::count(merged.labels.len(), "label", "labels"),
         args.output.display()
     );
     Ok(())

@@ -120,7 +120,7 @@ fn next_round_note(plan: &Path, budget: usize) -> String {
     format!(
         "the plan is done: run the same command again to add the next active round of {} \
          chosen by the model to {} (--budget sets how many)",
-        crate::train::count(budget, "pair", "pairs"),
+        crate::count(budget, "pair", "pairs"),
         plan.display()
     )
 }
@@ -238,7 +238,7 @@ fn next_round_if_done(
     if left > 0 {
         eprintln!(
             "{} of the plan still to label; the next active round comes after them",
-            crate::train::count(left, "pair", "pairs")
+            crate::count(left, "pair", "pairs")
         );
         return Ok(plan);
     }
@@ -264,7 +264,7 @@ fn next_round_if_done(
     plan.save(&args.input)?;
     eprintln!(
         "the plan was done: added an active round of {} to {} (from {})",
-        crate::train::count(added, "pair", "pairs"),
+        crate::count(added, "pair", "pairs"),
         args.input.display(),
         model.display()
     );

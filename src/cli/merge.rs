@@ -56,7 +56,7 @@ pub fn run(args: Args) -> Result<()> {
     print_findings(&merged);
     println!(
         "wrote {} to {}",
-        crate::train::count(merged.labels.len(), "label", "labels"),
+        crate::count(merged.labels.len(), "label", "labels"),
         args.output.display()
     );
     // The process ends now: freeing a million labels one by one would only add time.

@@ -256,9 +256,9 @@ pub fn run(args: Args) -> Result<()> {
             println!(
                 "extending {}: kept {}, {}, {}",
                 p.display(),
-                crate::train::count(kept, "pair", "pairs"),
-                crate::train::count(report.new_images.len(), "new image", "new images"),
-                crate::train::count(report.new_pairs, "new pair", "new pairs")
+                crate::count(kept, "pair", "pairs"),
+                crate::count(report.new_images.len(), "new image", "new images"),
+                crate::count(report.new_pairs, "new pair", "new pairs")
             );
             warn_about(&report, &args.images);
             plan
@@ -335,14 +335,14 @@ fn save_and_summarise(plan: &mut Plan, images: &Path, output: &Path) -> Result<(
     let (intra, cross) = plan.counts();
     println!(
         "{}, {} ({intra} intra, {cross} cross), {} marked overlap",
-        crate::train::count(plan.images.len(), "image", "images"),
-        crate::train::count(plan.pairs.len(), "pair", "pairs"),
+        crate::count(plan.images.len(), "image", "images"),
+        crate::count(plan.pairs.len(), "pair", "pairs"),
         plan.overlap_count()
     );
     if plan.repeat_count() > 0 {
         println!(
             "{} marked repeat (shown again to the same annotator)",
-            crate::train::count(plan.repeat_count(), "pair", "pairs")
+            crate::count(plan.repeat_count(), "pair", "pairs")
         );
     }
     println!("wrote {}", output.display());
@@ -440,7 +440,7 @@ fn run_round(
             Select::Active => "an active",
             Select::Random => "a random",
         },
-        crate::train::count(intra + cross, "pair", "pairs")
+        crate::count(intra + cross, "pair", "pairs")
     );
     plan.pairs.extend(round);
     plan.check()?;
@@ -448,7 +448,7 @@ fn run_round(
         Some(p) => println!(
             "extending {}: kept {}, added {what}",
             p.display(),
-            crate::train::count(kept, "pair", "pairs")
+            crate::count(kept, "pair", "pairs")
         ),
         None => println!("a new plan with {what}"),
     }

@@ -143,7 +143,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     if earlier_maps > 0 {
         eprintln!(
-            "note: left out {earlier_maps} earlier map(s) in {} (files named *.heatmap.png, *.overlay.png or *.trav.png there)",
+            "note: left out {} in {} (files named *.heatmap.png, *.overlay.png or *.trav.png there)",
+            crate::count(earlier_maps, "earlier map", "earlier maps"),
             args.out.display()
         );
     }

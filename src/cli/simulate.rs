@@ -84,7 +84,7 @@ pub fn run(args: Args) -> Result<()> {
     let skips = labels.iter().filter(|l| l.answer == Answer::Skip).count();
     println!(
         "{} by {} (t = -1: {}, 0: {}, 1: {}, skip: {skips}), {:.0} s of simulated answering",
-        crate::train::count(labels.len(), "label", "labels"),
+        crate::count(labels.len(), "label", "labels"),
         who.name(),
         count(Ordinal::AMore),
         count(Ordinal::Equal),

@@ -180,7 +180,7 @@ fn render_pace(
             if pace.untimed > 0 {
                 format!(
                     "; {} without time",
-                    crate::train::count(pace.untimed, "answer", "answers")
+                    crate::count(pace.untimed, "answer", "answers")
                 )
             } else {
                 String::new()
@@ -304,7 +304,7 @@ fn frame_warnings(warnings: &[String]) -> String {
         let _ = writeln!(
             out,
             "... and {} (run without --watch to see them)",
-            crate::train::count(more, "more warning", "more warnings")
+            crate::count(more, "more warning", "more warnings")
         );
     }
     out

@@ -47,7 +47,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let images = crate::synth::write_dataset(&args.out, args.count, w, h, args.seed)?;
     println!(
         "wrote {} of {w}x{h} to {} (ground truth in {}, class masks in {}, tier map {})",
-        crate::train::count(args.count as usize, "scene", "scenes"),
+        crate::count(args.count as usize, "scene", "scenes"),
         images.display(),
         args.out.join("traversability").display(),
         args.out.join("masks").display(),

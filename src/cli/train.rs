@@ -404,7 +404,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if !summary.interrupted && !summary.nothing_to_do {
         say(format!(
             "done: {}; best checkpoint {}",
-            crate::train::count(summary.epochs_done, "epoch", "epochs"),
+            crate::count(summary.epochs_done, "epoch", "epochs"),
             summary.best_path.display()
         ));
     }
@@ -447,7 +447,7 @@ fn run_segment(
     if !summary.interrupted {
         println!(
             "done: {}; best checkpoint {}",
-            crate::train::count(summary.epochs_done, "epoch", "epochs"),
+            crate::count(summary.epochs_done, "epoch", "epochs"),
             summary.best_path.display()
         );
     }

@@ -52,8 +52,8 @@ pub fn run(args: Args) -> Result<()> {
         }
         println!(
             "all {} agree with {}",
-            crate::train::count(report.files.len(), "file", "files"),
-            crate::train::count(images.count, "image", "images")
+            crate::count(report.files.len(), "file", "files"),
+            crate::count(images.count, "image", "images")
         );
     }
     Ok(())

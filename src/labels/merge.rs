@@ -168,8 +168,9 @@ pub fn merge_sources(sources: Vec<LabelSource>, policy: ConflictPolicy) -> Merge
         }
         if left_out > 0 {
             notes.push(format!(
-                "{}: {left_out} label(s) left out: their shard, given too, has since retracted or relabeled them",
-                s.path.display()
+                "{}: {} left out: their shard, given too, has since retracted or relabeled them",
+                s.path.display(),
+                crate::count(left_out, "label", "labels")
             ));
         }
     }
@@ -793,7 +794,7 @@ mod tests {
         );
         assert_eq!(again.notes.len(), 1, "{:?}", again.notes);
         assert!(
-            again.notes[0].contains("1 label(s) left out"),
+            again.notes[0].contains("1 label left out"),
             "{:?}",
             again.notes
         );

@@ -237,16 +237,16 @@ fn check_file(path: &Path) -> Checked {
             if let Ok(read) = &parsed {
                 if let Some(first) = &read.first_clamped {
                     out.warnings.push(format!(
-                        "{}: {} point(s) on or past the border, which `wrizz import` clamps into their images as the reference's loader does (first at {first}; `wrizz import --strict` rejects them)",
+                        "{}: {} on or past the border, which `wrizz import` clamps into their images as the reference's loader does (first at {first}; `wrizz import --strict` rejects them)",
                         path.display(),
-                        read.clamped
+                        crate::count(read.clamped, "point", "points")
                     ));
                 }
                 if let Some(first) = &read.first_merged {
                     out.warnings.push(format!(
-                        "{}: {} intra pair(s) whose two points clamping puts on one pixel, which `wrizz import` leaves out (first at {first})",
+                        "{}: {} whose two points clamping puts on one pixel, which `wrizz import` leaves out (first at {first})",
                         path.display(),
-                        read.merged_by_clamp
+                        crate::count(read.merged_by_clamp, "intra pair", "intra pairs")
                     ));
                 }
             }
@@ -285,7 +285,7 @@ fn check_file(path: &Path) -> Checked {
                 if aside > 0 {
                     out.what = format!(
                         "{}, {aside} set aside",
-                        crate::train::count(kept, "label", "labels")
+                        crate::count(kept, "label", "labels")
                     );
                 }
             }
@@ -299,7 +299,7 @@ fn check_file(path: &Path) -> Checked {
 fn add_labels(out: &mut Checked, labels: Result<Vec<PairLabel>>) {
     match labels {
         Ok(labels) => {
-            out.what = crate::train::count(labels.len(), "label", "labels");
+            out.what = crate::count(labels.len(), "label", "labels");
             for l in &labels {
                 for e in [&l.a, &l.b] {
                     *out.claims.entry(e.into()).or_default() += 1;
@@ -394,7 +394,7 @@ mod tests {
             report
                 .warnings
                 .iter()
-                .any(|w| w.contains("1 point(s) on or past the border") && w.contains("x.csv:2")),
+                .any(|w| w.contains("1 point on or past the border") && w.contains("x.csv:2")),
             "{:?}",
             report.warnings
         );

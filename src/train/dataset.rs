@@ -55,13 +55,13 @@ impl Dataset {
         let (intra, cross, skips) = data::count_kinds(&labels);
         let skipped = match skips {
             0 => String::new(),
-            n => format!("; {} left out", super::count(n, "skip", "skips")),
+            n => format!("; {} left out", crate::count(n, "skip", "skips")),
         };
         say(format!(
             "loading {} at {} ({}: {intra} intra, {cross} cross{skipped})",
-            super::count(names.len(), "image", "images"),
+            crate::count(names.len(), "image", "images"),
             cfg.size,
-            super::count(intra + cross, "label", "labels")
+            crate::count(intra + cross, "label", "labels")
         ));
         let budget = cfg.cache_budget.unwrap_or_else(stream::default_budget);
         let need = stream::cache_bytes(names.len(), cfg.size);
@@ -122,7 +122,7 @@ impl Dataset {
                 "streaming training images from disk (decoded and given the {} resize per batch on worker threads, {} batches ahead): caching the {} at {} would take {}, over the {} budget (--cache-budget); {} cached",
                 cfg.resize,
                 stream::DECODE_AHEAD,
-                super::count(cache.names.len(), "image", "images"),
+                crate::count(cache.names.len(), "image", "images"),
                 cfg.size,
                 bytes(need),
                 bytes(budget),
@@ -142,7 +142,7 @@ impl Dataset {
             };
             say(format!(
                 "cached {} at {} ({} resize) in {:.1} s ({} {of_budget})",
-                super::count(cache.names.len(), "image", "images"),
+                crate::count(cache.names.len(), "image", "images"),
                 cfg.size,
                 cfg.resize,
                 started.elapsed().as_secs_f64(),
@@ -283,21 +283,21 @@ pub const NO_VALIDATION: &str = "note: --val-fraction 0 and no --val-labels: tra
 pub fn split_summary(split: &ImageSplit, fraction: f64) -> Vec<String> {
     if split.val_images.is_empty() {
         return vec![format!(
-            "warning: {} labeled image(s): too few to hold any out for validation (--val-fraction {fraction}); training without validation, `best` is the latest epoch. Label more images or pass --val-labels",
-            split.images
+            "warning: {}: too few to hold any out for validation (--val-fraction {fraction}); training without validation, `best` is the latest epoch. Label more images or pass --val-labels",
+            crate::count(split.images, "labeled image", "labeled images")
         )];
     }
     let mut lines = vec![format!(
         "held out {} of {} images ({}) for validation (--val-fraction {fraction}); {} between held-out and training images left out of both",
         split.val_images.len(),
         split.images,
-        super::count(split.val.len(), "label", "labels"),
-        super::count(split.straddling, "cross label", "cross labels")
+        crate::count(split.val.len(), "label", "labels"),
+        crate::count(split.straddling, "cross label", "cross labels")
     )];
     if split.val.is_empty() {
         lines.push(format!(
-            "warning: the {} held-out image(s) have no labels among themselves (intra pairs, or cross pairs between them), so there is nothing to validate on; training without validation, `best` is the latest epoch. Raise --val-fraction, plan intra pairs, or pass --val-labels",
-            split.val_images.len()
+            "warning: the {} no labels among themselves (intra pairs, or cross pairs between them), so there is nothing to validate on; training without validation, `best` is the latest epoch. Raise --val-fraction, plan intra pairs, or pass --val-labels",
+            crate::count(split.val_images.len(), "held-out image has", "held-out images have")
         ));
     }
     lines
@@ -355,7 +355,7 @@ pub fn data_warnings(train: &[Pair], val: &[Pair], given: &ValLabels) -> Vec<Str
         } else if shared > 0 {
             lines.push(format!(
                 "warning: {shared} of the {} (--val-labels) {} (the same points of the same images), so validation partly scores what the model trains on: its HDR overstates generalisation, and `best` is chosen on it. Remove those pairs from one of the two, or leave out --val-labels to hold out --val-fraction of the images",
-                super::count(val.len(), "validation pair", "validation pairs"),
+                crate::count(val.len(), "validation pair", "validation pairs"),
                 if shared == 1 {
                     "is also a training pair"
                 } else {

@@ -124,7 +124,7 @@ fn training_line(cfg: &DemoConfig) -> String {
     format!(
         "[2/4] training on CPU at {} for {} ({})",
         cfg.size,
-        super::count(cfg.epochs, "epoch", "epochs"),
+        crate::count(cfg.epochs, "epoch", "epochs"),
         if cfg.mean_teacher {
             "mean teacher"
         } else {

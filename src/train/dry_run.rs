@@ -116,7 +116,7 @@ impl RunPlan {
             } else {
                 "without mean teacher (INIT)"
             },
-            super::count(self.epochs, "epoch", "epochs"),
+            crate::count(self.epochs, "epoch", "epochs"),
             self.size,
             self.resize,
             self.batch
@@ -127,9 +127,9 @@ impl RunPlan {
             self.labels_cross,
             match self.labels_skipped {
                 0 => String::new(),
-                n => format!(" ({} left out)", super::count(n, "skip", "skips")),
+                n => format!(" ({} left out)", crate::count(n, "skip", "skips")),
             },
-            super::count(self.val_pairs, "validation pair", "validation pairs")
+            crate::count(self.val_pairs, "validation pair", "validation pairs")
         );
         out += &format!(
             "image pairs: {} ({} equal, {} unequal); after rebalancing {} per epoch ({} equal, {} unequal)\n",
@@ -252,7 +252,7 @@ impl SegmentPlan {
     pub fn text(&self) -> String {
         let mut out = format!(
             "dry run: training segmentation for {} at {} ({} resize), batch {}{}\n",
-            super::count(self.epochs, "epoch", "epochs"),
+            crate::count(self.epochs, "epoch", "epochs"),
             self.size,
             self.resize,
             self.batch,
@@ -266,7 +266,7 @@ impl SegmentPlan {
             "classes: {} of tier map {} ({}; {})\n",
             self.classes.len(),
             self.tier_map,
-            super::count(self.tiers as usize, "tier", "tiers"),
+            crate::count(self.tiers as usize, "tier", "tiers"),
             if self.ignored_classes.is_empty() {
                 "none ignored".to_string()
             } else {

@@ -143,7 +143,8 @@ pub fn inputs(paths: &[PathBuf], out_dir: &Path) -> Result<(Vec<Input>, usize)> 
     }
     if found.is_empty() && earlier_maps > 0 {
         anyhow::bail!(
-            "no images found in the given paths, only {earlier_maps} file(s) named as predict's maps (*{}) in the output folder {}, which are left out as earlier maps; rename them, or give -o another folder",
+            "no images found in the given paths, only {} named as predict's maps (*{}) in the output folder {}, which are left out as earlier maps; rename them, or give -o another folder",
+            crate::count(earlier_maps, "file", "files"),
             MAP_SUFFIXES.join(", *"),
             out_dir.display()
         );

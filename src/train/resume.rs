@@ -81,7 +81,7 @@ pub fn restore(
     if start.epoch >= cfg.epochs {
         say(format!(
             "nothing to do: {dir} has done {} and --epochs is {}; to train more, pass a larger --epochs (e.g. --resume {dir} --epochs {})",
-            super::count(start.epoch, "epoch", "epochs"),
+            crate::count(start.epoch, "epoch", "epochs"),
             cfg.epochs,
             start.epoch + 10,
             dir = dir.root().display()

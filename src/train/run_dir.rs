@@ -91,7 +91,7 @@ impl RunDir {
         if !removed.is_empty() {
             say(format!(
                 "removed {} left in {} by a write that was cut off (a killed run): {}",
-                crate::train::count(removed.len(), "temp file", "temp files"),
+                crate::count(removed.len(), "temp file", "temp files"),
                 self.root.display(),
                 removed
                     .iter()

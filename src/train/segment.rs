@@ -147,9 +147,9 @@ pub(super) fn prepare(
     }
     say(format!(
         "loaded {} with masks at {} ({} of tier map {}); held out the last {} for validation",
-        super::count(data.cache.names.len(), "image", "images"),
+        crate::count(data.cache.names.len(), "image", "images"),
         cfg.size,
-        super::count(map.classes.len(), "class", "classes"),
+        crate::count(map.classes.len(), "class", "classes"),
         map.name,
         data.val.len()
     ));
@@ -722,9 +722,9 @@ fn training_line(
 ) -> String {
     format!(
         "training segmentation on {}, {} per epoch, {}, {size}",
-        super::count(images, "image", "images"),
-        super::count(steps_per_epoch, "step", "steps"),
-        super::count(epochs, "epoch", "epochs"),
+        crate::count(images, "image", "images"),
+        crate::count(steps_per_epoch, "step", "steps"),
+        crate::count(epochs, "epoch", "epochs"),
     )
 }
 
@@ -736,7 +736,7 @@ fn val_text(score: ValScore, images: usize, map: &TierMap) -> String {
             pct(score.miou),
             pct(score.tier_miou),
             map.name,
-            super::count(images, "image", "images")
+            crate::count(images, "image", "images")
         ),
         None => "no validation images".into(),
     }

@@ -163,10 +163,10 @@ impl StudyConfig {
         let arms: Vec<&str> = self.arms.iter().map(|a| a.name()).collect();
         format!(
             "scaling study: {}, budgets {:?}, arms {}, {} at {}",
-            super::count(self.seeds as usize, "seed", "seeds"),
+            crate::count(self.seeds as usize, "seed", "seeds"),
             self.budgets,
             arms.join(","),
-            super::count(self.epochs, "epoch", "epochs"),
+            crate::count(self.epochs, "epoch", "epochs"),
             self.size
         )
     }

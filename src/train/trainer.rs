@@ -230,10 +230,10 @@ impl<'a> Run<'a> {
                 } else {
                     "without mean teacher (INIT)"
                 },
-                super::count(ds.train_items.len(), "image pair", "image pairs"),
+                crate::count(ds.train_items.len(), "image pair", "image pairs"),
                 epoch_items.len(),
-                super::count(steps_per_epoch, "step", "steps"),
-                super::count(cfg.epochs, "epoch", "epochs"),
+                crate::count(steps_per_epoch, "step", "steps"),
+                crate::count(cfg.epochs, "epoch", "epochs"),
                 cfg.size
             ));
         }
@@ -399,7 +399,7 @@ pub(super) fn start_fresh(
         let r = checkpoint::init_encoder(&mut nets.student_vs, init)?;
         say(format!(
             "initialised {} from {} ({} ignored)",
-            super::count(r.loaded, "tensor", "tensors"),
+            crate::count(r.loaded, "tensor", "tensors"),
             init.display(),
             r.ignored.len()
         ));
@@ -450,7 +450,7 @@ fn hdr_text(metrics: Option<&HdrReport>) -> String {
             pct(m.table_i.all),
             pct(m.table_i.equal),
             pct(m.table_i.unequal),
-            super::count(m.table_i.pairs, "pair", "pairs")
+            crate::count(m.table_i.pairs, "pair", "pairs")
         ),
         None => "no validation pairs".into(),
     }

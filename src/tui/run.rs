@@ -79,12 +79,12 @@ impl Summary {
             Some(p) => writeln!(
                 out,
                 "{}{} this session ({} record{}) in {}; {}/{} pairs done",
-                crate::train::count(self.labels, "label", "labels"),
+                crate::count(self.labels, "label", "labels"),
                 match self.repeats {
                     0 => String::new(),
                     n => format!(
                         " and {}",
-                        crate::train::count(n, "repeat answer", "repeat answers")
+                        crate::count(n, "repeat answer", "repeat answers")
                     ),
                 },
                 self.records,
@@ -533,7 +533,7 @@ pub fn run(session: Session) -> Result<Summary> {
 
 /// The first words of a session's error: what failed, and where the labels made are.
 fn stop_message(claim_failed: bool, shard: Option<&std::path::Path>, appended: usize) -> String {
-    let records = crate::train::count(appended, "record", "records");
+    let records = crate::count(appended, "record", "records");
     match (claim_failed, shard) {
         (true, Some(p)) => format!(
             "the session stopped before the next pair: every label of this session is saved, in {} ({records})",

@@ -87,10 +87,7 @@ pub fn render_summary(s: &Summary) -> String {
         s.conflicts,
         policy_name(s.policy),
         if s.dropped > 0 {
-            format!(
-                ", {} dropped",
-                crate::train::count(s.dropped, "label", "labels")
-            )
+            format!(", {} dropped", crate::count(s.dropped, "label", "labels"))
         } else {
             String::new()
         }

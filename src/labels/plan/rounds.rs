@@ -59,7 +59,7 @@ pub fn round_quotas(plan: &Plan, images: usize, budget: usize) -> Result<(usize,
         images * images.saturating_sub(1) / 2 * MAX_CROSS_PER_IMAGE_PAIR
     };
     if budget > intra_cap + cross_cap {
-        let images = crate::train::count(images, "image", "images");
+        let images = crate::count(images, "image", "images");
         bail!(
             "a round of {budget} pairs on {images} breaks the per-round limits (at most \
              {MAX_INTRA_PER_IMAGE} intra pairs per image and {MAX_CROSS_PER_IMAGE_PAIR} cross \

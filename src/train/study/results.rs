@@ -235,7 +235,7 @@ impl LabelRatio {
             "label ratio, active / random, for the random arm's HDR@{} at {:?} labels ({})\n  {}\n  {}\n  {}",
             self.tau,
             self.target_budgets,
-            crate::train::count(self.seeds, "seed", "seeds"),
+            crate::count(self.seeds, "seed", "seeds"),
             line("labels", &self.labels),
             line("simulated seconds", &self.seconds),
             if self.half_the_labels {
