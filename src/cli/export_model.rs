@@ -31,7 +31,7 @@ pub struct Args {
     #[arg(long, value_enum)]
     pub format: Option<ModelFormat>,
     /// Print what was written as one JSON object (file, format, input and output shapes, size,
-    /// resize, normalisation) instead of the message.
+    /// resize, normalisation; a segmentation model's classes) instead of the message.
     #[arg(long)]
     pub json: bool,
 }
@@ -98,6 +98,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "std": loaded.sidecar.normalization.std.map(short_f64),
         },
     });
+    if let Some(seg) = &loaded.sidecar.segment {
+        info["classes"] = serde_json::json!(seg.classes);
+        info["tier_map"] = serde_json::json!(seg.tier_map);
+    }
     match format {
         ModelFormat::Torchscript => {
             let module = export::traced(&mut loaded)?;
@@ -169,6 +173,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             );
             println!("  input: N x 3 x {h} x {w}, RGB in [0, 1] normalised with the ImageNet mean and std");
         }
+    }
+    if let Some(seg) = &loaded.sidecar.segment {
+        println!(
+            "  classes, in output order ({}): {}",
+            seg.tier_map,
+            seg.classes.join(", ")
+        );
     }
     println!(
         "  frames of another size: resize to {w}x{h} first ({} resize, as the model trained)",

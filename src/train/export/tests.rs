@@ -124,3 +124,28 @@ fn formats_follow_the_file_name() {
     assert_eq!(f("model.onnx"), None);
     assert_eq!(f("model"), None);
 }
+
+#[test]
+fn a_segmentation_model_exports_its_logits() {
+    let dir = tempfile::tempdir().unwrap();
+    let _rng = crate::train::torch_rng::seeded(6);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = TravNet::with_classes(&vs.root(), 4);
+    let mut loaded = Loaded {
+        vs,
+        net,
+        sidecar: checkpoint::tests::sidecar(),
+        path: dir.path().join("seg.safetensors"),
+    };
+    let module = traced(&mut loaded).unwrap();
+    assert!(check_trace(&module, &loaded).unwrap() <= TRACE_TOLERANCE);
+    let x = Tensor::rand([2, 3, 32, 48], (Kind::Float, Device::Cpu));
+    let logits = tch::no_grad(|| module.forward_ts(&[x]).unwrap());
+    assert_eq!(logits.size(), [2, 4, 32, 48]);
+    // Logits, not a sigmoid's output: some fall outside [0, 1].
+    let outside = logits.lt(0.0).logical_or(&logits.gt(1.0));
+    assert!(outside.any().int64_value(&[]) == 1);
+    let tensors = reference_state_dict(&loaded.vs).unwrap();
+    let head = tensors.iter().find(|(n, _)| n == "final.weight").unwrap();
+    assert_eq!(head.1.size(), [4, 32, 1, 1]);
+}
