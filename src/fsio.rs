@@ -35,6 +35,31 @@ pub fn write_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -
     replace_with(path, |_, tmp_path| write(tmp_path))
 }
 
+/// As `write_atomic_with`, for writers that record the file's own name inside it (libtorch's
+/// TorchScript save names its archive after the file): `write` gets a path with the target's
+/// file name, in a temp folder beside the target, and the file is then renamed over `path`.
+pub fn write_atomic_named(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    refuse_special(path)?;
+    let dir = parent_dir(path);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let name = path
+        .file_name()
+        .with_context(|| format!("{} names no file", path.display()))?;
+    let tmp_dir = tempfile::Builder::new()
+        .prefix(".wrizz-")
+        .suffix(".tmp")
+        .tempdir_in(&dir)
+        .with_context(|| format!("creating a temp folder in {}", dir.display()))?;
+    let tmp = tmp_dir.path().join(name);
+    write(&tmp)?;
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("syncing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("replacing {}", path.display()))?;
+    sync_dir(&dir);
+    Ok(())
+}
+
 /// Makes a rename or create in `dir` durable. Best effort: some file systems refuse to fsync a
 /// directory, and the data itself is already synced.
 pub fn sync_dir(dir: &Path) {

@@ -78,7 +78,7 @@ fn exported_files_give_predicts_map() {
     assert!(
         said.contains("N x 3 x 32 x 48 float32, RGB in [0, 1]")
             && said.contains("torch.jit.load")
-            && said.contains("resize to 48x32 first"),
+            && said.contains("resize to 32 x 48 (height x width) first"),
         "{said}"
     );
     let module = tch::CModule::load_on_device(&pt, Device::Cpu).unwrap();
@@ -129,6 +129,43 @@ fn export_model_refuses_what_it_would_destroy_or_cannot_tell() {
     let err = fails(&["export-model", "--model", s(&model), "-o", s(&other)]);
     assert!(err.contains("is a wrizz checkpoint"), "{err}");
     assert_eq!(std::fs::read(&model).unwrap(), model_bytes);
+    // Weights in wrizz's names with no sidecar (a run's resume or student file) are kept too.
+    let resume = dir.path().join("last.resume.safetensors");
+    std::fs::copy(&model, &resume).unwrap();
+    let err = fails(&["export-model", "--model", s(&model), "-o", s(&resume)]);
+    assert!(err.contains("a wrizz checkpoint or resume file"), "{err}");
+    assert_eq!(std::fs::read(&resume).unwrap(), model_bytes);
+    // So is any file that is not this kind of export: an image, a TorchScript asked to be a .pth.
+    let photo = dir.path().join("photo.png");
+    let photo_bytes = std::fs::read(&photo).unwrap();
+    let err = fails(&[
+        "export-model",
+        "--model",
+        s(&model),
+        "-o",
+        s(&photo),
+        "--format",
+        "torchscript",
+    ]);
+    assert!(err.contains("not an export of this format"), "{err}");
+    assert_eq!(std::fs::read(&photo).unwrap(), photo_bytes);
+    // An earlier export of the same format is replaced.
+    for file in ["again.pt", "again.pth", "again.safetensors"] {
+        let path = dir.path().join(file);
+        ok(&["export-model", "--model", s(&model), "-o", s(&path)]);
+        ok(&["export-model", "--model", s(&model), "-o", s(&path)]);
+    }
+    let pt_as_pth = dir.path().join("again.pt");
+    let err = fails(&[
+        "export-model",
+        "--model",
+        s(&model),
+        "-o",
+        s(&pt_as_pth),
+        "--format",
+        "pth",
+    ]);
+    assert!(err.contains("names a torchscript file"), "{err}");
 
     let labels = dir.path().join("labels.json");
     std::fs::write(&labels, br#"{"kind": "wrizz-labels", "labels": []}"#).unwrap();
@@ -145,6 +182,9 @@ fn export_model_refuses_what_it_would_destroy_or_cannot_tell() {
 
     let err = usage_error(&["export-model", "--model", s(&model), "-o", s(dir.path())]);
     assert!(err.contains("is a folder: give a file name"), "{err}");
+    let under_a_file = labels.join("x.pt");
+    let err = usage_error(&["export-model", "--model", s(&model), "-o", s(&under_a_file)]);
+    assert!(err.contains("is a file, not a folder"), "{err}");
     let onnx = dir.path().join("m.onnx");
     let err = usage_error(&["export-model", "--model", s(&model), "-o", s(&onnx)]);
     assert!(

@@ -82,8 +82,17 @@ pub fn run(_args: Args) -> anyhow::Result<()> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     use crate::train::{checkpoint, export};
     use anyhow::bail;
-    check_target(&args)?;
+    if args.out.is_dir() {
+        crate::bail_usage!(
+            "-o {} is a folder: give a file name, e.g. {}",
+            args.out.display(),
+            args.out
+                .join(format!("travnet.{}", args.format.map_or("pt", extension)))
+                .display()
+        );
+    }
     let format = chosen_format(&args)?;
+    check_target(&args, format)?;
     let mut loaded = checkpoint::load_any(&args.model, tch::Device::Cpu)?;
     let size = loaded.sidecar.size;
     let outputs = loaded.net.outputs();
@@ -182,7 +191,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     println!(
-        "  frames of another size: resize to {w}x{h} first ({} resize, as the model trained)",
+        "  frames of another size: resize to {h} x {w} (height x width) first, with the {} resize the model trained on",
         loaded.sidecar.resize
     );
     Ok(())
@@ -214,48 +223,67 @@ fn output_words(outputs: i64, size: crate::train::config::Size) -> String {
     }
 }
 
-/// Refuses an -o that would destroy something: a folder, the model itself, a wrizz checkpoint
-/// (its sidecar beside it) or a label file.
+/// Refuses an -o that would destroy something. A file there is replaced only when it already
+/// holds what this export writes (TorchScript, or the authors' names), so a run's checkpoints
+/// and resume file, images, label files and anything else are kept.
 #[cfg(feature = "train")]
-fn check_target(args: &Args) -> anyhow::Result<()> {
+fn check_target(args: &Args, format: ModelFormat) -> anyhow::Result<()> {
     use crate::labels::files::{sniff, FileKind};
-    use crate::train::checkpoint;
+    use crate::train::{checkpoint, names, pth};
     let out = &args.out;
-    match sniff(out)? {
-        Some(FileKind::Folder) => crate::bail_usage!(
-            "-o {} is a folder: give a file name, e.g. {}",
-            out.display(),
-            out.join("travnet.pt").display()
-        ),
-        Some(k @ (FileKind::Plan | FileKind::Labels | FileKind::Shard | FileKind::Csv)) => {
-            anyhow::bail!(
-                "-o {} is {}: it is not replaced by a model; give another file name",
+    let keep = |what: &str| -> anyhow::Result<()> {
+        anyhow::bail!(
+            "-o {} is {what}: export-model replaces only a model file it wrote (TorchScript, or a state_dict under the authors' names); give another file name",
+            out.display()
+        )
+    };
+    if let Some(at) = out
+        .ancestors()
+        .skip(1)
+        .find(|a| !a.as_os_str().is_empty() && a.exists())
+    {
+        if !at.is_dir() {
+            crate::bail_usage!(
+                "-o {}: {} is a file, not a folder",
                 out.display(),
-                k.describe()
-            )
+                at.display()
+            );
         }
-        _ => {}
     }
-    if !out.exists() {
-        return Ok(());
+    match sniff(out)? {
+        None => return Ok(()),
+        Some(FileKind::Folder) => return keep("a folder"),
+        Some(k @ (FileKind::Plan | FileKind::Labels | FileKind::Shard | FileKind::Csv)) => {
+            return keep(k.describe())
+        }
+        Some(FileKind::Other) => {}
     }
     let model = checkpoint::resolve_model(&args.model)?;
-    let same = match (std::fs::canonicalize(out), std::fs::canonicalize(&model)) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
+    if let (Ok(a), Ok(b)) = (std::fs::canonicalize(out), std::fs::canonicalize(&model)) {
+        if a == b {
+            return keep("the model being exported");
+        }
+    }
+    let ours = match format {
+        ModelFormat::Torchscript => pth::is_torchscript(out),
+        ModelFormat::Pth | ModelFormat::Safetensors => {
+            checkpoint::read_tensors(out).is_ok_and(|t| {
+                names::detect(t.iter().map(|(n, _)| n.as_str())) == names::Layout::Reference
+            })
+        }
     };
-    if same {
-        anyhow::bail!(
-            "-o {} is the model being exported: give another file name",
-            out.display()
-        );
+    if ours {
+        return Ok(());
     }
-    if checkpoint::read_sidecar(out).is_ok() {
-        anyhow::bail!(
-            "-o {} is a wrizz checkpoint ({} is beside it): it is not replaced; give another file name",
-            out.display(),
-            checkpoint::sidecar_path(out).display()
-        );
-    }
-    Ok(())
+    let what = match checkpoint::read_tensors(out) {
+        Ok(t) if names::detect(t.iter().map(|(n, _)| n.as_str())) == names::Layout::Wrizz => {
+            "a wrizz checkpoint or resume file"
+        }
+        Ok(_) => "another model's weights",
+        Err(_) if pth::is_torchscript(out) => {
+            "a TorchScript module, and the format asked for is another"
+        }
+        Err(_) => "a file that is not an export of this format",
+    };
+    keep(what)
 }

@@ -36,7 +36,7 @@ pub fn reference_state_dict(vs: &nn::VarStore) -> Result<Vec<(String, Tensor)>> 
 /// The network as a TorchScript function of an RGB batch in [0, 1]: normalised with the
 /// model's mean and std, run in eval mode in fp32 on the CPU. Its output is N x 1 x H x W in
 /// [0, 1] (a segmentation model's: N x C x H x W logits). The graph holds the model's H x W,
-/// so the input must be at that size; the batch size is free.
+/// and an input of another size is an error; the batch size is free.
 pub fn traced(loaded: &mut Loaded) -> Result<CModule> {
     if loaded.vs.device() != Device::Cpu {
         bail!("export traces on the CPU: load the model there");
@@ -46,12 +46,13 @@ pub fn traced(loaded: &mut Loaded) -> Result<CModule> {
     // reference's wiring (upsample, then convolve) keeps the batch free.
     loaded.net.set_full_res_tail(true);
     let size = loaded.sidecar.size;
+    let (h, w) = (size.height as i64, size.width as i64);
+    // The mean at full size: the subtraction's broadcast then refuses an input of another size.
+    // The graph's upsampling sizes are constants, and some other sizes (one pixel less, say)
+    // would pass through the network's strides to the same shapes and give a wrong map.
     let (mean, std) = mean_std(&loaded.sidecar.normalization);
-    let example = Tensor::full(
-        [1, 3, size.height as i64, size.width as i64],
-        0.5,
-        (Kind::Float, Device::Cpu),
-    );
+    let mean = mean.expand([1, 3, h, w], false).contiguous();
+    let example = Tensor::full([1, 3, h, w], 0.5, (Kind::Float, Device::Cpu));
     let net = &loaded.net;
     let module = tch::no_grad(|| {
         CModule::create_by_tracing("TravNet", "forward", &[example], &mut |xs| {
@@ -97,7 +98,8 @@ pub fn check_trace(module: &CModule, loaded: &Loaded) -> Result<f64> {
 
 /// Writes `module` to `path` atomically.
 pub fn save_torchscript(module: &CModule, path: &Path) -> Result<()> {
-    crate::fsio::write_atomic_with(path, |tmp| {
+    // libtorch names the archive inside after the file: so the file's own name, not a temp's.
+    crate::fsio::write_atomic_named(path, |tmp| {
         module
             .save(tmp)
             .with_context(|| format!("writing {}", tmp.display()))

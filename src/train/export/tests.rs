@@ -55,9 +55,31 @@ fn the_saved_torchscript_module_gives_the_networks_map_at_any_batch_size() {
     );
     let diff = (&got - &want).abs().max().double_value(&[]);
     assert!(diff <= TRACE_TOLERANCE, "{diff}");
-    // The graph holds the model's size: another one is an error, not a wrong map.
-    let other = Tensor::rand([1, 3, 64, 96], (Kind::Float, Device::Cpu));
-    assert!(tch::no_grad(|| module.forward_ts(&[other])).is_err());
+    // The graph holds the model's size: another one is an error, not a wrong map. 31 x 47
+    // passes the strides to the same shapes as 32 x 48, so only the explicit check stops it.
+    for (h, w) in [(64, 96), (31, 47), (32, 47)] {
+        let other = Tensor::rand([1, 3, h, w], (Kind::Float, Device::Cpu));
+        assert!(
+            tch::no_grad(|| module.forward_ts(&[other])).is_err(),
+            "{h}x{w}"
+        );
+    }
+    // The archive inside is named after the file, not after a temp file.
+    let zip = zip::ZipArchive::new(std::fs::File::open(&path).unwrap()).unwrap();
+    assert!(
+        zip.file_names().all(|n| n.starts_with("travnet/")),
+        "{:?}",
+        zip.file_names().collect::<Vec<_>>()
+    );
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(".wrizz-"))
+        .collect();
+    assert!(left.is_empty(), "temp files left: {left:?}");
+    assert!(crate::train::pth::is_torchscript(&path));
+    let err = format!("{:#}", checkpoint::read_tensors(&path).unwrap_err());
+    assert!(err.contains("a TorchScript module"), "{err}");
 }
 
 #[test]

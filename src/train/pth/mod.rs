@@ -40,6 +40,21 @@ pub fn is_zip(path: &Path) -> bool {
         && magic == *b"PK\x03\x04"
 }
 
+/// Whether a zip entry belongs to a TorchScript archive: its constants or its code, which a
+/// `torch.save` state_dict never has.
+fn is_torchscript_entry(name: &str) -> bool {
+    name.ends_with("/constants.pkl") || name.contains("/code/")
+}
+
+/// Whether `path` is a TorchScript archive (`torch.jit.save`, `wrizz export-model`).
+pub fn is_torchscript(path: &Path) -> bool {
+    is_zip(path)
+        && std::fs::File::open(path)
+            .ok()
+            .and_then(|f| Archive::open(f).ok())
+            .is_some_and(|a| a.names().any(is_torchscript_entry))
+}
+
 /// Reads the tensors of a `torch.save`d state_dict, in file order, onto the CPU.
 pub fn read_state_dict(path: &Path) -> Result<Vec<(String, Tensor)>> {
     read(path).with_context(|| format!("reading PyTorch file {}", path.display()))
@@ -51,6 +66,9 @@ fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
     }
     let file = std::fs::File::open(path)?;
     let mut zip = Archive::open(file)?;
+    if zip.names().any(is_torchscript_entry) {
+        bail!("a TorchScript module (what `wrizz export-model` and torch.jit.save write), which wrizz does not load back: give the checkpoint or run directory it was exported from, or a state_dict (.pth, .safetensors)");
+    }
     let pickles: Vec<String> = zip
         .names()
         .filter(|n| *n == "data.pkl" || n.ends_with("/data.pkl"))
