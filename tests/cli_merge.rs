@@ -62,7 +62,7 @@ fn merge_counts_resolves_conflicts_and_is_idempotent() {
     // ann: 1..6 (5 labels), bob: 3..8 (5 ordinal + 1 skip); pair 5 conflicts and majority
     // drops it on the 1-1 tie: 10 - 2 = 8 ordinal labels.
     assert!(
-        out.contains("conflicts                1   pairs, policy majority, 2 labels dropped"),
+        out.contains("conflicts                1   pair, policy majority, 2 labels dropped"),
         "{out}"
     );
     assert!(out.contains("ann vs bob"), "{out}");
@@ -98,7 +98,7 @@ fn merge_counts_resolves_conflicts_and_is_idempotent() {
     // A shard's name for the merged file is refused before anything is written, since every
     // reader would then take it for a shard.
     let misnamed = t.path().join("merged.jsonl");
-    let e = fails(&["merge", s(&shards), "-o", s(&misnamed)]);
+    let e = common::usage_error(&["merge", s(&shards), "-o", s(&misnamed)]);
     assert!(e.contains("name it .json"), "{e}");
     assert!(!misnamed.exists());
 }

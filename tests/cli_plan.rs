@@ -342,7 +342,7 @@ fn validate_catches_changed_resized_and_missing_images() {
     let err = fails(&["validate", s(&plan_path), "--images", s(&images)]);
     assert!(err.contains("img00.png changed"), "{err}");
     assert!(
-        err.contains("img01.png is 21x20 but the file says 20x20"),
+        err.contains("img01.png is 21x20 now, and plan.json records 20x20"),
         "{err}"
     );
     assert!(err.contains("img02.png missing"), "{err}");

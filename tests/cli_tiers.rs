@@ -408,7 +408,9 @@ fn a_segment_run_refuses_wrizz_only_flags_naming_them() {
             ],
         );
         args.extend(extra.iter().map(|a| a.to_string()));
-        let err = fails(&strs(&args));
+        let o = common::wrizz(&strs(&args));
+        assert_eq!(o.status.code(), Some(2), "a wrong command line");
+        let err = common::stderr(&o);
         assert!(
             err.contains("--loss, --no-mean-teacher, --beta are for --task wrizz"),
             "{err}"

@@ -52,7 +52,7 @@ pub struct Args {
     // An Option, not a default_value: clap's `requires` would not see a flag that always has
     // one. The conflicts too: clap drops a `requires` whose target conflicts with an argument
     // given, so `--masks M --equal-band F` would pass and ignore the band.
-    #[arg(
+    #[arg(allow_negative_numbers = true,
         long,
         value_name = "F",
         value_parser = ranges::probability,

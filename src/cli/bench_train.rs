@@ -52,11 +52,11 @@ pub struct Args {
     pub seed: u64,
     /// --compare-precision: training seeds per precision (seed, seed + 1, ...). With 2 or more,
     /// a verdict says whether bf16 - fp32 lies inside the fp32 seed-to-seed spread at every tau.
-    #[arg(long, default_value_t = 1, value_parser = crate::train::config::ranges::at_least(1u64))]
+    #[arg(allow_negative_numbers = true, long, default_value_t = 1, value_parser = crate::train::config::ranges::at_least(1u64))]
     pub seeds: u64,
     /// --compare-precision: train up to N runs at once, each in its own `wrizz train` process
     /// with an equal share of the threads (OUT/run-*.log has each one's output).
-    #[arg(long, default_value_t = 1, value_parser = crate::train::config::ranges::at_least(1u64))]
+    #[arg(allow_negative_numbers = true, long, default_value_t = 1, value_parser = crate::train::config::ranges::at_least(1u64))]
     pub jobs: u64,
     /// --compare-precision, with one seed: also train fp32 with seed + 1, for the seed-to-seed
     /// spread.

@@ -14,10 +14,10 @@ pub struct Args {
     #[arg(long, default_value = "demo-out", value_name = "DIR")]
     pub out: PathBuf,
     /// Training epochs (at least 1).
-    #[arg(long, default_value_t = 12, value_parser = ranges::at_least_one)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = 12, value_parser = ranges::at_least_one)]
     pub epochs: usize,
     /// Training scenes, at least 1 (test scenes are a third of this, at least 2).
-    #[arg(long, default_value_t = 48, value_parser = ranges::at_least(1u64))]
+    #[arg(allow_negative_numbers = true, long, default_value_t = 48, value_parser = ranges::at_least(1u64))]
     pub scenes: u64,
     /// Train the student alone (the paper's INIT variant) instead of with the mean teacher.
     #[arg(long)]

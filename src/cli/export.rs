@@ -43,8 +43,12 @@ pub fn run(args: Args) -> Result<()> {
     }
     if merged.summary.conflicts > 0 {
         eprintln!(
-            "note: {} conflicting pairs resolved by --conflicts {}",
-            merged.summary.conflicts,
+            "note: {} resolved by --conflicts {}",
+            crate::count(
+                merged.summary.conflicts,
+                "conflicting pair",
+                "conflicting pairs"
+            ),
             crate::labels::merge::policy_name(args.conflicts)
         );
     }
@@ -77,14 +81,14 @@ pub fn run(args: Args) -> Result<()> {
     }
     if r.skipped_not_written > 0 {
         println!(
-            "note: {} 'skip' answers not written (the CSV has no skip)",
-            r.skipped_not_written
+            "note: {} not written (the CSV has no skip)",
+            crate::count(r.skipped_not_written, "'skip' answer", "'skip' answers")
         );
     }
     if r.mixed_size_not_written > 0 {
         println!(
-            "note: {} cross labels between images of different sizes not written (one width/height per row)",
-            r.mixed_size_not_written
+            "note: {} between images of different sizes not written (one width/height per row)",
+            crate::count(r.mixed_size_not_written, "cross label", "cross labels")
         );
     }
     Ok(())

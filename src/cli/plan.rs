@@ -68,26 +68,26 @@ pub struct Args {
     pub cross_per_image_pair: Option<u32>,
     /// Minimum distance between an intra pair's points, as a fraction of min(W, H)
     /// [default: 0.05].
-    #[arg(long, value_name = "F", value_parser = crate::train::config::ranges::probability)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", value_parser = crate::train::config::ranges::probability)]
     pub min_separation: Option<f64>,
     /// Fraction of points forced into the bottom half of the image, where the ground is; the
     /// rest are uniform (the paper uses 0.9 on RUGD) [default: 0].
-    #[arg(long, value_name = "F", value_parser = crate::train::config::ranges::probability)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", value_parser = crate::train::config::ranges::probability)]
     pub bottom_bias: Option<f64>,
     /// Fraction of pairs marked `overlap`, to be labeled by a second annotator for agreement
     /// [default: 0].
-    #[arg(long, value_name = "F", value_parser = crate::train::config::ranges::probability)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", value_parser = crate::train::config::ranges::probability)]
     pub overlap: Option<f64>,
     /// Fraction of pairs marked `repeat`: `wrizz label` shows them a second time to the same
     /// annotator later in the session, and `wrizz stats` reports self-agreement [default: 0].
-    #[arg(long, value_name = "F", value_parser = crate::train::config::ranges::probability)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", value_parser = crate::train::config::ranges::probability)]
     pub repeat: Option<f64>,
     /// Add one round of --budget pairs to the plan instead of planning new images: random, or
     /// active (needs --model). --seed then seeds the round [default: the plan's seed].
     #[arg(long, value_enum, requires = "budget")]
     pub select: Option<Select>,
     /// Pairs to add in the round (with --select).
-    #[arg(long, value_name = "N", requires = "select", value_parser = crate::train::config::ranges::at_least_one)]
+    #[arg(allow_negative_numbers = true, long, value_name = "N", requires = "select", value_parser = crate::train::config::ranges::at_least_one)]
     pub budget: Option<usize>,
     /// A trained run directory (or checkpoint) from `wrizz train`, for --select active.
     // Without a round nothing runs the model: a usage error, as --random-mix without --select.
@@ -95,7 +95,7 @@ pub struct Args {
     pub model: Option<PathBuf>,
     /// Share of an active round drawn at random, so the labels stay representative
     /// [default: 0.25]. Only with --select active.
-    #[arg(long, value_name = "F", requires = "select", value_parser = crate::train::config::ranges::probability)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", requires = "select", value_parser = crate::train::config::ranges::probability)]
     pub random_mix: Option<f64>,
     /// Labels so far, to fit how sharply the annotators answer (shards, folders of shards,
     /// labels files) [default: the label files the --model run trained on, if still there].

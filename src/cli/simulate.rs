@@ -41,10 +41,10 @@ pub struct Args {
     #[arg(short, long, value_name = "LABELS.json")]
     pub output: PathBuf,
     /// Probability of a mistake on a pair right at the equal band's edge.
-    #[arg(long, value_name = "F", default_value_t = 0.1, value_parser = crate::train::config::ranges::probability)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", default_value_t = 0.1, value_parser = crate::train::config::ranges::probability)]
     pub noise: f64,
     /// Ground-truth differences up to this are answered "equal".
-    #[arg(long, value_name = "D", default_value_t = 0.1, value_parser = crate::train::config::ranges::fraction)]
+    #[arg(allow_negative_numbers = true, long, value_name = "D", default_value_t = 0.1, value_parser = crate::train::config::ranges::fraction)]
     pub equal_band: f64,
     /// Seed of the simulated annotator's mistakes (its annotator name is sim:<seed>).
     #[arg(long, default_value_t = 0)]

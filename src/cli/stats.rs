@@ -54,7 +54,7 @@ pub struct Args {
     #[arg(long, conflicts_with = "json")]
     pub watch: bool,
     /// Seconds between redraws with --watch.
-    #[arg(long, value_name = "SECONDS", default_value_t = 5.0,
+    #[arg(allow_negative_numbers = true, long, value_name = "SECONDS", default_value_t = 5.0,
           value_parser = crate::train::config::ranges::positive)]
     pub interval: f64,
 }

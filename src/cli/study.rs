@@ -40,28 +40,28 @@ pub struct ScalingArgs {
     #[arg(long)]
     pub quick: bool,
     /// Seeds (1..=N) [default: 5; --quick: 1].
-    #[arg(long, value_name = "N", value_parser = ranges::at_least(1u64))]
+    #[arg(allow_negative_numbers = true, long, value_name = "N", value_parser = ranges::at_least(1u64))]
     pub seeds: Option<u64>,
     /// Labels per arm at which a model is trained, increasing [default: 32,64,128,256,512].
-    #[arg(long, value_name = "N,..", value_delimiter = ',', value_parser = ranges::at_least_one)]
+    #[arg(allow_negative_numbers = true, long, value_name = "N,..", value_delimiter = ',', value_parser = ranges::at_least_one)]
     pub budgets: Vec<usize>,
     /// Which arms to run.
     #[arg(long, value_name = "ARM,..", value_delimiter = ',', value_parser = ["random", "active"], default_value = "random,active")]
     pub arms: Vec<String>,
     /// Training epochs of each model [default: 8; --quick: 2].
-    #[arg(long, value_name = "N", value_parser = ranges::at_least_one)]
+    #[arg(allow_negative_numbers = true, long, value_name = "N", value_parser = ranges::at_least_one)]
     pub epochs: Option<usize>,
     /// Synthetic pool scenes per seed [default: 64; --quick: 6].
-    #[arg(long, value_name = "N", value_parser = ranges::at_least(1u64))]
+    #[arg(allow_negative_numbers = true, long, value_name = "N", value_parser = ranges::at_least(1u64))]
     pub scenes: Option<u64>,
     /// The simulated annotator's mistake probability at the equal band's edge.
-    #[arg(long, value_name = "F", default_value_t = 0.1, value_parser = ranges::probability)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", default_value_t = 0.1, value_parser = ranges::probability)]
     pub noise: f64,
     /// Ground-truth differences up to this are "equal".
-    #[arg(long, value_name = "D", default_value_t = 0.1, value_parser = ranges::fraction)]
+    #[arg(allow_negative_numbers = true, long, value_name = "D", default_value_t = 0.1, value_parser = ranges::fraction)]
     pub equal_band: f64,
     /// Share of each active round drawn at random.
-    #[arg(long, value_name = "F", default_value_t = 0.25, value_parser = ranges::probability)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", default_value_t = 0.25, value_parser = ranges::probability)]
     pub random_mix: f64,
     /// Real images instead of synthetic scenes (with --masks and --tiers).
     #[arg(long, value_name = "DIR", requires_all = ["masks", "tiers"])]
@@ -78,7 +78,7 @@ pub struct ScalingArgs {
     )]
     pub tiers: Option<PathBuf>,
     /// With --images: the share of images each seed holds out for testing.
-    #[arg(long, value_name = "F", default_value_t = 0.2, value_parser = ranges::open_fraction)]
+    #[arg(allow_negative_numbers = true, long, value_name = "F", default_value_t = 0.2, value_parser = ranges::open_fraction)]
     pub test_fraction: f64,
 }
 

@@ -12,7 +12,7 @@ pub struct Args {
     #[arg(short = 'o', long = "out", value_name = "DIR")]
     pub out: PathBuf,
     /// Number of scenes (at least 1).
-    #[arg(long, default_value_t = 32, value_parser = crate::train::config::ranges::at_least(1u64))]
+    #[arg(allow_negative_numbers = true, long, default_value_t = 32, value_parser = crate::train::config::ranges::at_least(1u64))]
     pub count: u64,
     /// Scene size, WxH (width first), sides of at least 8.
     #[arg(long, default_value = "424x240", value_name = "WxH", value_parser = parse_wxh)]

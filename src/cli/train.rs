@@ -137,12 +137,11 @@ impl Args {
     /// For `--task segment`: an error naming the W-RIZZ-only flags given, which such a run
     /// would ignore.
     pub fn check_task(&self) -> anyhow::Result<()> {
-        anyhow::ensure!(
-            self.task == Task::Segment || (self.masks.is_none() && self.tiers.is_none()),
-            "--masks and --tiers are for --task segment"
-        );
+        if self.task != Task::Segment && (self.masks.is_some() || self.tiers.is_some()) {
+            crate::bail_usage!("--masks and --tiers are for --task segment");
+        }
         if self.task == Task::Segment && !self.wrizz_only.is_empty() {
-            anyhow::bail!(
+            crate::bail_usage!(
                 "{} {} for --task wrizz: a segmentation run learns from --masks by per-pixel cross-entropy, so {} would change nothing; drop {}",
                 self.wrizz_only.join(", "),
                 if self.wrizz_only.len() == 1 { "is" } else { "are" },
@@ -181,7 +180,7 @@ pub struct Flags {
     /// Fraction of the labeled images held out for validation when no --val-labels are given:
     /// validation gets the labels among held-out images, training those touching none (cross
     /// labels between the two sets are left out of both).
-    #[arg(long, default_value_t = defaults().val_fraction, value_parser = ranges::fraction)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().val_fraction, value_parser = ranges::fraction)]
     pub val_fraction: f64,
     /// Run directory for checkpoints (created if missing). One that already holds a run is
     /// refused: continue that run with --resume RUN_DIR, or replace it with --overwrite.
@@ -210,19 +209,19 @@ pub struct Flags {
     #[arg(long, value_enum, default_value_t = defaults().loss)]
     pub loss: LossKind,
     /// Margin L of the hinge losses (rizz, rizz-l1).
-    #[arg(long, default_value_t = defaults().margin, value_parser = ranges::non_negative)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().margin, value_parser = ranges::non_negative)]
     pub margin: f64,
     /// SNOW's clamp c: d is clamped to [-c, c] in its ranking term.
-    #[arg(long, default_value_t = defaults().snow_clamp, value_parser = ranges::positive)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().snow_clamp, value_parser = ranges::positive)]
     pub snow_clamp: f64,
     /// Train the student alone (the paper's INIT variant) instead of with a mean teacher.
     #[arg(long)]
     pub no_mean_teacher: bool,
     /// Weight of the ranking loss.
-    #[arg(long, default_value_t = defaults().alpha, value_parser = ranges::non_negative)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().alpha, value_parser = ranges::non_negative)]
     pub alpha: f64,
     /// Final weight of the student-teacher consistency (MSE) loss.
-    #[arg(long, default_value_t = defaults().beta, value_parser = ranges::non_negative)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().beta, value_parser = ranges::non_negative)]
     pub beta: f64,
     /// Epochs R of the consistency ramp: beta * exp(-5 (1 - e/R)^2) at epoch e = 1..R with EMA
     /// decay 0.99, then beta and decay 0.999 (the authors' rule and default).
@@ -240,19 +239,19 @@ pub struct Flags {
     pub best_by: BestBy,
     /// Epochs to train. With --resume it may differ from the run's: a larger value trains a
     /// finished run further.
-    #[arg(long, default_value_t = defaults().epochs, value_parser = ranges::at_least_one)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().epochs, value_parser = ranges::at_least_one)]
     pub epochs: usize,
-    /// Image pairs per batch (each pair is two images).
-    #[arg(long, default_value_t = defaults().batch, value_parser = ranges::at_least_one)]
+    /// Image pairs per batch (each pair is two images); with --task segment, images per batch.
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().batch, value_parser = ranges::at_least_one)]
     pub batch: usize,
     /// Adam learning rate.
-    #[arg(long, default_value_t = defaults().lr, value_parser = ranges::positive)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().lr, value_parser = ranges::positive)]
     pub lr: f64,
     /// Multiply the learning rate by --lr-gamma every this many epochs.
-    #[arg(long, default_value_t = defaults().lr_step, value_parser = ranges::at_least_one)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().lr_step, value_parser = ranges::at_least_one)]
     pub lr_step: usize,
     /// Factor the learning rate is multiplied by every --lr-step epochs (StepLR).
-    #[arg(long, default_value_t = defaults().lr_gamma, value_parser = ranges::positive)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = defaults().lr_gamma, value_parser = ranges::positive)]
     pub lr_gamma: f64,
     /// Network input size, HxW.
     #[arg(long, default_value_t = defaults().size, value_name = "HxW")]

@@ -148,7 +148,8 @@ pub fn reads_as_shard(path: &Path) -> bool {
 /// refuse before any work.
 pub fn check_labels_output(path: &Path) -> Result<()> {
     if is_shard_name(path) {
-        bail!(
+        // The name alone decides, so it is the command line that must change (exit status 2).
+        crate::bail_usage!(
             "{}: .{SHARD_EXTENSION} names a label shard (one record per line), and a labels file is one JSON document; name it .json, e.g. {}",
             path.display(),
             path.with_extension("json").display()

@@ -179,6 +179,10 @@ fn check_against_images(
         .collect();
     for (path, c) in checked {
         let file = path.display();
+        // The file's own name, for "plan.json records ...": its path already leads the line.
+        let name = path
+            .file_name()
+            .map_or(file.to_string(), |n| n.to_string_lossy().into());
         for (claim, uses) in &c.claims {
             let used = if *uses == 1 {
                 "1 use".to_string()
@@ -194,13 +198,13 @@ fn check_against_images(
                     let note = images::sideways_record_note(&path, (claim.w, claim.h), now)
                         .map_or(String::new(), |n| format!(": {n}"));
                     out.push(format!(
-                        "{file}: image {image} is {}x{} but the file says {}x{} ({used}){note}",
+                        "{file}: image {image} is {}x{} now, and {name} records {}x{} ({used}){note}",
                         now.0, now.1, claim.w, claim.h
                     ))
                 }
                 Ok(info) if !claim.fp.is_empty() && info.fingerprint != claim.fp => {
                     out.push(format!(
-                    "{file}: image {image} changed: fingerprint {} but the file says {} ({used})",
+                    "{file}: image {image} changed: its fingerprint is {} now, and {name} records {} ({used})",
                     info.fingerprint, claim.fp
                 ))
                 }
@@ -463,7 +467,7 @@ mod tests {
         assert_eq!(report.problems.len(), 2, "{:?}", report.problems);
         for p in &report.problems {
             assert!(
-                p.contains("is 16x32 but the file says 32x16")
+                p.contains("is 16x32 now, and plan.json records 32x16")
                     && p.contains("stored sideways (32x16) with an EXIF orientation"),
                 "{p}"
             );

@@ -455,6 +455,16 @@ pub fn load_any(arg: &Path, device: Device) -> Result<Loaded> {
     let tensors = read_tensors(&path)?;
     let layout = names::detect(tensors.iter().map(|(n, _)| n.as_str()));
     let sidecar = if layout != Layout::Wrizz && !sidecar_path(&path).exists() {
+        // Said, since nothing in the file records it: a wrizz run exported under the authors'
+        // names trained at its own size, which its run's sidecar still has.
+        if layout == Layout::Reference {
+            eprintln!(
+                "note: {} holds the authors' names and no wrizz sidecar: it runs as their model does, at {}x{} (height x width), ImageNet normalisation, their resize",
+                path.display(),
+                REFERENCE_SIZE.height,
+                REFERENCE_SIZE.width
+            );
+        }
         foreign_sidecar(layout)
     } else {
         read_sidecar(&path)?

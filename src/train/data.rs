@@ -170,9 +170,10 @@ pub fn check_sizes(cache: &ImageCache, stated: &[StatedPair], images: &Path) -> 
                 "the image changed since it was labeled (re-plan, or point --images at the labeled copy)".into()
             });
             bail!(
-                "label says {name} is {}x{} but the file is {}x{}; {why}",
+                "a label says {name} is {}x{} but {} is {}x{}; {why}",
                 s.0,
                 s.1,
+                path.display(),
                 file.0,
                 file.1
             );
@@ -392,7 +393,8 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("label says s.png is 32x16 but the file is 16x32; it is stored sideways")
+            err.contains("label says s.png is 32x16 but ")
+                && err.contains("s.png is 16x32; it is stored sideways")
                 && err.contains("plan the images again"),
             "{err}"
         );

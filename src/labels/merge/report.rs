@@ -83,8 +83,9 @@ pub fn render_summary(s: &Summary) -> String {
     let _ = writeln!(out, "duplicates        {:>8}   (collapsed)", s.duplicates);
     let _ = writeln!(
         out,
-        "conflicts         {:>8}   pairs, policy {}{}",
+        "conflicts         {:>8}   {}, policy {}{}",
         s.conflicts,
+        if s.conflicts == 1 { "pair" } else { "pairs" },
         policy_name(s.policy),
         if s.dropped > 0 {
             format!(", {} dropped", crate::count(s.dropped, "label", "labels"))
@@ -100,8 +101,8 @@ pub fn render_summary(s: &Summary) -> String {
         (Some(p), kappa) => {
             let _ = writeln!(
                 out,
-                "agreement         {p:>7.1}%   over {} rating pairs, Cohen's kappa {}",
-                a.pairs,
+                "agreement         {p:>7.1}%   over {}, Cohen's kappa {}",
+                crate::count(a.pairs, "rating pair", "rating pairs"),
                 kappa.map_or("n/a".to_string(), |k| format!("{k:.3}"))
             );
         }
