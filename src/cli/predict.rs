@@ -167,7 +167,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let w = match p {
                 Predicted::Written(w) => w,
                 Predicted::Unreadable { why, .. } => {
-                    bar.suspend(|| eprintln!("skipped {why}"));
+                    bar.suspend(|| eprintln!("skipped: {why}"));
                     return;
                 }
             };

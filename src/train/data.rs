@@ -72,10 +72,12 @@ impl ImageCache {
             .collect();
         // Every unreadable image in one error, so that fixing them takes one pass, not one run
         // per file.
-        let unreadable: Vec<String> = loaded
+        let mut unreadable: Vec<String> = loaded
             .iter()
             .filter_map(|r| r.as_ref().err().cloned())
             .collect();
+        // By path, as plan lists them (the callers' order is the labels', not the folder's).
+        unreadable.sort();
         match unreadable.len() {
             0 => {}
             1 => anyhow::bail!("{}", unreadable[0]),
