@@ -414,7 +414,12 @@ mod tests {
         }) {
             assert!(line.contains("not in this build"), "{without}");
         }
-        assert_eq!(without.matches("not in this build").count(), 5, "{without}");
+        // Every libtorch command but the hidden bench-train.
+        assert_eq!(
+            without.matches("not in this build").count(),
+            TRAIN_COMMANDS.len() - 1,
+            "{without}"
+        );
         assert!(!help(true).contains("not in this build"));
         let train = command(false)
             .find_subcommand_mut("train")
