@@ -265,11 +265,27 @@ pub fn load_dynamic(path: &Path) -> Result<image::DynamicImage> {
         .with_context(|| format!("cannot open image {}", path.display()))?
         .with_guessed_format()
         .with_context(|| format!("cannot read image {}", path.display()))?;
-    let img = decode_upright(img)
-        // As text, not as a cause: the image crate's decoding errors print their own source
-        // too, so a cause chain would say it twice.
-        .map_err(|e| anyhow::anyhow!("{}: corrupt or unsupported image: {e}", path.display()))?;
+    let img = decode_upright(img).map_err(|e| {
+        let bytes = std::fs::read(path).unwrap_or_default();
+        anyhow::anyhow!("{}", decode_failure(path, &bytes, &e))
+    })?;
     Ok(img)
+}
+
+/// Why `path` (holding `bytes`) did not decode, in the words plan uses: a file cut short says
+/// which end marker it lacks. As text, not as a cause: the image crate's decoding errors print
+/// their own source too, so a cause chain would say it twice.
+pub fn decode_failure(path: &Path, bytes: &[u8], e: &image::ImageError) -> String {
+    let cut = image::guess_format(bytes)
+        .ok()
+        .and_then(|f| missing_end(bytes, f));
+    match cut {
+        Some(missing) => format!(
+            "{}: truncated or corrupt image: {missing} ({e})",
+            path.display()
+        ),
+        None => format!("{}: corrupt or unsupported image: {e}", path.display()),
+    }
 }
 
 /// Resizes RGB to exactly `width` x `height` (aspect ratio not kept) with a bilinear filter,
@@ -434,6 +450,13 @@ mod tests {
             );
             let err = format!("{:#}", image_info(&cut).unwrap_err());
             assert!(err.contains("cut.") && err.contains("truncated"), "{err}");
+            // Decoding says it in the same words, where the decoder notices (a half PNG always
+            // fails; a half JPEG may decode, grey below the cut).
+            assert!(ext != "png" || load_rgb(&cut).is_err());
+            if let Err(e) = load_rgb(&cut) {
+                let e = format!("{e:#}");
+                assert!(e.contains("truncated or corrupt image: no "), "{e}");
+            }
         }
     }
 

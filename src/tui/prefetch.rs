@@ -64,12 +64,7 @@ pub fn load_picture(expected: &Expected, rects: &[Rect]) -> Result<Picture, Stri
         .with_guessed_format()
         .map_err(|e| format!("cannot read {}: {e}", expected.path.display()))?;
     let img = crate::images::decode_upright(reader)
-        .map_err(|e| {
-            format!(
-                "{}: corrupt or unsupported image: {e}",
-                expected.path.display()
-            )
-        })?
+        .map_err(|e| crate::images::decode_failure(&expected.path, &bytes, &e))?
         .into_rgb8();
     if img.dimensions() != (expected.w, expected.h) {
         let mut why = format!(
