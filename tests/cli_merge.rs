@@ -76,6 +76,19 @@ fn merge_counts_resolves_conflicts_and_is_idempotent() {
     // Agreement over pairs 3, 4, 5: 2 of 3.
     assert!(out.contains("66.7%   over 3 rating pairs"), "{out}");
 
+    // stats on the merged file reads its set-aside votes too, and says so.
+    let stats = ok(&["stats", s(&merged)]);
+    assert!(
+        stats.contains("set aside read           2   (of the labels above")
+            && stats.contains("--conflicts keep-all"),
+        "{stats}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&ok(&["stats", "--json", s(&merged)])).unwrap();
+    assert_eq!(json["set_aside_read"], 2);
+    let plain = ok(&["stats", s(&shards)]);
+    assert!(!plain.contains("set aside read"), "{plain}");
+
     // Merging again, the output among the inputs, changes nothing.
     let first = std::fs::read(&merged).unwrap();
     ok(&["merge", s(&shards), s(&merged), "-o", s(&merged)]);

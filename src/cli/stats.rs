@@ -33,7 +33,8 @@ labeling at once at their pace.
 
 With --json one object is printed with keys labels, skipped, duplicates, conflicts, dropped, \
 policy, annotators, by_kind, by_value, conflicts_by_annotators, agreement, conflict_list, \
-repeats, self_agreement, seconds_per_label, labels_per_hour, active_hours, untimed and, with \
+repeats, self_agreement, seconds_per_label, labels_per_hour, active_hours, untimed, set_aside_read \
+(labels read from labels files' set_aside) and, with \
 --plan, progress (done, total, skipped, remaining, overlap_waiting, repeats_waiting, \
 answers_left, not_in_plan, eta_hours); each annotator also gets seconds_per_label, \
 labels_per_hour, active_hours and, with --plan, progress (done, total, skipped).")]
@@ -62,6 +63,9 @@ pub struct Args {
 /// Everything `stats` prints, gathered from the files once.
 struct Report {
     merged: Merged,
+    /// Labels read from labels files' `set_aside` (votes a merge dropped, repeat answers): stats
+    /// merges them again, so its counts include them; the table says how many there were.
+    set_aside: usize,
     pace: TeamPace,
     progress: Option<(Progress, BTreeMap<String, AnnotatorProgress>)>,
 }
@@ -70,6 +74,7 @@ impl Report {
     fn gather(args: &Args) -> Result<Report> {
         let plan = args.plan.as_deref().map(Plan::load).transpose()?;
         let sources = load_label_files(&args.inputs)?;
+        let set_aside = sources.iter().map(|s| s.set_aside.len()).sum();
         let (pace, progress) = {
             // A labels file's set-aside labels were answered too.
             let all: Vec<&PairLabel> = sources
@@ -82,6 +87,7 @@ impl Report {
         };
         Ok(Report {
             merged: merge_sources(sources, args.conflicts),
+            set_aside,
             pace,
             progress,
         })
@@ -96,6 +102,7 @@ impl Report {
         v["labels_per_hour"] = to_value(team.labels_per_hour)?;
         v["active_hours"] = to_value(team.active_hours)?;
         v["untimed"] = to_value(self.pace.untimed)?;
+        v["set_aside_read"] = to_value(self.set_aside)?;
         for (who, p) in &self.pace.annotators {
             let a = &mut v["annotators"][who.as_str()];
             a["seconds_per_label"] = to_value(p.seconds_per_label)?;
@@ -114,6 +121,14 @@ impl Report {
     /// The summary table, then progress and pace.
     fn table(&self) -> String {
         let mut out = render_summary(&self.merged.summary);
+        if self.set_aside > 0 {
+            let _ = writeln!(
+                out,
+                "set aside read    {:>8}   (of the labels above: votes a merge dropped and repeat answers, kept in labels files and merged again here with --conflicts {})",
+                self.set_aside,
+                crate::labels::merge::policy_name(self.merged.summary.policy)
+            );
+        }
         if let Some((p, _)) = &self.progress {
             render_progress(&mut out, p);
         }
