@@ -62,6 +62,13 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).abs().max().double_value(&[])
 }
 
+/// `wrizz export-model --model MODEL -o OUT` and `extra`, as arguments.
+fn export_args<'a>(model: &'a Path, out: &'a Path, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec!["export-model", "--model", s(model), "-o", s(out)];
+    args.extend(extra);
+    args
+}
+
 #[test]
 fn exported_files_give_predicts_map() {
     let dir = tempfile::tempdir().unwrap();
@@ -138,15 +145,7 @@ fn export_model_refuses_what_it_would_destroy_or_cannot_tell() {
     // So is any file that is not this kind of export: an image, a TorchScript asked to be a .pth.
     let photo = dir.path().join("photo.png");
     let photo_bytes = std::fs::read(&photo).unwrap();
-    let err = fails(&[
-        "export-model",
-        "--model",
-        s(&model),
-        "-o",
-        s(&photo),
-        "--format",
-        "torchscript",
-    ]);
+    let err = fails(&export_args(&model, &photo, &["--format", "torchscript"]));
     assert!(err.contains("not an export of this format"), "{err}");
     assert_eq!(std::fs::read(&photo).unwrap(), photo_bytes);
     // An earlier export of the same format is replaced.
@@ -156,28 +155,12 @@ fn export_model_refuses_what_it_would_destroy_or_cannot_tell() {
         ok(&["export-model", "--model", s(&model), "-o", s(&path)]);
     }
     let pt_as_pth = dir.path().join("again.pt");
-    let err = fails(&[
-        "export-model",
-        "--model",
-        s(&model),
-        "-o",
-        s(&pt_as_pth),
-        "--format",
-        "pth",
-    ]);
+    let err = fails(&export_args(&model, &pt_as_pth, &["--format", "pth"]));
     assert!(err.contains("names a torchscript file"), "{err}");
 
     let labels = dir.path().join("labels.json");
     std::fs::write(&labels, br#"{"kind": "wrizz-labels", "labels": []}"#).unwrap();
-    let err = fails(&[
-        "export-model",
-        "--model",
-        s(&model),
-        "-o",
-        s(&labels),
-        "--format",
-        "pth",
-    ]);
+    let err = fails(&export_args(&model, &labels, &["--format", "pth"]));
     assert!(err.contains("is a labels file"), "{err}");
 
     let err = usage_error(&["export-model", "--model", s(&model), "-o", s(dir.path())]);
@@ -192,15 +175,7 @@ fn export_model_refuses_what_it_would_destroy_or_cannot_tell() {
         "{err}"
     );
     let pth = dir.path().join("m.pth");
-    let err = usage_error(&[
-        "export-model",
-        "--model",
-        s(&model),
-        "-o",
-        s(&pth),
-        "--format",
-        "torchscript",
-    ]);
+    let err = usage_error(&export_args(&model, &pth, &["--format", "torchscript"]));
     assert!(err.contains("name the file .pt or drop --format"), "{err}");
     assert!(!onnx.exists() && !pth.exists());
 

@@ -264,26 +264,23 @@ fn check_target(args: &Args, format: ModelFormat) -> anyhow::Result<()> {
             return keep("the model being exported");
         }
     }
+    // Read once: the file's tensors (if it holds a state_dict) decide both questions.
+    let layout = checkpoint::read_tensors(out)
+        .ok()
+        .map(|t| names::detect(t.iter().map(|(n, _)| n.as_str())));
+    let torchscript = layout.is_none() && pth::is_torchscript(out);
     let ours = match format {
-        ModelFormat::Torchscript => pth::is_torchscript(out),
-        ModelFormat::Pth | ModelFormat::Safetensors => {
-            checkpoint::read_tensors(out).is_ok_and(|t| {
-                names::detect(t.iter().map(|(n, _)| n.as_str())) == names::Layout::Reference
-            })
-        }
+        ModelFormat::Torchscript => torchscript,
+        ModelFormat::Pth | ModelFormat::Safetensors => layout == Some(names::Layout::Reference),
     };
     if ours {
         return Ok(());
     }
-    let what = match checkpoint::read_tensors(out) {
-        Ok(t) if names::detect(t.iter().map(|(n, _)| n.as_str())) == names::Layout::Wrizz => {
-            "a wrizz checkpoint or resume file"
-        }
-        Ok(_) => "another model's weights",
-        Err(_) if pth::is_torchscript(out) => {
-            "a TorchScript module, and the format asked for is another"
-        }
-        Err(_) => "a file that is not an export of this format",
+    let what = match layout {
+        Some(names::Layout::Wrizz) => "a wrizz checkpoint or resume file",
+        Some(_) => "another model's weights",
+        None if torchscript => "a TorchScript module, and the format asked for is another",
+        None => "a file that is not an export of this format",
     };
     keep(what)
 }
